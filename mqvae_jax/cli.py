@@ -1,0 +1,57 @@
+"""The ``mqvae`` command.
+
+Each subcommand is a thin dispatch to ``module:function(argv)``; the module owns its own
+argparse, so a stage can be run alone (``mqvae train-vae --help``) or from the pipeline.
+Modules are imported lazily so ``mqvae --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+# subcommand -> (module, function, one-line help)
+COMMANDS: dict[str, tuple[str, str, str]] = {
+    "run": ("mqvae_jax.pipeline", "run_main", "whole pipeline: collect -> train-vae -> analyze -> train-world -> evaluate -> report"),
+    "collect": ("mqvae_jax.pipeline", "collect_main", "collect a task's dataset (stretch-reach | highway)"),
+    "train-vae": ("mqvae_jax.train", "cli_main", "train VAE / beta-VAE / q-VAE over many seeds; keep the median model"),
+    "plot": ("mqvae_jax.train", "plot_main", "learning-curve PNGs from a training run's metrics.jsonl"),
+    "analyze": ("mqvae_jax.pipeline", "analyze_main", "sparsity, per-dimension std, mask, reconstructions"),
+    "train-world": ("mqvae_jax.pipeline", "train_world_main", "world models on masked and unmasked latents"),
+    "evaluate": ("mqvae_jax.pipeline", "evaluate_main", "closed-loop control with the real-time CEM"),
+    "report": ("mqvae_jax.pipeline", "report_main", "report.md and figures"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: mqvae COMMAND [options]", "", "commands:"]
+    width = max(map(len, COMMANDS))
+    for name, (_, _, help_) in COMMANDS.items():
+        lines.append(f"  {name.ljust(width)}  {help_}")
+    lines.append("")
+    lines.append("mqvae COMMAND --help shows a command's options.")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0
+    if argv[0] in ("-V", "--version"):
+        from mqvae_jax import __version__
+
+        print(__version__)
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"mqvae: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module, func, _ = COMMANDS[name]
+    fn = getattr(importlib.import_module(module), func)
+    rc = fn(rest)
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

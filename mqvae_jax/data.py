@@ -1,0 +1,211 @@
+"""The dataset artifact shared by both tasks.
+
+A dataset is a folder holding ``train.npz``, ``val.npz``, ``test.npz`` and ``meta.json``.
+Each split holds transition tuples ``(x, a, x', r, done)`` as these arrays (N tuples,
+``Dv`` = 2 for highway velocity, 4 for the stretch arm state):
+
+==============  =========  ================  ==========================================
+key             dtype      shape             meaning
+==============  =========  ================  ==========================================
+``img``         uint8      [N, 64, 64, 3]    image observation x_img
+``vec``         float32    [N, Dv]           vector observation x_vec / x_arm
+``action``      float32    [N, A]            action in [-1, 1]
+``next_img``    uint8      [N, 64, 64, 3]    x'_img
+``next_vec``    float32    [N, Dv]           x'_vec
+``reward``      float32    [N]               r
+``done``        bool       [N]               episode ended with this transition
+``episode``     int32      [N]               episode id (contiguous steps share it)
+``step``        int32      [N]               time step within the episode
+==============  =========  ================  ==========================================
+
+``meta.json`` records at least ``task``, ``preset``, ``seed``, ``env_version`` and the
+split sizes. Loading validates every array (presence, dtype, shape, NaN/inf, range) and
+raises :class:`DatasetError` naming the array and the problem. Writing goes through a
+temporary file and a rename, so a killed writer leaves no partial split.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+SPLITS = ("train", "val", "test")
+IMAGE_KEYS = ("img", "next_img")
+FLOAT_KEYS = ("vec", "next_vec", "action", "reward")
+KEYS = ("img", "vec", "action", "next_img", "next_vec", "reward", "done", "episode", "step")
+
+
+class DatasetError(ValueError):
+    """A dataset file is missing, malformed, or holds invalid values."""
+
+
+def validate_split(arrays: Mapping[str, np.ndarray], name: str = "split", img_shape=(64, 64, 3)) -> dict:
+    """Check one split; return it as a dict of numpy arrays. Raises :class:`DatasetError`."""
+    missing = [k for k in KEYS if k not in arrays]
+    if missing:
+        raise DatasetError(f"{name}: missing arrays {missing}; a split needs {list(KEYS)}")
+    out = {k: np.asarray(arrays[k]) for k in KEYS}
+    n = out["img"].shape[0] if out["img"].ndim else -1
+    if n <= 0:
+        raise DatasetError(f"{name}/img: empty or scalar array, shape {out['img'].shape}")
+    for k in IMAGE_KEYS:
+        a = out[k]
+        if a.dtype != np.uint8:
+            raise DatasetError(f"{name}/{k}: dtype must be uint8, got {a.dtype}")
+        if a.shape != (n,) + tuple(img_shape):
+            raise DatasetError(f"{name}/{k}: shape must be {(n,) + tuple(img_shape)}, got {a.shape}")
+    for k in FLOAT_KEYS:
+        a = out[k]
+        if a.dtype != np.float32:
+            raise DatasetError(f"{name}/{k}: dtype must be float32, got {a.dtype}")
+        if a.shape[:1] != (n,):
+            raise DatasetError(f"{name}/{k}: leading dimension must be N={n}, got shape {a.shape}")
+        bad = ~np.isfinite(a)
+        if bad.any():
+            idx = int(np.argwhere(bad.reshape(n, -1).any(-1))[0, 0])
+            raise DatasetError(f"{name}/{k}: {int(bad.sum())} NaN/inf values (first at tuple {idx})")
+    if out["vec"].ndim != 2 or out["next_vec"].shape != out["vec"].shape:
+        raise DatasetError(f"{name}/vec: vec and next_vec must both be [N, Dv], got {out['vec'].shape}, {out['next_vec'].shape}")
+    if out["action"].ndim != 2:
+        raise DatasetError(f"{name}/action: must be [N, A], got {out['action'].shape}")
+    if np.abs(out["action"]).max() > 1.0 + 1e-6:
+        raise DatasetError(f"{name}/action: values must lie in [-1, 1], max |a| = {np.abs(out['action']).max():.4g}")
+    if out["reward"].shape != (n,):
+        raise DatasetError(f"{name}/reward: shape must be ({n},), got {out['reward'].shape}")
+    if out["done"].dtype != np.bool_ or out["done"].shape != (n,):
+        raise DatasetError(f"{name}/done: must be bool [N], got {out['done'].dtype} {out['done'].shape}")
+    for k in ("episode", "step"):
+        if out[k].dtype != np.int32 or out[k].shape != (n,):
+            raise DatasetError(f"{name}/{k}: must be int32 [N], got {out[k].dtype} {out[k].shape}")
+        if (out[k] < 0).any():
+            raise DatasetError(f"{name}/{k}: values must be >= 0")
+    return out
+
+
+def _atomic_write(path: Path, write_fn):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write_fn(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_split(path, arrays: Mapping[str, np.ndarray]) -> None:
+    """Validate and write one split atomically (uncompressed npz: fast to load)."""
+    path = Path(path)
+    data = validate_split(arrays, name=path.stem)
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            np.savez(f, **data)
+
+    _atomic_write(path, write)
+
+
+def load_split(path, img_shape=(64, 64, 3)) -> dict:
+    """Load and validate one split file; :class:`DatasetError` names what is wrong."""
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(f"{path}: file not found")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {k: f[k] for k in f.files}
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+        raise DatasetError(f"{path}: not a readable .npz file ({e})") from e
+    return validate_split(arrays, name=path.stem, img_shape=img_shape)
+
+
+def save_meta(folder, meta: Mapping) -> None:
+    folder = Path(folder)
+
+    def write(tmp):
+        with open(tmp, "w") as f:
+            json.dump(dict(meta), f, indent=2, sort_keys=True, default=str)
+
+    _atomic_write(folder / "meta.json", write)
+
+
+def load_meta(folder) -> dict:
+    p = Path(folder) / "meta.json"
+    if not p.exists():
+        raise DatasetError(f"{p}: file not found")
+    try:
+        return json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{p}: invalid JSON ({e})") from e
+
+
+def save_dataset(folder, splits: Mapping[str, Mapping[str, np.ndarray]], meta: Mapping) -> None:
+    """Write ``{train,val,test}.npz`` and ``meta.json`` (meta last: its presence marks completion)."""
+    folder = Path(folder)
+    for s in SPLITS:
+        if s not in splits:
+            raise DatasetError(f"splits: missing split {s!r}")
+    sizes = {}
+    for s in SPLITS:
+        save_split(folder / f"{s}.npz", splits[s])
+        sizes[s] = int(np.asarray(splits[s]["img"]).shape[0])
+    save_meta(folder, {**dict(meta), "sizes": sizes})
+
+
+def load_dataset(folder, splits=SPLITS) -> tuple[dict, dict]:
+    """Return ``({split: arrays}, meta)`` for a dataset folder, validated."""
+    folder = Path(folder)
+    meta = load_meta(folder)
+    return {s: load_split(folder / f"{s}.npz") for s in splits}, meta
+
+
+def concat_splits(parts) -> dict:
+    """Concatenate a list of split dicts along the tuple axis."""
+    return {k: np.concatenate([np.asarray(p[k]) for p in parts], axis=0) for k in KEYS}
+
+
+def synthetic_dataset(n: int, vec_dim: int = 2, seed: int = 0, n_episodes: int | None = None) -> dict:
+    """A small synthetic split: a coloured square whose position is driven by a 2-D action.
+
+    The image and vector are functions of a latent 2-D position, so a VAE has real structure
+    to learn. Used by tests and smoke runs.
+    """
+    rng = np.random.default_rng(seed)
+    n_episodes = n_episodes or max(1, n // 20)
+    ep_len = int(np.ceil(n / n_episodes))
+    imgs, vecs, acts, nimgs, nvecs, rews, dones, eps, steps = ([] for _ in range(9))
+
+    def render(p):
+        img = np.zeros((64, 64, 3), np.uint8)
+        img[..., 2] = 40
+        cx, cy = (np.clip(p, -1, 1) * 24 + 32).astype(int)
+        img[max(cy - 5, 0): cy + 5, max(cx - 5, 0): cx + 5, 0] = 230
+        img[max(cy - 5, 0): cy + 5, max(cx - 5, 0): cx + 5, 1] = 200
+        return img
+
+    for e in range(n_episodes):
+        p = rng.uniform(-0.8, 0.8, size=2)
+        vel = np.zeros(2)
+        for t in range(ep_len):
+            a = np.clip(rng.normal(0, 0.5, size=2), -1, 1)
+            p2 = np.clip(p + 0.1 * a, -1, 1)
+            vel2 = p2 - p
+            imgs.append(render(p)); vecs.append(np.concatenate([p, vel])[:vec_dim]); acts.append(a)
+            nimgs.append(render(p2)); nvecs.append(np.concatenate([p2, vel2])[:vec_dim])
+            rews.append(-np.linalg.norm(p2)); dones.append(t == ep_len - 1); eps.append(e); steps.append(t)
+            p, vel = p2, vel2
+    sl = slice(0, n)
+    return {
+        "img": np.stack(imgs)[sl], "vec": np.asarray(vecs, np.float32)[sl],
+        "action": np.asarray(acts, np.float32)[sl], "next_img": np.stack(nimgs)[sl],
+        "next_vec": np.asarray(nvecs, np.float32)[sl], "reward": np.asarray(rews, np.float32)[sl],
+        "done": np.asarray(dones, bool)[sl], "episode": np.asarray(eps, np.int32)[sl],
+        "step": np.asarray(steps, np.int32)[sl],
+    }
