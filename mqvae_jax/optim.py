@@ -64,7 +64,8 @@ def scale_by_tadam(b1: float = 0.9, b2: float = 0.999, eps: float = 1e-8, k_dof:
         dist = jnp.sum((g - m) ** 2 / (v + eps))
         w = (d + dof) / (dof + dist)
         beta_w = W / (W + w)
-        new_m = (1 - beta_w) * g + beta_w * m
+        # 1 - beta_w as w / (W + w): for an outlier w << W and 1 - beta_w would cancel.
+        new_m = (w / (W + w)) * g + beta_w * m
         return new_m, b1 * (W + w)
 
     def update_fn(updates, state, params=None):

@@ -1,0 +1,615 @@
+"""World model on the (masked) latent space: dynamics ``p(s'|s,a)`` and reward ``p(r|s,a)``.
+
+Both are diagonal Gaussians given by :class:`mqvae_jax.networks.GaussianMLP` (Table net_world:
+``Dense -> LayerNorm -> Tanh`` hidden layers, linear mean / log-std heads), trained by negative
+log-likelihood with Adam (Table learn: lr 1e-3 dynamics, 3e-4 reward, batch 512). The state
+``s`` is the encoder mean ``E_{p(z|x)}[z]`` of the VAE, restricted to the kept latent
+dimensions (``mask``) or all ``|Z|`` of them.
+
+Reading of the paper where it is silent (recorded here so results can be judged):
+
+* The dynamics head predicts ``s'`` itself (``predict_delta=False``, the paper's
+  ``p(s'|s,a)``); ``predict_delta=True`` predicts ``s' - s`` instead.
+* ``log_std`` of both heads is softly bounded to ``[min_log_std, max_log_std]`` so the NLL of
+  nearly constant (collapsed) latent dimensions stays finite.
+* Each network keeps the parameters of its best validation-NLL epoch (``history`` records
+  which epoch that was); with no validation split the last epoch is kept.
+* No input normalisation: the encoder means are already ~N(0, 1) on active dimensions.
+
+For planning, :func:`model_fn` returns a pytree-callable (the weights are leaves, not
+constants), so jit-compiled planners do not recompile when the weights change.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import flax.struct as struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from mqvae_jax.distributions import gaussian_log_prob
+from mqvae_jax.latent import mask_indices
+from mqvae_jax.networks import GaussianMLP, count_params
+
+_LN_EPS = 1e-6  # flax.linen.LayerNorm default; the hand-written forward below must match it.
+FORMAT_VERSION = 1
+
+
+class WorldModelError(ValueError):
+    """A world-model file is missing, corrupt, or does not match the expected model."""
+
+
+# --------------------------------------------------------------------------- config
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldModelConfig:
+    """Hyper-parameters of the world model (Tables net_world and learn)."""
+
+    dyn_hidden: tuple = (50, 50)
+    rew_hidden: tuple = (20, 10)
+    dyn_lr: float = 1e-3
+    rew_lr: float = 3e-4
+    batch_size: int = 512
+    epochs: int = 100
+    seed: int = 0
+    predict_delta: bool = False
+    min_log_std: float = -7.0
+    max_log_std: float = 2.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "dyn_hidden", tuple(int(u) for u in self.dyn_hidden))
+        object.__setattr__(self, "rew_hidden", tuple(int(u) for u in self.rew_hidden))
+        self.validate()
+
+    @classmethod
+    def simulation(cls, **kw) -> "WorldModelConfig":
+        """highway-env: dynamics (50, 50), reward (20, 10)."""
+        return cls(dyn_hidden=(50, 50), rew_hidden=(20, 10), **kw)
+
+    @classmethod
+    def experiment(cls, **kw) -> "WorldModelConfig":
+        """stretch-reach: dynamics (10, 10), reward (10, 10)."""
+        return cls(dyn_hidden=(10, 10), rew_hidden=(10, 10), **kw)
+
+    def validate(self) -> "WorldModelConfig":
+        for name in ("dyn_hidden", "rew_hidden"):
+            h = getattr(self, name)
+            if len(h) < 1 or any(u < 1 for u in h):
+                raise ValueError(f"{name}: need at least one hidden layer of >= 1 unit, got {h}")
+        for name in ("dyn_lr", "rew_lr"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size: must be >= 1, got {self.batch_size}")
+        if self.epochs < 1:
+            raise ValueError(f"epochs: must be >= 1, got {self.epochs}")
+        if not self.min_log_std < self.max_log_std:
+            raise ValueError(f"min_log_std < max_log_std required, got {self.min_log_std}, {self.max_log_std}")
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# --------------------------------------------------------------------------- model
+
+
+@struct.dataclass
+class WorldModel:
+    """Trained world model. ``dyn_params`` / ``rew_params`` are flax variable dicts of
+    :class:`GaussianMLP`; everything else is static (part of the pytree structure).
+
+    ``mask`` is the ``[|Z|]`` bool mask (as a tuple) the state was built with, or ``None``
+    when the state is all ``|Z|`` = ``latent_dim`` dimensions.
+    """
+
+    dyn_params: Any
+    rew_params: Any
+    state_dim: int = struct.field(pytree_node=False)
+    action_dim: int = struct.field(pytree_node=False)
+    latent_dim: int = struct.field(pytree_node=False)
+    dyn_hidden: tuple = struct.field(pytree_node=False)
+    rew_hidden: tuple = struct.field(pytree_node=False)
+    mask: tuple | None = struct.field(pytree_node=False, default=None)
+    predict_delta: bool = struct.field(pytree_node=False, default=False)
+    min_log_std: float = struct.field(pytree_node=False, default=-7.0)
+    max_log_std: float = struct.field(pytree_node=False, default=2.0)
+
+    @property
+    def dyn_net(self) -> GaussianMLP:
+        return GaussianMLP(hidden=self.dyn_hidden, out_dim=self.state_dim)
+
+    @property
+    def rew_net(self) -> GaussianMLP:
+        return GaussianMLP(hidden=self.rew_hidden, out_dim=1)
+
+    def _bound(self, log_std):
+        # Soft clamp (PETS-style): keeps gradients alive at both bounds.
+        hi, lo = self.max_log_std, self.min_log_std
+        log_std = hi - jax.nn.softplus(hi - log_std)
+        return lo + jax.nn.softplus(log_std - lo)
+
+    def dynamics(self, s, a):
+        """``(s [..., S], a [..., A]) -> (mean [..., S], log_std [..., S])`` of ``p(s'|s,a)``."""
+        mean, log_std = self.dyn_net.apply(self.dyn_params, jnp.concatenate([s, a], axis=-1))
+        if self.predict_delta:
+            mean = mean + s
+        return mean, self._bound(log_std)
+
+    def reward(self, s, a):
+        """``(s [..., S], a [..., A]) -> (mean [...], log_std [...])`` of ``p(r|s,a)``."""
+        mean, log_std = self.rew_net.apply(self.rew_params, jnp.concatenate([s, a], axis=-1))
+        return mean[..., 0], self._bound(log_std[..., 0])
+
+
+def init_world_model(state_dim: int, action_dim: int, cfg: WorldModelConfig, key, mask=None,
+                     latent_dim: int | None = None) -> WorldModel:
+    """Fresh (untrained) world model for ``S = state_dim``, ``A = action_dim``."""
+    if state_dim < 1 or action_dim < 1:
+        raise ValueError(f"state_dim/action_dim: must be >= 1, got {state_dim}, {action_dim}")
+    mask_t = None if mask is None else tuple(bool(m) for m in np.asarray(mask).reshape(-1))
+    if mask_t is not None and sum(mask_t) != state_dim:
+        raise ValueError(f"mask: keeps {sum(mask_t)} dims but state_dim is {state_dim}")
+    if latent_dim is None:
+        latent_dim = len(mask_t) if mask_t is not None else state_dim
+    k_dyn, k_rew = jax.random.split(key)
+    x = jnp.zeros((1, state_dim + action_dim), jnp.float32)
+    dyn = GaussianMLP(hidden=cfg.dyn_hidden, out_dim=state_dim).init(k_dyn, x)
+    rew = GaussianMLP(hidden=cfg.rew_hidden, out_dim=1).init(k_rew, x)
+    return WorldModel(dyn_params=dyn, rew_params=rew, state_dim=int(state_dim), action_dim=int(action_dim),
+                      latent_dim=int(latent_dim), dyn_hidden=cfg.dyn_hidden, rew_hidden=cfg.rew_hidden,
+                      mask=mask_t, predict_delta=cfg.predict_delta, min_log_std=cfg.min_log_std,
+                      max_log_std=cfg.max_log_std)
+
+
+# --------------------------------------------------------------------------- data
+
+
+def latent_transitions(z_mean, next_z_mean, action, reward, mask=None) -> dict:
+    """World-model tuples ``(s, a, s', r)`` from encoder means.
+
+    ``z_mean``, ``next_z_mean``: ``[N, |Z|]`` encoder means of ``x`` and ``x'``; ``action``
+    ``[N, A]``; ``reward`` ``[N]``; ``mask`` ``[|Z|]`` bool or ``None`` (keep all). Returns
+    float32 numpy arrays ``s [N,S]``, ``a [N,A]``, ``s_next [N,S]``, ``r [N]``.
+    """
+    z = np.asarray(z_mean, np.float32)
+    zn = np.asarray(next_z_mean, np.float32)
+    a = np.asarray(action, np.float32)
+    r = np.asarray(reward, np.float32).reshape(-1)
+    if z.ndim != 2:
+        raise ValueError(f"z_mean: expected [N, |Z|], got shape {z.shape}")
+    if zn.shape != z.shape:
+        raise ValueError(f"next_z_mean: shape {zn.shape} must equal z_mean's {z.shape}")
+    if a.ndim != 2 or a.shape[0] != z.shape[0]:
+        raise ValueError(f"action: expected [{z.shape[0]}, A], got shape {a.shape}")
+    if r.shape[0] != z.shape[0]:
+        raise ValueError(f"reward: expected [{z.shape[0]}], got shape {np.shape(reward)}")
+    if mask is not None:
+        m = np.asarray(mask, bool).reshape(-1)
+        if m.shape[0] != z.shape[1]:
+            raise ValueError(f"mask: length {m.shape[0]} must equal |Z| = {z.shape[1]}")
+        if not m.any():
+            raise ValueError("mask: keeps no latent dimension")
+        z, zn = z[:, m], zn[:, m]
+    for name, v in (("z_mean", z), ("next_z_mean", zn), ("action", a), ("reward", r)):
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"{name}: contains NaN or inf")
+    return {"s": z, "a": a, "s_next": zn, "r": r}
+
+
+def encode_means(vae_model, vae_params, img_uint8, vec, batch_size: int = 1024) -> np.ndarray:
+    """``[N, |Z|]`` encoder means of a VAE (``vae_model.encode`` under ``apply``), batched."""
+    from mqvae_jax.networks import image_to_unit
+
+    @jax.jit
+    def enc(params, img, v):
+        mean, _ = vae_model.apply(params, image_to_unit(img), v, method=vae_model.encode)
+        return mean
+
+    out = [np.asarray(enc(vae_params, img_uint8[i:i + batch_size], vec[i:i + batch_size]))
+           for i in range(0, len(img_uint8), batch_size)]
+    return np.concatenate(out, axis=0)
+
+
+def encode_transitions(vae_model, vae_params, split: Mapping[str, np.ndarray], mask=None,
+                       batch_size: int = 1024) -> dict:
+    """World-model tuples from a dataset split (:mod:`mqvae_jax.data` keys) and a trained VAE."""
+    z = encode_means(vae_model, vae_params, split["img"], split["vec"], batch_size)
+    zn = encode_means(vae_model, vae_params, split["next_img"], split["next_vec"], batch_size)
+    return latent_transitions(z, zn, split["action"], split["reward"], mask)
+
+
+def _check_data(data, name: str) -> tuple[int, int]:
+    for k in ("s", "a", "s_next", "r"):
+        if k not in data:
+            raise ValueError(f"{name}: missing key '{k}' (use latent_transitions)")
+    n, s_dim = np.shape(data["s"])
+    if np.shape(data["s_next"]) != (n, s_dim):
+        raise ValueError(f"{name}['s_next']: shape {np.shape(data['s_next'])} != s's {(n, s_dim)}")
+    if np.shape(data["a"])[0] != n or np.shape(data["r"]) != (n,):
+        raise ValueError(f"{name}: a / r must have {n} rows")
+    return s_dim, np.shape(data["a"])[1]
+
+
+# --------------------------------------------------------------------------- training
+
+
+def _nll_terms(wm: WorldModel, s, a, s_next, r):
+    mean, log_std = wm.dynamics(s, a)
+    dyn = -gaussian_log_prob(s_next, mean, log_std, event_ndim=1)
+    rm, rls = wm.reward(s, a)
+    rew = -gaussian_log_prob(r, rm, rls, event_ndim=0)
+    return dyn, rew
+
+
+@jax.jit
+def nll(wm: WorldModel, data) -> dict:
+    """Per-sample negative log-likelihoods ``dict(dyn [N], rew [N])`` (nats; ``dyn`` summed
+    over the ``S`` state dimensions). The test NLL of Fig. sim_world."""
+    dyn, rew = _nll_terms(wm, data["s"], data["a"], data["s_next"], data["r"])
+    return {"dyn": dyn, "rew": rew}
+
+
+def train_world_model(train: Mapping, val: Mapping | None, cfg: WorldModelConfig, key=None,
+                      progress: bool = True, mask=None, latent_dim: int | None = None):
+    """Fit dynamics and reward by NLL with Adam (one optimiser each, same minibatches).
+
+    ``train`` / ``val``: dicts from :func:`latent_transitions`. Returns ``(wm, history)`` where
+    ``history`` holds per-epoch lists ``train_dyn``, ``train_rew`` (mean minibatch NLL),
+    ``val_dyn``, ``val_rew`` (mean validation NLL) and ``best_epoch_dyn`` / ``best_epoch_rew``.
+    """
+    cfg.validate()
+    s_dim, a_dim = _check_data(train, "train")
+    if val is not None and _check_data(val, "val") != (s_dim, a_dim):
+        raise ValueError("val: state/action dims differ from train's")
+    key = jax.random.PRNGKey(cfg.seed) if key is None else key
+    k_init, k_shuffle = jax.random.split(key)
+    wm = init_world_model(s_dim, a_dim, cfg, k_init, mask=mask, latent_dim=latent_dim)
+    tx_dyn, tx_rew = optax.adam(cfg.dyn_lr), optax.adam(cfg.rew_lr)
+    opt = (tx_dyn.init(wm.dyn_params), tx_rew.init(wm.rew_params))
+
+    train_j = {k: jnp.asarray(v, jnp.float32) for k, v in train.items() if k in ("s", "a", "s_next", "r")}
+    val_j = None if val is None else {k: jnp.asarray(val[k], jnp.float32) for k in ("s", "a", "s_next", "r")}
+    n = train_j["s"].shape[0]
+    bs = min(cfg.batch_size, n)
+    n_batches = n // bs  # drop the ragged tail; the permutation changes every epoch
+
+    def loss_fn(dyn_p, rew_p, batch):
+        m = wm.replace(dyn_params=dyn_p, rew_params=rew_p)
+        dyn, rew = _nll_terms(m, batch["s"], batch["a"], batch["s_next"], batch["r"])
+        return jnp.mean(dyn) + jnp.mean(rew), (jnp.mean(dyn), jnp.mean(rew))
+
+    @jax.jit
+    def epoch(dyn_p, rew_p, opt, k):
+        perm = jax.random.permutation(k, n)[: n_batches * bs].reshape(n_batches, bs)
+
+        def step(carry, idx):
+            dyn_p, rew_p, (o_d, o_r) = carry
+            batch = jax.tree.map(lambda x: x[idx], train_j)
+            (g_d, g_r), (ld, lr) = jax.grad(loss_fn, argnums=(0, 1), has_aux=True)(dyn_p, rew_p, batch)
+            u_d, o_d = tx_dyn.update(g_d, o_d, dyn_p)
+            u_r, o_r = tx_rew.update(g_r, o_r, rew_p)
+            return (optax.apply_updates(dyn_p, u_d), optax.apply_updates(rew_p, u_r), (o_d, o_r)), (ld, lr)
+
+        (dyn_p, rew_p, opt), (ld, lr) = jax.lax.scan(step, (dyn_p, rew_p, opt), perm)
+        return dyn_p, rew_p, opt, jnp.mean(ld), jnp.mean(lr)
+
+    hist = {"train_dyn": [], "train_rew": [], "val_dyn": [], "val_rew": []}
+    best = {"dyn": (math.inf, wm.dyn_params, 0), "rew": (math.inf, wm.rew_params, 0)}
+    dyn_p, rew_p = wm.dyn_params, wm.rew_params
+    it = range(cfg.epochs)
+    if progress:
+        from tqdm.auto import tqdm
+
+        it = tqdm(it, desc="world model", unit="epoch")
+    for e in it:
+        dyn_p, rew_p, opt, ld, lr = epoch(dyn_p, rew_p, opt, jax.random.fold_in(k_shuffle, e))
+        hist["train_dyn"].append(float(ld))
+        hist["train_rew"].append(float(lr))
+        if val_j is not None:
+            v = nll(wm.replace(dyn_params=dyn_p, rew_params=rew_p), val_j)
+            vd, vr = float(jnp.mean(v["dyn"])), float(jnp.mean(v["rew"]))
+        else:
+            vd, vr = float(ld), float(lr)
+        hist["val_dyn"].append(vd)
+        hist["val_rew"].append(vr)
+        if not (val_j is not None) or vd < best["dyn"][0]:
+            best["dyn"] = (vd, dyn_p, e)
+        if not (val_j is not None) or vr < best["rew"][0]:
+            best["rew"] = (vr, rew_p, e)
+        if progress:
+            it.set_postfix(dyn=f"{vd:.3f}", rew=f"{vr:.3f}")
+    hist["best_epoch_dyn"] = best["dyn"][2]
+    hist["best_epoch_rew"] = best["rew"][2]
+    return wm.replace(dyn_params=best["dyn"][1], rew_params=best["rew"][1]), hist
+
+
+# --------------------------------------------------------------------------- prediction
+
+
+def open_loop(wm: WorldModel, s0, actions):
+    """H-step open-loop prediction with predicted means (Fig. exp_pred).
+
+    ``s0 [S]``, ``actions [H, A]`` -> ``(states [H+1, S]`` (``states[0] = s0``),
+    ``rewards [H]``), ``rewards[h]`` the predicted mean of ``r(s_h, a_h)``.
+    """
+    s0 = jnp.asarray(s0, jnp.float32)
+    actions = jnp.asarray(actions, jnp.float32)
+    if s0.shape != (wm.state_dim,) or actions.ndim != 2 or actions.shape[1] != wm.action_dim:
+        raise ValueError(f"open_loop: need s0 [{wm.state_dim}] and actions [H, {wm.action_dim}], "
+                         f"got {s0.shape}, {actions.shape}")
+    return _open_loop(wm, s0, actions)
+
+
+@jax.jit
+def _open_loop(wm, s0, actions):
+    step = WorldModelFn(wm)
+
+    def body(s, a):
+        s_next, r = step(s, a)
+        return s_next, (s_next, r)
+
+    _, (states, rewards) = jax.lax.scan(body, s0, actions)
+    return jnp.concatenate([s0[None], states], axis=0), rewards
+
+
+def unmask_latent(s, mask, fill=None):
+    """Map masked states ``[..., S]`` back to full latents ``[..., |Z|]`` for the VAE decoder.
+
+    Dropped dimensions get ``fill`` (``[|Z|]``, e.g. the dataset mean of ``z``) or zeros. With
+    ``mask=None`` ``s`` is returned unchanged.
+    """
+    s = jnp.asarray(s)
+    if mask is None:
+        return s
+    m = np.asarray(mask, bool).reshape(-1)
+    if s.shape[-1] != int(m.sum()):
+        raise ValueError(f"unmask_latent: s has {s.shape[-1]} dims but mask keeps {int(m.sum())}")
+    base = jnp.zeros(s.shape[:-1] + (m.shape[0],), s.dtype) if fill is None else \
+        jnp.broadcast_to(jnp.asarray(fill, s.dtype), s.shape[:-1] + (m.shape[0],))
+    return base.at[..., mask_indices(m)].set(s)
+
+
+def decode_states(vae_model, vae_params, wm: WorldModel, states, fill=None) -> dict:
+    """Decode predicted states ``[T, S]`` to observations: ``img`` ``[T,64,64,3]`` in [0, 1]
+    (continuous-Bernoulli mean) and ``vec`` ``[T, Dv]`` (Gaussian mean)."""
+    from mqvae_jax.distributions import continuous_bernoulli_mean
+
+    z = unmask_latent(states, wm.mask, fill)
+    out = vae_model.apply(vae_params, z, method=vae_model.decode)
+    return {"img": continuous_bernoulli_mean(out["img_logits"]), "vec": out["vec_mean"]}
+
+
+# --------------------------------------------------------------------------- planning interface
+
+
+def _dense(p):
+    return p["kernel"], p["bias"]
+
+
+def _layers(variables, n_hidden):
+    """``[(W, b, gamma, beta)] * n_hidden, (W_mean, b_mean)`` of a GaussianMLP variable dict."""
+    p = variables["params"]
+    hidden = []
+    for i in range(n_hidden):
+        blk = p[f"_DenseBlock_{i}"]
+        w, b = _dense(blk["Dense_0"])
+        hidden.append((w, b, blk["LayerNorm_0"]["scale"], blk["LayerNorm_0"]["bias"]))
+    return hidden, _dense(p["mean"])
+
+
+def _ln_tanh(x, g, b):
+    mu = jnp.mean(x, axis=-1, keepdims=True)
+    var = jnp.maximum(jnp.mean(x * x, axis=-1, keepdims=True) - mu * mu, 0.0)
+    return jnp.tanh((x - mu) * jax.lax.rsqrt(var + _LN_EPS) * g + b)
+
+
+@struct.dataclass
+class WorldModelFn:
+    """``(state [S], action [A]) -> (next_state [S], reward [])`` with predicted means.
+
+    A pytree (the weights are leaves), so ``jit(planner)(model_fn, ...)`` traces the weights and
+    a new world model of the same shape reuses the compiled planner. ``score`` is the batched
+    rollout the planner uses when present: the dynamics' mean head is folded into the next
+    step's (shared) first layer when that is cheaper (``fuse``), the first layers of dynamics
+    and reward share one matmul, the action part of the first layers is computed for the
+    whole horizon at once, and the dynamics of the last step (not needed for the score) is
+    skipped.
+    """
+
+    wm: WorldModel
+    fuse: str = struct.field(pytree_node=False, default="auto")  # "auto" | "yes" | "no"
+    unroll: bool = struct.field(pytree_node=False, default=True)
+
+    def __call__(self, s, a):
+        x = jnp.concatenate([s, a], axis=-1)
+        dh, (wm_, bm) = _layers(self.wm.dyn_params, len(self.wm.dyn_hidden))
+        rh, (wr, br) = _layers(self.wm.rew_params, len(self.wm.rew_hidden))
+        h = x
+        for w, b, g, be in dh:
+            h = _ln_tanh(h @ w + b, g, be)
+        s_next = h @ wm_ + bm + (s if self.wm.predict_delta else 0.0)
+        h = x
+        for w, b, g, be in rh:
+            h = _ln_tanh(h @ w + b, g, be)
+        return s_next, (h @ wr + br)[..., 0]
+
+    def use_fused(self) -> bool:
+        if self.fuse != "auto":
+            return self.fuse == "yes"
+        S, hL = self.wm.state_dim, self.wm.dyn_hidden[-1]
+        F = self.wm.dyn_hidden[0] + self.wm.rew_hidden[0]
+        return hL * F <= hL * S + S * F
+
+    def score(self, s0, actions):
+        """``s0 [S]``, ``actions [K, H, A]`` -> ``[K]`` sums of predicted rewards over the horizon."""
+        wm = self.wm
+        S = wm.state_dim
+        dh, (wmean, bmean) = _layers(wm.dyn_params, len(wm.dyn_hidden))
+        rh, (wr, br) = _layers(wm.rew_params, len(wm.rew_hidden))
+        d1 = wm.dyn_hidden[0]
+        # Shared first layer: one [S+A, d1+r1] matmul feeds both networks.
+        w1 = jnp.concatenate([dh[0][0], rh[0][0]], axis=1)
+        b1 = jnp.concatenate([dh[0][1], rh[0][1]])
+        w1s, w1a = w1[:S], w1[S:]
+        pre_a = jnp.einsum("kha,af->hkf", actions, w1a) + b1  # [H, K, F]
+        H = actions.shape[1]
+        fused = self.use_fused()
+
+        def heads(pre):
+            hd = _ln_tanh(pre[:, :d1], dh[0][2], dh[0][3])
+            for w, b, g, be in dh[1:]:
+                hd = _ln_tanh(hd @ w + b, g, be)
+            hr = _ln_tanh(pre[:, d1:], rh[0][2], rh[0][3])
+            for w, b, g, be in rh[1:]:
+                hr = _ln_tanh(hr @ w + b, g, be)
+            return hd, (hr @ wr + br)[:, 0]
+
+        def reward_only(pre):
+            hr = _ln_tanh(pre[:, d1:], rh[0][2], rh[0][3])
+            for w, b, g, be in rh[1:]:
+                hr = _ln_tanh(hr @ w + b, g, be)
+            return (hr @ wr + br)[:, 0]
+
+        K = actions.shape[0]
+        if fused:
+            # Carry u = s @ W1s (the state's contribution to the first layers) instead of s:
+            # u' = hL @ (W_mean W1s) + b_mean W1s (+ u when predicting deltas).
+            m_fused = wmean @ w1s
+            c_fused = bmean @ w1s
+            u0 = jnp.broadcast_to(jnp.asarray(s0) @ w1s, (K, w1s.shape[1]))
+
+            def body(carry, pa):
+                u, total = carry
+                hd, r = heads(u + pa)
+                u = hd @ m_fused + c_fused + (u if wm.predict_delta else 0.0)
+                return (u, total + r), None
+
+            (u, total), _ = jax.lax.scan(body, (u0, jnp.zeros((K,), w1.dtype)), pre_a[:-1],
+                                         unroll=self.unroll)
+            return total + reward_only(u + pre_a[-1])
+
+        s_init = jnp.broadcast_to(jnp.asarray(s0), (K, S))
+
+        def body(carry, pa):
+            s, total = carry
+            hd, r = heads(s @ w1s + pa)
+            s = hd @ wmean + bmean + (s if wm.predict_delta else 0.0)
+            return (s, total + r), None
+
+        (s, total), _ = jax.lax.scan(body, (s_init, jnp.zeros((K,), w1.dtype)), pre_a[:-1], unroll=self.unroll)
+        return total + reward_only(s @ w1s + pre_a[-1])
+
+
+def model_fn(wm: WorldModel, fuse: str = "auto", unroll: bool = True) -> WorldModelFn:
+    """Pure ``(state [S], action [A]) -> (next_state [S], reward [])`` on predicted means, as a
+    pytree-callable with a batched ``score`` for :mod:`mqvae_jax.planning`."""
+    if fuse not in ("auto", "yes", "no"):
+        raise ValueError(f"fuse: must be 'auto', 'yes' or 'no', got {fuse!r}")
+    return WorldModelFn(wm, fuse=fuse, unroll=unroll)
+
+
+# --------------------------------------------------------------------------- size (Table size)
+
+
+def layer_sizes(wm: WorldModel) -> dict:
+    """Per-layer ``(in, out)`` of each network (heads: mean and log-std counted as one layer
+    with ``2 * out`` outputs) and the sum of inputs and outputs over all layers."""
+    out = {}
+    for name, hidden, o in (("dynamics", wm.dyn_hidden, wm.state_dim), ("reward", wm.rew_hidden, 1)):
+        sizes = [wm.state_dim + wm.action_dim, *hidden]
+        layers = [(sizes[i], sizes[i + 1]) for i in range(len(hidden))] + [(sizes[-1], 2 * o)]
+        out[name] = {"layers": layers, "io": int(sum(i + j for i, j in layers))}
+    out["total_io"] = out["dynamics"]["io"] + out["reward"]["io"]
+    return out
+
+
+def param_count(wm: WorldModel) -> dict:
+    """``dict(dynamics, reward, total)`` numbers of trainable parameters (Table size)."""
+    d, r = count_params(wm.dyn_params), count_params(wm.rew_params)
+    return {"dynamics": d, "reward": r, "total": d + r}
+
+
+# --------------------------------------------------------------------------- save / load
+
+
+def _paths(tree, prefix) -> dict:
+    return {prefix + "/" + "/".join(str(p.key) for p in path): leaf
+            for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+def _flatten(tree, prefix) -> dict:
+    return {k: np.asarray(v) for k, v in _paths(tree, prefix).items()}
+
+
+def save_world_model(path, wm: WorldModel) -> None:
+    """Write ``wm`` to one ``.npz`` (weights + JSON metadata), atomically."""
+    import os
+    import tempfile
+
+    path = Path(path)
+    meta = {"format_version": FORMAT_VERSION, "state_dim": wm.state_dim, "action_dim": wm.action_dim,
+            "latent_dim": wm.latent_dim, "dyn_hidden": list(wm.dyn_hidden), "rew_hidden": list(wm.rew_hidden),
+            "mask": None if wm.mask is None else [bool(m) for m in wm.mask], "predict_delta": wm.predict_delta,
+            "min_log_std": wm.min_log_std, "max_log_std": wm.max_log_std}
+    arrays = {**_flatten(wm.dyn_params, "dyn"), **_flatten(wm.rew_params, "rew"),
+              "__meta__": np.frombuffer(json.dumps(meta).encode(), np.uint8)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
+    os.close(fd)
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def load_world_model(path, expect_state_dim: int | None = None, expect_action_dim: int | None = None) -> WorldModel:
+    """Read a file of :func:`save_world_model`; raises :class:`WorldModelError` when it is
+    missing, corrupt, or its shapes do not match (including the optional expectations)."""
+    path = Path(path)
+    if not path.exists():
+        raise WorldModelError(f"{path}: no such world-model file")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {k: f[k] for k in f.files}
+        meta = json.loads(bytes(arrays.pop("__meta__")).decode())
+    except Exception as e:  # zipfile / json / key errors all mean the same thing here
+        raise WorldModelError(f"{path}: corrupt world-model file ({type(e).__name__}: {e})") from e
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise WorldModelError(f"{path}: format_version {meta.get('format_version')} != {FORMAT_VERSION}")
+    cfg = WorldModelConfig(dyn_hidden=tuple(meta["dyn_hidden"]), rew_hidden=tuple(meta["rew_hidden"]),
+                           predict_delta=meta["predict_delta"], min_log_std=meta["min_log_std"],
+                           max_log_std=meta["max_log_std"])
+    tmpl = jax.eval_shape(lambda: init_world_model(meta["state_dim"], meta["action_dim"], cfg, jax.random.PRNGKey(0),
+                                                   mask=meta["mask"], latent_dim=meta["latent_dim"]))
+    want = {k: v for pre, tree in (("dyn", tmpl.dyn_params), ("rew", tmpl.rew_params))
+            for k, v in _paths(tree, pre).items()}
+    if set(want) != set(arrays):
+        raise WorldModelError(f"{path}: parameter names differ from the model in its metadata "
+                              f"(missing {sorted(set(want) - set(arrays))[:3]}, extra {sorted(set(arrays) - set(want))[:3]})")
+    for k, v in want.items():
+        if arrays[k].shape != v.shape:
+            raise WorldModelError(f"{path}: '{k}' has shape {arrays[k].shape}, expected {v.shape}")
+        if not np.all(np.isfinite(arrays[k])):
+            raise WorldModelError(f"{path}: '{k}' contains NaN or inf")
+    if expect_state_dim is not None and meta["state_dim"] != expect_state_dim:
+        raise WorldModelError(f"{path}: state_dim {meta['state_dim']} != expected {expect_state_dim}")
+    if expect_action_dim is not None and meta["action_dim"] != expect_action_dim:
+        raise WorldModelError(f"{path}: action_dim {meta['action_dim']} != expected {expect_action_dim}")
+
+    def fill(tree, prefix):
+        paths, treedef = jax.tree_util.tree_flatten_with_path(tree)
+        leaves = [jnp.asarray(arrays[prefix + "/" + "/".join(str(p.key) for p in pth)]) for pth, _ in paths]
+        return jax.tree_util.tree_unflatten(treedef, leaves)
+
+    return tmpl.replace(dyn_params=fill(tmpl.dyn_params, "dyn"), rew_params=fill(tmpl.rew_params, "rew"))
