@@ -40,7 +40,10 @@ def log_q_from_log(log_x: jax.Array, q) -> jax.Array:
     small = jnp.abs(one_minus_q) < _Q_EPS
     # Double-where: the unused branch must not produce inf/nan gradients.
     safe_omq = jnp.where(small, 1.0, one_minus_q)
-    exact = jnp.expm1(safe_omq * log_x) / safe_omq
+    # The unused branch's input must be safe too: at q = 1 with log_x > ~88, expm1(log_x)
+    # overflows and its inf derivative times the zero cotangent of the where gives NaN.
+    safe_log_x = jnp.where(small, 0.0, log_x)
+    exact = jnp.expm1(safe_omq * safe_log_x) / safe_omq
     series = log_x * (1.0 + 0.5 * one_minus_q * log_x)
     return jnp.where(small, series, exact)
 

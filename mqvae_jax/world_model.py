@@ -23,6 +23,7 @@ constants), so jit-compiled planners do not recompile when the weights change.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from pathlib import Path
@@ -150,6 +151,15 @@ class WorldModel:
         return mean[..., 0], self._bound(log_std[..., 0])
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _init_params(state_dim, action_dim, dyn_hidden, rew_hidden, key):
+    # One jit for both inits: eager flax init compiles every op separately (slow on 2 cores).
+    k_dyn, k_rew = jax.random.split(key)
+    x = jnp.zeros((1, state_dim + action_dim), jnp.float32)
+    return (GaussianMLP(hidden=dyn_hidden, out_dim=state_dim).init(k_dyn, x),
+            GaussianMLP(hidden=rew_hidden, out_dim=1).init(k_rew, x))
+
+
 def init_world_model(state_dim: int, action_dim: int, cfg: WorldModelConfig, key, mask=None,
                      latent_dim: int | None = None) -> WorldModel:
     """Fresh (untrained) world model for ``S = state_dim``, ``A = action_dim``."""
@@ -160,10 +170,7 @@ def init_world_model(state_dim: int, action_dim: int, cfg: WorldModelConfig, key
         raise ValueError(f"mask: keeps {sum(mask_t)} dims but state_dim is {state_dim}")
     if latent_dim is None:
         latent_dim = len(mask_t) if mask_t is not None else state_dim
-    k_dyn, k_rew = jax.random.split(key)
-    x = jnp.zeros((1, state_dim + action_dim), jnp.float32)
-    dyn = GaussianMLP(hidden=cfg.dyn_hidden, out_dim=state_dim).init(k_dyn, x)
-    rew = GaussianMLP(hidden=cfg.rew_hidden, out_dim=1).init(k_rew, x)
+    dyn, rew = _init_params(state_dim, action_dim, cfg.dyn_hidden, cfg.rew_hidden, key)
     return WorldModel(dyn_params=dyn, rew_params=rew, state_dim=int(state_dim), action_dim=int(action_dim),
                       latent_dim=int(latent_dim), dyn_hidden=cfg.dyn_hidden, rew_hidden=cfg.rew_hidden,
                       mask=mask_t, predict_delta=cfg.predict_delta, min_log_std=cfg.min_log_std,
@@ -406,10 +413,43 @@ def _layers(variables, n_hidden):
     return hidden, _dense(p["mean"])
 
 
-def _ln_tanh(x, g, b):
+def _ln(x, g, b):
     mu = jnp.mean(x, axis=-1, keepdims=True)
     var = jnp.maximum(jnp.mean(x * x, axis=-1, keepdims=True) - mu * mu, 0.0)
-    return jnp.tanh((x - mu) * jax.lax.rsqrt(var + _LN_EPS) * g + b)
+    return (x - mu) * jax.lax.rsqrt(var + _LN_EPS) * g + b
+
+
+def _ln_tanh(x, g, b):
+    return jnp.tanh(_ln(x, g, b))
+
+
+# Eigen's float32 rational approximation of tanh (13/6 odd/even polynomials, |error| < 1e-6).
+# Written in jnp it fuses into the surrounding loop as plain FMAs and one division; XLA:CPU's
+# own tanh measured ~2.4x slower per element here, and tanh is a large share of the rollout.
+_TANH_CLAMP = 7.90531110763549805
+_TANH_NUM = (4.89352455891786e-03, 6.37261928875436e-04, 1.48572235717979e-05, 5.12229709037114e-08,
+             -8.60467152213735e-11, 2.00018790482477e-13, -2.76076847742355e-16)
+_TANH_DEN = (4.89352518554385e-03, 2.26843463243900e-03, 1.18534705686654e-04, 1.19825839466702e-06)
+
+
+def rational_tanh(x):
+    """float32 tanh as Eigen computes it (max abs error ~3e-7 against float64 tanh)."""
+    x = jnp.clip(x, -_TANH_CLAMP, _TANH_CLAMP)
+    x2 = x * x
+    p = jnp.asarray(_TANH_NUM[-1], x.dtype)
+    for c in _TANH_NUM[-2::-1]:
+        p = p * x2 + c
+    q = jnp.asarray(_TANH_DEN[-1], x.dtype)
+    for c in _TANH_DEN[-2::-1]:
+        q = q * x2 + c
+    return x * p / q
+
+
+def _ln_tanh_fk(x, g, b, tanh):
+    """LayerNorm over the feature axis 0 of ``x [F, K]`` (candidates minor), then tanh."""
+    mu = jnp.mean(x, axis=0, keepdims=True)
+    var = jnp.maximum(jnp.mean(x * x, axis=0, keepdims=True) - mu * mu, 0.0)
+    return tanh((x - mu) * jax.lax.rsqrt(var + _LN_EPS) * g[:, None] + b[:, None])
 
 
 @struct.dataclass
@@ -428,6 +468,105 @@ class WorldModelFn:
     wm: WorldModel
     fuse: str = struct.field(pytree_node=False, default="auto")  # "auto" | "yes" | "no"
     unroll: bool = struct.field(pytree_node=False, default=True)
+    tanh: str = struct.field(pytree_node=False, default="rational")  # "rational" | "xla" (score_hak)
+    dtype: str = struct.field(pytree_node=False, default="float32")  # matmul operand dtype (score_hak)
+
+    layout: str = struct.field(pytree_node=False, default="kf")  # hidden states [K, F] or [F, K]
+    chunk: int = struct.field(pytree_node=False, default=0)  # candidates per sequential block (0: all)
+
+    def score_hak(self, s0, actions):
+        """Same as :meth:`score` with ``actions [H, A, K]`` (candidates minor, the planner's
+        internal layout). Hidden states are ``[K, F]`` (``layout="kf"``) or ``[F, K]``;
+        ``chunk > 0`` rolls the candidates out in sequential blocks of that many, so each
+        block's activations stay in cache for the whole horizon."""
+        H, A, K = actions.shape
+        if self.chunk and K > self.chunk:
+            nc = -(-K // self.chunk)
+            pad = nc * self.chunk - K
+            a = jnp.pad(actions, ((0, 0), (0, 0), (0, pad)), mode="edge")
+            a = jnp.moveaxis(a.reshape(H, A, nc, self.chunk), 2, 0)
+            inner = self.replace(chunk=0)
+            return jax.lax.map(lambda blk: inner.score_hak(s0, blk), a).reshape(-1)[:K]
+        wm = self.wm
+        S = wm.state_dim
+        tanh = rational_tanh if self.tanh == "rational" else jnp.tanh
+        cdt = jnp.dtype(self.dtype)
+        fk = self.layout == "fk"
+        dh, (wmean, bmean) = _layers(wm.dyn_params, len(wm.dyn_hidden))
+        rh, (wr, br) = _layers(wm.rew_params, len(wm.rew_hidden))
+        d1 = wm.dyn_hidden[0]
+        w1 = jnp.concatenate([dh[0][0], rh[0][0]], axis=1)  # shared first layer [S+A, F]
+        b1 = jnp.concatenate([dh[0][1], rh[0][1]])
+        w1s, w1a = w1[:S], w1[S:]
+
+        # Everything below is written for one layout through these four helpers.
+        def lin(x, w, b=None):  # x @ w (+ b), f32 accumulation
+            if fk:
+                y = jnp.matmul(w.T.astype(cdt), x.astype(cdt), preferred_element_type=jnp.float32)
+                return y if b is None else y + b[:, None]
+            y = jnp.matmul(x.astype(cdt), w.astype(cdt), preferred_element_type=jnp.float32)
+            return y if b is None else y + b
+
+        def ln(x, g, b):
+            return _ln_tanh_fk(x, g, b, tanh) if fk else tanh(_ln(x, g, b))
+
+        def feat(x, lo, hi):
+            return x[lo:hi] if fk else x[:, lo:hi]
+
+        def action_part(a):  # a [A, K] -> first-layer contribution; A is tiny: broadcast FMAs
+            if fk:
+                out = b1[:, None] + w1a[0][:, None] * a[0][None, :]
+                for j in range(1, A):
+                    out = out + w1a[j][:, None] * a[j][None, :]
+            else:
+                out = b1[None, :] + a[0][:, None] * w1a[0][None, :]
+                for j in range(1, A):
+                    out = out + a[j][:, None] * w1a[j][None, :]
+            return out
+
+        def vec(v):  # [n] -> broadcastable state row/column
+            return v[:, None] if fk else v[None, :]
+
+        F = w1.shape[1]
+
+        def rest(pre, with_dyn=True):
+            hr = ln(feat(pre, d1, F), rh[0][2], rh[0][3])
+            for w, b, g, be in rh[1:]:
+                hr = ln(lin(hr, w, b), g, be)
+            r = lin(hr, wr, br)
+            r = r[0] if fk else r[:, 0]
+            if not with_dyn:
+                return None, r
+            hd = ln(feat(pre, 0, d1), dh[0][2], dh[0][3])
+            for w, b, g, be in dh[1:]:
+                hd = ln(lin(hd, w, b), g, be)
+            return hd, r
+
+        zero = jnp.zeros((K,), jnp.float32)
+        if self.use_fused():
+            m = wmean @ w1s  # [hL, F]: the mean head folded into the next first layer
+            c = bmean @ w1s
+            u0 = jnp.broadcast_to(vec(jnp.asarray(s0) @ w1s), (F, K) if fk else (K, F))
+
+            def body(carry, a):
+                u, total = carry
+                hd, r = rest(u + action_part(a))
+                u = lin(hd, m, c) + (u if wm.predict_delta else 0.0)
+                return (u, total + r), None
+
+            (u, total), _ = jax.lax.scan(body, (u0, zero), actions[:-1], unroll=self.unroll)
+            return total + rest(u + action_part(actions[-1]), with_dyn=False)[1]
+
+        s_init = jnp.broadcast_to(vec(jnp.asarray(s0)), (S, K) if fk else (K, S))
+
+        def body(carry, a):
+            s, total = carry
+            hd, r = rest(lin(s, w1s) + action_part(a))
+            s = lin(hd, wmean, bmean) + (s if wm.predict_delta else 0.0)
+            return (s, total + r), None
+
+        (s, total), _ = jax.lax.scan(body, (s_init, zero), actions[:-1], unroll=self.unroll)
+        return total + rest(lin(s, w1s) + action_part(actions[-1]), with_dyn=False)[1]
 
     def __call__(self, s, a):
         x = jnp.concatenate([s, a], axis=-1)
@@ -509,12 +648,29 @@ class WorldModelFn:
         return total + reward_only(s @ w1s + pre_a[-1])
 
 
-def model_fn(wm: WorldModel, fuse: str = "auto", unroll: bool = True) -> WorldModelFn:
+def model_fn(wm: WorldModel, fuse: str = "auto", unroll: bool = True, tanh: str = "rational",
+             dtype: str = "float32", layout: str = "kf", chunk: int | None = None) -> WorldModelFn:
     """Pure ``(state [S], action [A]) -> (next_state [S], reward [])`` on predicted means, as a
-    pytree-callable with a batched ``score`` for :mod:`mqvae_jax.planning`."""
+    pytree-callable with batched ``score`` / ``score_hak`` rollouts for :mod:`mqvae_jax.planning`.
+    ``tanh`` / ``dtype`` select the tanh implementation and matmul operand dtype of
+    ``score_hak`` (``"bfloat16"`` halves operand traffic on GPUs; accumulation stays float32),
+    ``layout`` the hidden-state layout and ``chunk`` the candidate block size (``None``: 1000
+    when the default backend is the CPU, else 0 = one block). See docs/perf/cem.md."""
     if fuse not in ("auto", "yes", "no"):
         raise ValueError(f"fuse: must be 'auto', 'yes' or 'no', got {fuse!r}")
-    return WorldModelFn(wm, fuse=fuse, unroll=unroll)
+    if tanh not in ("rational", "xla"):
+        raise ValueError(f"tanh: must be 'rational' or 'xla', got {tanh!r}")
+    if dtype not in ("float32", "bfloat16"):
+        raise ValueError(f"dtype: must be 'float32' or 'bfloat16', got {dtype!r}")
+    if layout not in ("kf", "fk"):
+        raise ValueError(f"layout: must be 'kf' or 'fk', got {layout!r}")
+    if chunk is None:
+        # Blocks of 1000 candidates measured fastest on the 2-core CPU (activations stay in
+        # cache over the horizon); on accelerators a sequential block loop only adds launches.
+        chunk = 1000 if jax.default_backend() == "cpu" else 0
+    if chunk < 0:
+        raise ValueError(f"chunk: must be >= 0, got {chunk}")
+    return WorldModelFn(wm, fuse=fuse, unroll=unroll, tanh=tanh, dtype=dtype, layout=layout, chunk=int(chunk))
 
 
 # --------------------------------------------------------------------------- size (Table size)

@@ -216,3 +216,20 @@ class HighwayAdapter:
 def make_env(seed: int | None = None, vehicles_count: int = VEHICLES_COUNT, max_steps: int = MAX_STEPS, **config) -> HighwayAdapter:
     """Build the task's environment; with ``seed`` it is already reset to that episode."""
     return HighwayAdapter(seed=seed, vehicles_count=vehicles_count, max_steps=max_steps, **config)
+
+
+# purposes of episode seeds: collection splits and evaluation never share an episode
+SEED_PURPOSES = {"train": 0, "val": 1, "test": 2, "eval": 3}
+
+
+def episode_seed(seed: int, purpose: str, index: int) -> int:
+    """Simulator seed of episode ``index`` for ``purpose`` in SEED_PURPOSES (a 32-bit int).
+
+    Every episode's scene is a fixed function of ``(seed, purpose, index)``, independent of
+    how many steps earlier episodes ran (highway-env's own generator would carry over).
+    """
+    if purpose not in SEED_PURPOSES:
+        raise ValueError(f"purpose: must be one of {sorted(SEED_PURPOSES)}, got {purpose!r}")
+    if seed < 0 or index < 0:
+        raise ValueError(f"seed and index: must be >= 0, got seed={seed}, index={index}")
+    return int(np.random.SeedSequence([int(seed), SEED_PURPOSES[purpose], int(index)]).generate_state(1)[0])

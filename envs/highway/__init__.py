@@ -1,0 +1,35 @@
+"""highway-env task: image observations, expert data collection, closed-loop evaluation.
+
+* :func:`make_env` / :class:`HighwayAdapter`: highway-env (``ContinuousAction``, 10 Hz, 200
+  steps, crash or off-road ends an episode) with ``{"img": uint8 [64,64,3], "vec": float32 [2]}``
+  observations; :func:`resize_frame` is the one frame-resize function.
+* :mod:`envs.highway.kinematics`: pure-JAX model of highway-env's kinematics on the true state.
+* :class:`ExpertPolicy`: CEM on that model (the data-collecting expert); :class:`RandomPolicy`.
+* :func:`collect` / :func:`collect_main`: resumable expert data collection.
+* :func:`evaluate`: closed-loop episodes of any policy ``(img, vec) -> (action, info)``.
+
+highway-env, JAX and the planner are imported lazily where possible (GPU hosts lack highway-env).
+"""
+
+from envs.highway.adapter import (
+    FRAME_SHAPE, IMG_SHAPE, MAX_STEPS, VEHICLES_COUNT, HighwayAdapter, default_env_config, episode_seed,
+    make_env, resize_frame,
+)
+from envs.highway.collect import PRESETS, collect, collect_main, resolve_options
+from envs.highway.evaluate import evaluate, evaluate_main, run_episode, summarize
+
+
+def __getattr__(name):
+    # the expert pulls in JAX and the planner; load it on first use
+    if name in ("ExpertPolicy", "RandomPolicy"):
+        from envs.highway import expert
+
+        return getattr(expert, name)
+    raise AttributeError(f"module 'envs.highway' has no attribute {name!r}")
+
+
+__all__ = [
+    "FRAME_SHAPE", "IMG_SHAPE", "MAX_STEPS", "VEHICLES_COUNT", "HighwayAdapter", "default_env_config",
+    "episode_seed", "make_env", "resize_frame", "PRESETS", "collect", "collect_main", "resolve_options",
+    "evaluate", "evaluate_main", "run_episode", "summarize", "ExpertPolicy", "RandomPolicy",
+]

@@ -1,0 +1,542 @@
+"""A pure-JAX model of highway-env's kinematics on the true state (the expert's world model).
+
+The paper collects its highway data with "CEM under the true world model with the true
+state". This module is that world model, written for highway-env 1.12's straight
+``highway-v0`` road (``lanes_count`` lanes of width 4 m along +x, lane ``i`` centred at
+``y = 4 i``, 10 km long, speed limit 30 m/s):
+
+* **Ego** (highway-env ``Vehicle``, kinematic bicycle with slip angle): with steering
+  ``delta`` and acceleration ``a``, ``beta = atan(tan(delta) / 2)``,
+  ``p += v [cos(h + beta), sin(h + beta)] dt``, ``h += v sin(beta) / (L / 2) dt``,
+  ``v += a dt``, with ``a`` limited so that ``v`` stays in ``[-40, 40]`` m/s.
+* **Other cars** (highway-env ``IDMVehicle``): IDM longitudinal control against the nearest
+  car ahead in their lane (and in their target lane while changing lanes, taking the
+  smaller acceleration), and the cascaded lateral-position / heading controller that
+  steers them to the centre of their *target* lane, then the same bicycle step. A crashed
+  car brakes to a stop with zero steering.
+* **Collision**: separating-axis test of the ego's 5 m x 2 m rectangle against each car,
+  as highway-env does after every frame: overlapping now -> crashed now; overlapping once
+  displaced by the relative velocity times ``dt`` -> crashed at the next frame (highway-env's
+  "impact").
+* **Reward** (``HighwayEnv._reward`` with default weights): ``-1`` collision, ``0.1`` times
+  the lane index over ``lanes_count - 1``, ``0.4`` times the forward speed mapped from
+  ``[20, 30]`` m/s to ``[0, 1]`` (clipped); normalised from ``[-1, 0.5]`` to ``[0, 1]``
+  and multiplied by "on road". An episode ends on a crash or off-road; rewards after the
+  end are zero, so the planner's score counts survival.
+
+Not modelled (see docs/highway.md for the measured effect): MOBIL lane-change *decisions*
+(a car's target lane stays what it was when the state was read; lane changes already under
+way are followed), collisions between two other cars, and the small position jump
+highway-env applies at an impact.
+
+Everything is float32 and pure: ``step(config, state, action) -> (state, reward)`` is
+jit/vmap-able; :func:`make_model_fn` closes over the static config for the CEM planner.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Static constants of the model (highway-env 1.12 values; hashable, so usable as a jit static)."""
+
+    dt: float = 0.1                 # physics frame [s] = 1 / simulation_frequency
+    frames: int = 1                 # physics frames per control step = sim_freq // policy_freq
+    lanes_count: int = 4
+    lane_width: float = 4.0
+    road_length: float = 10000.0
+    speed_limit: float = 30.0
+    length: float = 5.0             # Vehicle.LENGTH
+    width: float = 2.0              # Vehicle.WIDTH
+    max_speed: float = 40.0
+    min_speed: float = -40.0
+    acceleration_range: tuple = (-5.0, 5.0)
+    steering_range: tuple = (-math.pi / 4, math.pi / 4)
+    # IDMVehicle / ControlledVehicle
+    idm_acc_max: float = 6.0
+    idm_comfort_acc_max: float = 3.0
+    idm_comfort_acc_min: float = -5.0
+    idm_distance_wanted: float = 10.0   # 5 m + LENGTH
+    idm_time_wanted: float = 1.5
+    max_steering_angle: float = math.pi / 3
+    kp_lateral: float = 1.0 / 0.6
+    kp_heading: float = 1.0 / 0.2
+    # HighwayEnv reward
+    collision_reward: float = -1.0
+    right_lane_reward: float = 0.1
+    high_speed_reward: float = 0.4
+    reward_speed_range: tuple = (20.0, 30.0)
+    normalize_reward: bool = True
+    offroad_terminal: bool = True
+
+    @classmethod
+    def from_env_config(cls, cfg: dict) -> "ModelConfig":
+        sim, pol = int(cfg["simulation_frequency"]), int(cfg["policy_frequency"])
+        if sim % pol:
+            raise ValueError(f"simulation_frequency: must be a multiple of policy_frequency, got {sim} and {pol}")
+        return cls(
+            dt=1.0 / sim, frames=sim // pol, lanes_count=int(cfg.get("lanes_count", 4)),
+            collision_reward=float(cfg.get("collision_reward", -1.0)),
+            right_lane_reward=float(cfg.get("right_lane_reward", 0.1)),
+            high_speed_reward=float(cfg.get("high_speed_reward", 0.4)),
+            reward_speed_range=tuple(float(v) for v in cfg.get("reward_speed_range", (20.0, 30.0))),
+            normalize_reward=bool(cfg.get("normalize_reward", True)),
+            offroad_terminal=bool(cfg.get("offroad_terminal", True)),
+        )
+
+
+@struct.dataclass
+class TrueState:
+    """Positions and velocities of every car (a pytree; leading batch axes allowed).
+
+    Ego fields are scalars, other-car fields are ``[N]`` (N = ``vehicles_count``).
+    ``impact``: highway-env has registered a future collision that marks the ego crashed at
+    the next frame. ``done``: the episode has ended (crash or off-road).
+    """
+
+    ego_x: jax.Array
+    ego_y: jax.Array
+    ego_heading: jax.Array
+    ego_speed: jax.Array
+    ego_crashed: jax.Array      # bool
+    impact: jax.Array           # bool
+    done: jax.Array             # bool
+    x: jax.Array                # [N]
+    y: jax.Array
+    heading: jax.Array
+    speed: jax.Array
+    target_y: jax.Array         # centre of the target lane [m]
+    target_speed: jax.Array
+    delta: jax.Array            # IDM velocity exponent (randomised per car)
+    crashed: jax.Array          # bool [N]
+    valid: jax.Array            # bool [N]; padding slots are inert
+
+    @property
+    def ego_position(self) -> jax.Array:
+        return jnp.stack([self.ego_x, self.ego_y], -1)
+
+    @property
+    def positions(self) -> jax.Array:
+        """``[..., N, 2]`` positions of the other cars."""
+        return jnp.stack([self.x, self.y], -1)
+
+    @property
+    def ego_velocity(self) -> jax.Array:
+        """``(vx, vy)`` as highway-env reports it: speed along the heading (no slip angle)."""
+        return jnp.stack([self.ego_speed * jnp.cos(self.ego_heading), self.ego_speed * jnp.sin(self.ego_heading)], -1)
+
+
+def state_from_env(env, num_vehicles: int | None = None) -> TrueState:
+    """Read the true state of a highway-env ``HighwayEnv`` (unwrapped or gymnasium-wrapped).
+
+    Args:
+        env: the simulator; ``env.vehicle`` is the ego, the other ``env.road.vehicles`` (in
+            road order) become the ``N`` slots.
+        num_vehicles: pad (inert, far behind) or refuse to truncate to this many slots; default
+            ``len(road.vehicles) - 1``.
+    """
+    env = getattr(env, "unwrapped", env)
+    ego = env.vehicle
+    others = [v for v in env.road.vehicles if v is not ego]
+    n = len(others) if num_vehicles is None else int(num_vehicles)
+    if len(others) > n:
+        raise ValueError(f"num_vehicles: the road has {len(others)} other cars, more than num_vehicles={n}")
+    f = np.zeros((9, n), np.float64)
+    crashed = np.zeros(n, bool)
+    valid = np.zeros(n, bool)
+    f[0] = -1e4  # padding: far behind everything, never a leader, never in collision range
+    for i, v in enumerate(others):
+        tli = getattr(v, "target_lane_index", None) or v.lane_index
+        target_lane = env.road.network.get_lane(tli)
+        f[:, i] = (
+            v.position[0], v.position[1], v.heading, v.speed,
+            float(target_lane.position(0.0, 0.0)[1]), float(getattr(v, "target_speed", v.speed)),
+            float(getattr(v, "DELTA", 4.0)), 0.0, 0.0,
+        )
+        crashed[i] = bool(v.crashed)
+        valid[i] = True
+    impact = ego.impact is not None
+    ended = bool(ego.crashed) or (bool(env.config.get("offroad_terminal", False)) and not bool(ego.on_road))
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    return TrueState(
+        ego_x=f32(ego.position[0]), ego_y=f32(ego.position[1]), ego_heading=f32(ego.heading), ego_speed=f32(ego.speed),
+        ego_crashed=jnp.asarray(bool(ego.crashed)), impact=jnp.asarray(impact), done=jnp.asarray(ended),
+        x=f32(f[0]), y=f32(f[1]), heading=f32(f[2]), speed=f32(f[3]), target_y=f32(f[4]),
+        target_speed=f32(f[5]), delta=f32(f[6]), crashed=jnp.asarray(crashed), valid=jnp.asarray(valid),
+    )
+
+
+# --------------------------------------------------------------------------------------
+# pieces of highway-env's dynamics, vectorised
+# --------------------------------------------------------------------------------------
+def _not_zero(x, eps=1e-2):
+    return jnp.where(jnp.abs(x) > eps, x, jnp.where(x >= 0, eps, -eps))
+
+
+def _wrap_to_pi(x):
+    return jnp.mod(x + jnp.pi, 2 * jnp.pi) - jnp.pi
+
+
+def lane_index(cfg: ModelConfig, y):
+    """Closest lane of a straight ``highway-v0`` road (all lanes share the heading)."""
+    return jnp.clip(jnp.round(y / cfg.lane_width), 0, cfg.lanes_count - 1)
+
+
+def on_road(cfg: ModelConfig, x, y):
+    lane_y = lane_index(cfg, y) * cfg.lane_width
+    return (jnp.abs(y - lane_y) <= cfg.lane_width / 2) & (x >= -cfg.length) & (x < cfg.road_length + cfg.length)
+
+
+def bicycle_step(cfg: ModelConfig, x, y, heading, speed, sin_beta, cos_beta, acceleration, dt, cos_h=None, sin_h=None):
+    """``Vehicle.step`` (clip_actions + kinematic bicycle), elementwise, given the slip angle
+    ``beta = atan(tan(delta) / 2)`` as its sine and cosine (saves transcendentals in the planner)."""
+    acceleration = jnp.where(speed > cfg.max_speed, jnp.minimum(acceleration, cfg.max_speed - speed), acceleration)
+    acceleration = jnp.where(speed < cfg.min_speed, jnp.maximum(acceleration, cfg.min_speed - speed), acceleration)
+    cos_h = jnp.cos(heading) if cos_h is None else cos_h
+    sin_h = jnp.sin(heading) if sin_h is None else sin_h
+    x = x + speed * (cos_h * cos_beta - sin_h * sin_beta) * dt    # cos(h + beta)
+    y = y + speed * (sin_h * cos_beta + cos_h * sin_beta) * dt    # sin(h + beta)
+    heading = heading + speed * sin_beta / (cfg.length / 2) * dt
+    speed = speed + acceleration * dt
+    return x, y, heading, speed
+
+
+def slip_of_steering(steering):
+    """``(sin beta, cos beta)`` of the slip angle ``beta = atan(tan(steering) / 2)``."""
+    t = 0.5 * jnp.tan(steering)
+    c = jax.lax.rsqrt(1.0 + t * t)
+    return t * c, c
+
+
+def _idm(cfg: ModelConfig, speed, cos_h, sin_h, target_speed, delta, has_front, front_dist, front_speed, front_cos,
+         front_sin):
+    """``IDMVehicle.acceleration`` for one follower / leader pair (elementwise)."""
+    vt = jnp.clip(target_speed, 0.0, cfg.speed_limit)
+    acc = cfg.idm_comfort_acc_max * (1.0 - jnp.power(jnp.maximum(speed, 0.0) / jnp.abs(_not_zero(vt)), delta))
+    ab = -cfg.idm_comfort_acc_max * cfg.idm_comfort_acc_min
+    # dv = (v_ego - v_front) . direction_ego, with velocity = speed * direction (no slip)
+    dv = speed - front_speed * (front_cos * cos_h + front_sin * sin_h)
+    d_star = cfg.idm_distance_wanted + speed * cfg.idm_time_wanted + speed * dv / (2 * math.sqrt(ab))
+    brake = cfg.idm_comfort_acc_max * jnp.square(d_star / _not_zero(front_dist))
+    return jnp.where(has_front, acc - brake, acc)
+
+
+def _leader(cfg: ModelConfig, lane_y, s, all_x, all_y, all_valid, self_mask, *attrs):
+    """Nearest car ahead (``s <= s_v``) among those within ``width/2 + 1`` m of ``lane_y``.
+
+    ``lane_y``, ``s``: ``[M]`` (followers); ``all_*`` and ``attrs``: ``[V]``; ``self_mask``:
+    ``[M, V]`` True where candidate == follower. Returns ``(has, dist, *attrs[leader])``.
+    """
+    in_lane = (jnp.abs(all_y[None, :] - lane_y[:, None]) <= cfg.lane_width / 2 + 1.0) & all_valid[None, :]
+    in_lane &= (all_x[None, :] >= -cfg.length) & (all_x[None, :] < cfg.road_length + cfg.length)
+    ahead = in_lane & (all_x[None, :] >= s[:, None]) & ~self_mask
+    gap = jnp.where(ahead, all_x[None, :] - s[:, None], jnp.inf)
+    j = jnp.argmin(gap, axis=1)
+    dist = jnp.min(gap, axis=1)
+    has = jnp.isfinite(dist)
+    return (has, jnp.where(has, dist, 1.0)) + tuple(a[j] for a in attrs)
+
+
+def _steering_slip(cfg: ModelConfig, y, heading, speed, target_y):
+    """``ControlledVehicle.steering_control`` towards a straight lane centred at ``target_y``,
+    returned as the resulting slip angle's ``(sin beta, cos beta)``.
+
+    highway-env computes ``slip = asin(...)``, ``steering = atan(2 tan(slip))`` clipped to
+    +-pi/3, and the bicycle step takes ``beta = atan(tan(steering) / 2)``: that is ``slip``
+    clipped to ``atan(tan(pi/3) / 2)``, so the sine is a clip and no arctan/tan is needed.
+    """
+    lateral_speed_command = -cfg.kp_lateral * (y - target_y)
+    heading_command = jnp.arcsin(jnp.clip(lateral_speed_command / _not_zero(speed), -1, 1))
+    heading_ref = jnp.clip(heading_command, -jnp.pi / 4, jnp.pi / 4)
+    heading_rate_command = cfg.kp_heading * _wrap_to_pi(heading_ref - heading)
+    sin_max = math.sin(math.atan(0.5 * math.tan(cfg.max_steering_angle)))
+    sin_b = jnp.clip(cfg.length / 2 / _not_zero(speed) * heading_rate_command, -sin_max, sin_max)
+    return sin_b, jnp.sqrt(1.0 - sin_b * sin_b)
+
+
+def _boxes_overlap(cfg: ModelConfig, ax, ay, ac, as_, bx, by, bc, bs, disp):
+    """Separating-axis test of two ``length x width`` rectangles (a scalar, b ``[N]``), given
+    the cosine/sine of their headings. ``disp``: ``[N, 2]`` displacement of a relative to b.
+    Returns ``(intersecting, will_intersect)``, as ``utils.are_polygons_intersecting``."""
+    l2, w2 = cfg.length / 2, cfg.width / 2
+    n = bx.shape[0]
+    ac_b, as_b = jnp.broadcast_to(ac, (n,)), jnp.broadcast_to(as_, (n,))
+    # axes: both rectangles' edge normals, [N, 4, 2]
+    axes = jnp.stack([
+        jnp.stack([ac_b, as_b], -1), jnp.stack([-as_b, ac_b], -1),
+        jnp.stack([bc, bs], -1), jnp.stack([-bs, bc], -1),
+    ], 1)
+
+    def interval(cx, cy, c, s):
+        # a rectangle projects to centre.axis +- (l2 |dir.axis| + w2 |perp.axis|)
+        centre = cx[..., None] * axes[..., 0] + cy[..., None] * axes[..., 1]
+        r = l2 * jnp.abs(c[..., None] * axes[..., 0] + s[..., None] * axes[..., 1]) \
+            + w2 * jnp.abs(-s[..., None] * axes[..., 0] + c[..., None] * axes[..., 1])
+        return centre - r, centre + r
+
+    min_a, max_a = interval(jnp.broadcast_to(ax, (n,)), jnp.broadcast_to(ay, (n,)), ac_b, as_b)
+    min_b, max_b = interval(bx, by, bc, bs)
+
+    def interval_distance(min_a, max_a, min_b, max_b):
+        return jnp.where(min_a < min_b, min_b - max_a, min_a - max_b)
+
+    intersecting = jnp.all(interval_distance(min_a, max_a, min_b, max_b) <= 0, axis=1)
+    vp = jnp.einsum("nd,nad->na", disp, axes)
+    min_a2 = jnp.where(vp < 0, min_a + vp, min_a)
+    max_a2 = jnp.where(vp < 0, max_a, max_a + vp)
+    will = jnp.all(interval_distance(min_a2, max_a2, min_b, max_b) <= 0, axis=1)
+    return intersecting, will
+
+
+# --------------------------------------------------------------------------------------
+# the model
+# --------------------------------------------------------------------------------------
+def _frame(cfg: ModelConfig, state: TrueState, ego_sin_beta, ego_cos_beta, acceleration) -> TrueState:
+    """One physics frame: every car decides (road.act), then all step, then collisions."""
+    s = state
+    n = s.x.shape[0]
+    ech, esh = jnp.cos(s.ego_heading), jnp.sin(s.ego_heading)
+    och, osh = jnp.cos(s.heading), jnp.sin(s.heading)
+    # all cars, ego first (road.vehicles order): [V = N + 1]
+    cat = lambda e, o: jnp.concatenate([e[None], o])  # noqa: E731
+    all_x, all_y, all_speed = cat(s.ego_x, s.x), cat(s.ego_y, s.y), cat(s.ego_speed, s.speed)
+    all_cos, all_sin = cat(ech, och), cat(esh, osh)
+    all_valid = jnp.concatenate([jnp.ones((1,), bool), s.valid])
+    self_mask = jnp.eye(n, n + 1, k=1, dtype=bool)
+
+    # IDM: lateral control towards the target lane, longitudinal against the leader(s)
+    cur_lane_y = lane_index(cfg, s.y) * cfg.lane_width
+    sin_b, cos_b = _steering_slip(cfg, s.y, s.heading, s.speed, s.target_y)
+    lead = (all_x, all_y, all_valid, self_mask, all_speed, all_cos, all_sin)
+    acc_o = _idm(cfg, s.speed, och, osh, s.target_speed, s.delta, *_leader(cfg, cur_lane_y, s.x, *lead))
+    acc_tgt = _idm(cfg, s.speed, och, osh, s.target_speed, s.delta, *_leader(cfg, s.target_y, s.x, *lead))
+    changing = jnp.abs(cur_lane_y - s.target_y) > 1e-3
+    acc_o = jnp.clip(jnp.where(changing, jnp.minimum(acc_o, acc_tgt), acc_o), -cfg.idm_acc_max, cfg.idm_acc_max)
+    # a crashed car brakes to a halt, wheels straight (Vehicle.clip_actions)
+    stopped = s.crashed | ~s.valid
+    sin_b, cos_b = jnp.where(stopped, 0.0, sin_b), jnp.where(stopped, 1.0, cos_b)
+    acc_o = jnp.where(s.crashed, -s.speed, jnp.where(s.valid, acc_o, 0.0))
+
+    ego_sin_beta = jnp.where(s.ego_crashed, 0.0, ego_sin_beta)
+    ego_cos_beta = jnp.where(s.ego_crashed, 1.0, ego_cos_beta)
+    acceleration = jnp.where(s.ego_crashed, -s.ego_speed, acceleration)
+
+    ex, ey, eh, ev = bicycle_step(cfg, s.ego_x, s.ego_y, s.ego_heading, s.ego_speed, ego_sin_beta, ego_cos_beta,
+                                  acceleration, cfg.dt, ech, esh)
+    ox, oy, oh, ov = bicycle_step(cfg, s.x, s.y, s.heading, s.speed, sin_b, cos_b, acc_o, cfg.dt, och, osh)
+    ego_crashed = s.ego_crashed | s.impact  # a registered impact lands during this frame's step
+
+    # RoadObject.handle_collisions(ego, other, dt): bounding-circle pre-check, then SAT
+    ech2, esh2, och2, osh2 = jnp.cos(eh), jnp.sin(eh), jnp.cos(oh), jnp.sin(oh)
+    diag = math.hypot(cfg.length, cfg.width)
+    near = jnp.hypot(ox - ex, oy - ey) <= diag + ev * cfg.dt
+    disp = jnp.stack([ev * ech2 - ov * och2, ev * esh2 - ov * osh2], -1) * cfg.dt
+    inter, will = _boxes_overlap(cfg, ex, ey, ech2, esh2, ox, oy, och2, osh2, disp)
+    inter &= near & s.valid
+    will &= near & s.valid
+    hit_now = jnp.any(inter)
+    # a predicted overlap ("impact") marks the ego crashed at the next frame; for the other car
+    # it is not tracked, since the ego's crash ends the episode anyway
+    impact = jnp.any(will)
+    crashed_o = s.crashed | inter
+    return s.replace(
+        ego_x=ex, ego_y=ey, ego_heading=eh, ego_speed=ev,
+        ego_crashed=ego_crashed | hit_now, impact=impact,
+        x=ox, y=oy, heading=oh, speed=ov, crashed=crashed_o,
+    )
+
+
+def reward_and_done(cfg: ModelConfig, state: TrueState):
+    """``HighwayEnv._reward`` and ``_is_terminated`` of a state (after a step)."""
+    lane = lane_index(cfg, state.ego_y)
+    right = lane / max(cfg.lanes_count - 1, 1)
+    fwd = state.ego_speed * jnp.cos(state.ego_heading)
+    lo, hi = cfg.reward_speed_range
+    speed_r = jnp.clip((fwd - lo) / (hi - lo), 0.0, 1.0)
+    crashed = state.ego_crashed.astype(jnp.float32)
+    r = cfg.collision_reward * crashed + cfg.right_lane_reward * right + cfg.high_speed_reward * speed_r
+    if cfg.normalize_reward:
+        lo_r, hi_r = cfg.collision_reward, cfg.high_speed_reward + cfg.right_lane_reward
+        r = (r - lo_r) / (hi_r - lo_r)
+    road = on_road(cfg, state.ego_x, state.ego_y)
+    r = r * road.astype(jnp.float32)
+    done = state.ego_crashed | (~road if cfg.offroad_terminal else False)
+    return r, done
+
+
+def step(cfg: ModelConfig, state: TrueState, action) -> tuple[TrueState, jax.Array]:
+    """One 0.1 s control step with a normalised action ``[acceleration, steering]`` in ``[-1, 1]``.
+
+    Returns ``(next_state, reward)``; after the episode has ended the reward is 0.
+    """
+    action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
+    a_lo, a_hi = cfg.acceleration_range
+    s_lo, s_hi = cfg.steering_range
+    acceleration = a_lo + (action[0] + 1.0) * 0.5 * (a_hi - a_lo)
+    steering = s_lo + (action[1] + 1.0) * 0.5 * (s_hi - s_lo)
+    sin_beta, cos_beta = slip_of_steering(steering)
+
+    def body(st, _):
+        return _frame(cfg, st, sin_beta, cos_beta, acceleration), None
+
+    nxt, _ = jax.lax.scan(body, state, None, length=cfg.frames)
+    r, done = reward_and_done(cfg, nxt)
+    r = jnp.where(state.done, 0.0, r)
+    return nxt.replace(done=state.done | done), r
+
+
+_EGO_FIELDS = ("ego_x", "ego_y", "ego_heading", "ego_speed", "ego_crashed", "impact", "done")
+_CAR_FIELDS = ("x", "y", "heading", "speed", "target_y", "target_speed", "delta", "crashed", "valid")
+_BOOL_FIELDS = ("ego_crashed", "impact", "done", "crashed", "valid")
+
+
+def state_size(num_vehicles: int) -> int:
+    """Length ``S = 7 + 9 N`` of the flat state vector."""
+    return len(_EGO_FIELDS) + len(_CAR_FIELDS) * int(num_vehicles)
+
+
+def to_vector(state: TrueState) -> jax.Array:
+    """Flatten to float32 ``[..., S]`` (flags as 0/1): the planner takes array states."""
+    ego = [jnp.asarray(getattr(state, k), jnp.float32)[..., None] for k in _EGO_FIELDS]
+    cars = [jnp.asarray(getattr(state, k), jnp.float32) for k in _CAR_FIELDS]
+    return jnp.concatenate(ego + cars, axis=-1)
+
+
+def from_vector(vec) -> TrueState:
+    """Inverse of :func:`to_vector` for ``[..., S]`` with ``S = 7 + 9 N``."""
+    vec = jnp.asarray(vec, jnp.float32)
+    S = vec.shape[-1]
+    n, rem = divmod(S - len(_EGO_FIELDS), len(_CAR_FIELDS))
+    if rem or n < 0:
+        raise ValueError(f"state: last dimension must be 7 + 9 N, got {S}")
+    out = {}
+    for i, k in enumerate(_EGO_FIELDS):
+        out[k] = vec[..., i]
+    base = len(_EGO_FIELDS)
+    for i, k in enumerate(_CAR_FIELDS):
+        out[k] = vec[..., base + i * n: base + (i + 1) * n]
+    for k in _BOOL_FIELDS:
+        out[k] = out[k] > 0.5
+    return TrueState(**out)
+
+
+@struct.dataclass
+class KinematicsModel:
+    """The model as the CEM planner's ``model_fn``: a pytree (no array leaves; the config is
+    static) callable as ``(state [S], action [2]) -> (next_state [S], reward [])`` on flat
+    states (:mod:`mqvae_jax.planning` takes array states), with a fused ``score`` that
+    unpacks the state once instead of at every step of the horizon."""
+
+    cfg: ModelConfig = struct.field(pytree_node=False)
+
+    def __call__(self, state_vec, action):
+        nxt, r = step(self.cfg, from_vector(state_vec), action)
+        return to_vector(nxt), r
+
+    def score(self, s0, candidates):
+        """``s0 [S]``, ``candidates [K, H, 2]`` -> ``[K]`` sums of rewards over the horizon."""
+        st = from_vector(s0)
+
+        def one(actions):
+            def body(carry, a):
+                nxt, r = step(self.cfg, carry, a)
+                return nxt, r
+
+            _, r = jax.lax.scan(body, st, actions)
+            return jnp.sum(r)
+
+        return jax.vmap(one)(candidates)
+
+
+def make_model_fn(cfg: ModelConfig) -> KinematicsModel:
+    """The planner's ``model_fn`` for this config (see :class:`KinematicsModel`)."""
+    return KinematicsModel(cfg)
+
+
+def rollout(cfg: ModelConfig, state: TrueState, actions) -> tuple[TrueState, jax.Array]:
+    """Apply ``actions [T, 2]``; return the stacked states ``[T, ...]`` and rewards ``[T]``."""
+    def body(st, a):
+        nxt, r = step(cfg, st, a)
+        return nxt, (nxt, r)
+
+    _, (states, rewards) = jax.lax.scan(body, state, jnp.asarray(actions, jnp.float32))
+    return states, rewards
+
+
+# --------------------------------------------------------------------------------------
+# validation against highway-env
+# --------------------------------------------------------------------------------------
+def validate_against_env(adapter, seed: int = 0, steps: int = 40, horizon: int = 10, action_seed: int = 0,
+                         action_scale: float = 0.3) -> dict:
+    """Position errors of the model against highway-env's own step.
+
+    Drives one episode of ``adapter`` (a :class:`~envs.highway.adapter.HighwayAdapter`) with
+    random actions ``U(-action_scale, action_scale)^2`` for up to ``steps`` steps, reading the
+    true state every step. From every state it predicts 1 and ``horizon`` steps ahead with
+    the real actions and measures the Euclidean position error [m] of the ego and of every
+    other car. Cars whose target lane changed inside a window (a new MOBIL decision, which the
+    model does not predict) are reported separately.
+
+    Returns a dict of ``ego_1``, ``ego_h``, ``others_1``, ``others_h`` (each ``{"max", "mean"}``),
+    ``others_1_lane_keeping`` / ``others_h_lane_keeping`` (same, excluding cars with a new lane
+    decision), ``mobil_fraction`` (share of car-windows with one), ``windows`` (number of
+    ``horizon``-step windows) and ``reward_1_max_abs_error`` (model vs env one-step reward,
+    every step including the last).
+    """
+    cfg = ModelConfig.from_env_config(adapter.config)
+    rng = np.random.default_rng(action_seed)
+    adapter.reset(seed)
+    states, actions, env_rewards = [adapter.true_state()], [], []
+    for _ in range(steps):
+        a = rng.uniform(-action_scale, action_scale, size=2).astype(np.float32)
+        _, r, term, trunc, _ = adapter.step(a)
+        actions.append(a)
+        env_rewards.append(r)
+        states.append(adapter.true_state())
+        if term or trunc:
+            break
+    actions = np.stack(actions)
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *states)
+    roll = jax.jit(lambda st, acts: rollout(cfg, st, acts)[0])
+
+    def errors(k):
+        """Errors of k-step predictions from every start t with t + k <= T."""
+        e_ego, e_oth, new_lane = [], [], []
+        for t in range(len(actions) - k + 1):
+            s0 = jax.tree.map(lambda a: a[t], stacked)
+            pred = jax.tree.map(lambda a: a[-1], roll(s0, actions[t: t + k]))
+            true = jax.tree.map(lambda a: a[t + k], stacked)
+            if bool(true.done) or bool(pred.done):
+                continue  # an impact shifts positions the model does not reproduce
+            e_ego.append(float(jnp.linalg.norm(pred.ego_position - true.ego_position)))
+            valid = np.asarray(true.valid)
+            e = np.linalg.norm(np.asarray(pred.positions - true.positions), axis=-1)[valid]
+            tgt = np.asarray(stacked.target_y[t: t + k + 1])[:, valid]
+            e_oth.append(e)
+            new_lane.append(np.any(np.abs(tgt - tgt[0]) > 1e-3, axis=0))
+        if not e_ego:
+            raise RuntimeError(f"validate_against_env: no {k}-step window without a crash (seed {seed})")
+        e_oth, new_lane = np.concatenate(e_oth), np.concatenate(new_lane)
+        keep = e_oth[~new_lane] if (~new_lane).any() else np.zeros(1)
+        stat = lambda a: {"max": float(np.max(a)), "mean": float(np.mean(a))}  # noqa: E731
+        return stat(e_ego), stat(e_oth), stat(keep), float(new_lane.mean()), len(e_ego)
+
+    one_step = jax.jit(lambda st, a: step(cfg, st, a))
+    rew_err = [abs(float(one_step(jax.tree.map(lambda a: a[t], stacked), actions[t])[1]) - env_rewards[t])
+               for t in range(len(actions))]
+    ego1, oth1, oth1k, _, _ = errors(1)
+    egoh, othh, othhk, mobil, windows = errors(horizon)
+    return {
+        "seed": seed, "steps": int(len(actions)), "horizon": horizon, "windows": windows,
+        "ego_1": ego1, "others_1": oth1, "others_1_lane_keeping": oth1k,
+        "ego_h": egoh, "others_h": othh, "others_h_lane_keeping": othhk, "mobil_fraction": mobil,
+        "reward_1_max_abs_error": float(np.max(rew_err)),
+    }

@@ -1,0 +1,183 @@
+"""Dataset collection for stretch-reach (paper appendix "Configurations for experiment").
+
+A feedback controller toward the explicit target point, plus N(0, 0.025^2) action noise, drives
+many episodes at once (``vmap`` over episodes, ``lax.scan`` over the 20 steps, all in one ``jit``).
+Tuples ``(x_img, x_arm, a, x'_img, x'_arm, r, done)`` are kept up to each episode's end and written
+with :func:`mqvae_jax.data.save_dataset`. Splits use disjoint episodes (different key streams);
+a split's last episode is cut where the split's tuple count is reached.
+
+Presets (tuples train / val / test): ``paper`` 2,983 / 63 / 107 as in the paper; ``quick`` 600 / 40 / 60.
+
+CLI: ``mqvae collect stretch-reach --preset quick --out DIR --seed 0`` (or ``python -m envs.stretch_reach.collect``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .env import ENV_VERSION, StretchReach, feedback_action
+
+PRESETS = {
+    "quick": {"train": 600, "val": 40, "test": 60},
+    "paper": {"train": 2983, "val": 63, "test": 107},
+}
+NOISE_STD = 0.025            # paper: epsilon ~ N(0, 0.025^2 I)
+COLLECT_ENV_OPTIONS = {"random_init_prob": 0.5}  # half the episodes start at home, half anywhere
+SPLIT_INDEX = {"train": 0, "val": 1, "test": 2}
+
+
+_ROLLOUTS: dict = {}  # (options, noise) -> (env, jitted rollout): one compile per process
+
+
+def _cached_rollout(options: dict, noise_std: float):
+    key = (repr(sorted(options.items())), float(noise_std))
+    if key not in _ROLLOUTS:
+        env = StretchReach(**options)
+        _ROLLOUTS[key] = (env, make_rollout(env, noise_std))
+    return _ROLLOUTS[key]
+
+
+def make_rollout(env: StretchReach, noise_std: float = NOISE_STD):
+    """``rollout(keys [B, 2]) -> dict of [B, T, ...]`` arrays plus ``valid`` [B, T] (step before episode end)."""
+    v_max = env.options["v_max"]
+    horizon = env.options["max_steps"]
+
+    def episode(key):
+        k_reset, k_noise = jax.random.split(key)
+        state = env.reset(k_reset)
+
+        def body(carry, k):
+            s = carry
+            a = feedback_action(s, v_max=v_max) + noise_std * jax.random.normal(k, (2,))
+            a = jnp.clip(a, -1.0, 1.0)
+            s2 = env.step(s, a)
+            out = {"img": s.obs["img"], "vec": s.obs["vec"], "action": a, "next_img": s2.obs["img"],
+                   "next_vec": s2.obs["vec"], "reward": s2.reward, "done": s2.done > 0,
+                   "valid": s.done == 0, "target_z": s.info["target_z"]}
+            return s2, out
+
+        _, traj = jax.lax.scan(body, state, jax.random.split(k_noise, horizon))
+        return traj
+
+    return jax.jit(jax.vmap(episode))
+
+
+def collect_split(rollout, key, n_tuples: int, batch: int, pbar=None) -> tuple[dict, int]:
+    """Collect exactly ``n_tuples`` tuples from batches of ``batch`` episodes; returns (arrays, episodes)."""
+    parts = {k: [] for k in ("img", "vec", "action", "next_img", "next_vec", "reward", "done", "episode", "step")}
+    have, episode, chunk = 0, 0, 0
+    while have < n_tuples:
+        keys = jax.random.split(jax.random.fold_in(key, chunk), batch)
+        traj = jax.device_get(rollout(keys))
+        chunk += 1
+        for b in range(batch):
+            n = int(traj["valid"][b].sum())  # valid steps are a prefix: the episode runs until done
+            take = min(n, n_tuples - have)
+            if take <= 0:
+                break
+            for k in ("img", "vec", "action", "next_img", "next_vec", "reward", "done"):
+                parts[k].append(np.asarray(traj[k][b, :take]))
+            parts["episode"].append(np.full(take, episode, np.int32))
+            parts["step"].append(np.arange(take, dtype=np.int32))
+            have += take
+            episode += 1
+            if pbar is not None:
+                pbar.update(take)
+    out = {k: np.concatenate(v, 0) for k, v in parts.items()}
+    for k in ("vec", "action", "next_vec", "reward"):
+        out[k] = out[k].astype(np.float32)
+    out["done"] = out["done"].astype(bool)
+    return out, episode
+
+
+def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True, batch: int = 64,
+            sizes: dict | None = None, env_options: dict | None = None) -> dict:
+    """Collect a stretch-reach dataset into ``out_dir``; returns the metadata written to ``meta.json``.
+
+    Args:
+      out_dir: dataset folder (created).
+      preset: ``"quick"`` or ``"paper"`` (tuple counts, see :data:`PRESETS`).
+      seed: PRNG seed; the same seed gives the same arrays.
+      progress: show a tqdm bar over tuples.
+      batch: episodes simulated at once.
+      sizes: optional override of the split sizes ``{"train": n, "val": n, "test": n}``.
+      env_options: extra :class:`StretchReach` options (default: half the episodes start at random).
+    """
+    from mqvae_jax.data import save_dataset
+
+    if preset not in PRESETS:
+        raise ValueError(f"preset: must be one of {sorted(PRESETS)}, got {preset!r}")
+    if batch < 1:
+        raise ValueError(f"batch: must be >= 1, got {batch}")
+    sizes = dict(PRESETS[preset] if sizes is None else sizes)
+    for s in ("train", "val", "test"):
+        if int(sizes.get(s, 0)) < 1:
+            raise ValueError(f"sizes[{s!r}]: must be a positive tuple count, got {sizes.get(s)}")
+    opts = {**COLLECT_ENV_OPTIONS, **(env_options or {})}
+    t0 = time.time()
+    env, rollout = _cached_rollout(opts, NOISE_STD)
+    key = jax.random.PRNGKey(seed)
+    pbar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        pbar = tqdm(total=sum(sizes.values()), desc=f"collect stretch-reach ({preset})", unit="tuple")
+    splits, episodes = {}, {}
+    try:
+        for s in ("train", "val", "test"):
+            splits[s], episodes[s] = collect_split(rollout, jax.random.fold_in(key, SPLIT_INDEX[s]),
+                                                   int(sizes[s]), batch, pbar)
+    finally:
+        if pbar is not None:
+            pbar.close()
+    from .env import FEEDBACK_DAMPING, FEEDBACK_GAIN
+
+    meta = {
+        "task": "stretch-reach", "preset": preset, "seed": int(seed), "env_version": ENV_VERSION,
+        "options": {k: list(v) if isinstance(v, tuple) else v for k, v in env.options.items()},
+        "collector": {"controller": "feedback_action", "gain": FEEDBACK_GAIN, "damping": FEEDBACK_DAMPING,
+                      "noise_std": NOISE_STD, "batch": int(batch)},
+        "episodes": episodes, "success_rate": {s: _success_rate(splits[s]) for s in splits},
+        "vec_names": ["y", "z", "vy", "vz"], "action_names": ["vy_cmd", "vz_cmd"],
+        "sizes": {s: int(splits[s]["img"].shape[0]) for s in splits},
+        "seconds": round(time.time() - t0, 2),
+    }
+    save_dataset(Path(out_dir), splits, meta)
+    return meta
+
+
+def _success_rate(arrays) -> float:
+    """Fraction of complete episodes in a split that ended in success (reward >= -0.02 at done)."""
+    from .env import SUCCESS_REWARD
+
+    ends = arrays["done"]
+    if not ends.any():
+        return float("nan")
+    return float(np.mean(arrays["reward"][ends] >= SUCCESS_REWARD))
+
+
+def collect_main(argv=None) -> int:
+    """``mqvae collect stretch-reach --preset quick|paper --out DIR [--seed 0]``."""
+    p = argparse.ArgumentParser(prog="mqvae collect stretch-reach", description=collect.__doc__.splitlines()[0])
+    p.add_argument("task", nargs="?", default="stretch-reach", help="task name (stretch-reach)")
+    p.add_argument("--preset", default="quick", choices=sorted(PRESETS))
+    p.add_argument("--out", required=True, help="dataset folder")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch", type=int, default=64, help="episodes simulated at once")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    if args.task != "stretch-reach":
+        p.error(f"task: this collector handles stretch-reach, got {args.task!r}")
+    meta = collect(args.out, preset=args.preset, seed=args.seed, progress=not args.no_progress, batch=args.batch)
+    print(f"wrote {args.out}: {meta['sizes']} tuples, {meta['episodes']} episodes in {meta['seconds']} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(collect_main())

@@ -1,0 +1,87 @@
+"""A ``gymnasium.Env`` for one stretch-reach environment (wraps the jitted functional env)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import jax
+import numpy as np
+from gymnasium import spaces
+
+from .env import StretchReach
+
+
+class StretchReachGym(gym.Env):
+    """Single-environment gymnasium view of :class:`StretchReach`.
+
+    Observation: ``{"img": uint8 [64, 64, 3], "vec": float32 [4]}``; action: float32 [2] in [-1, 1].
+    ``terminated`` = success (r >= -0.02), ``truncated`` = ``max_steps`` reached without success.
+    ``reset(seed=..., options={"target_z": h})`` fixes the object height. ``render()`` returns the
+    camera image (``render_size`` picks a larger one for videos).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 1}
+
+    def __init__(self, render_mode: str | None = "rgb_array", render_size: int | None = None,
+                 env: StretchReach | None = None, **options):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode: only 'rgb_array' is supported, got {render_mode!r}")
+        if env is not None and options:
+            raise ValueError(f"StretchReachGym: pass either env or options, not both (got options {sorted(options)})")
+        self.env = env if env is not None else StretchReach(**options)
+        self.render_mode = render_mode
+        self.render_size = render_size
+        n = self.env.options["image_size"]
+        self.observation_space = spaces.Dict({
+            "img": spaces.Box(0, 255, (n, n, 3), np.uint8),
+            "vec": spaces.Box(-np.inf, np.inf, (4,), np.float32),
+        })
+        self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self._reset = self.env.jit_reset
+        self._reset_t = self.env.jit_reset_with_target
+        self._step = self.env.jit_step
+        self._big = None
+        self._state = None
+        self._key = jax.random.PRNGKey(0)
+
+    def _obs(self):
+        img, vec = self.env.observation(self._state)
+        return {"img": np.asarray(img), "vec": np.asarray(vec, np.float32)}
+
+    def _info(self):
+        s = self._state
+        return {"success": bool(float(s.info["success"]) > 0), "target_z": float(s.info["target_z"]),
+                "steps": int(s.info["steps"]), "distance": float(s.metrics["distance"]),
+                "speed": float(s.metrics["speed"])}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self._key = jax.random.PRNGKey(seed)
+        self._key, k = jax.random.split(self._key)
+        if options and "target_z" in options:
+            self._state = self._reset_t(k, float(options["target_z"]))
+        else:
+            self._state = self._reset(k)
+        return self._obs(), self._info()
+
+    def step(self, action):
+        if self._state is None:
+            raise RuntimeError("StretchReachGym: call reset() before step()")
+        a = np.asarray(action, np.float32).reshape(2)
+        self._state = self._step(self._state, a)
+        success = bool(float(self._state.info["success"]) > 0)
+        truncated = (not success) and int(self._state.info["steps"]) >= self.env.options["max_steps"]
+        return self._obs(), float(self._state.reward), success, truncated, self._info()
+
+    def render(self):
+        if self._state is None:
+            raise RuntimeError("StretchReachGym: call reset() before render()")
+        if self.render_size is None or self.render_size == self.env.options["image_size"]:
+            return np.asarray(self._state.obs["img"])
+        if self._big is None:
+            from .render import Renderer
+
+            r = Renderer(self.env.mj_model, "head_rgb", self.render_size, self.render_size, fovy=self.env.options["fovy"])
+            self._big = jax.jit(r.render)
+        d = self._state.pipeline_state
+        return np.asarray(self._big(d.geom_xpos, d.geom_xmat))

@@ -1,0 +1,605 @@
+"""The typed configuration of one pipeline run (``mqvae run TASK --preset P``).
+
+A :class:`RunConfig` holds one dataclass per stage (``collect``, ``train``, ``analyze``,
+``world``, ``evaluate``, ``report``) plus the q-VAE hyperparameters of every method
+(``methods.<method>``, Tables comp_highway / comp_stretch). :func:`make_config` builds the
+preset for a task (``tiny`` for tests, ``quick`` for a 2-core CPU in minutes, ``paper`` for
+the paper's settings); :func:`apply_overrides` applies ``--set a.b=value`` strings with type
+checking; :func:`validate` rejects a bad config before any work starts, naming the key.
+
+Each stage is skipped on rerun when :func:`stage_hash` (a hash of the config sections that
+stage reads) and the fingerprints of its inputs are unchanged.
+
+Override values: ``int``, ``float``, ``bool`` (true/false/1/0/yes/no), ``str``, and tuples
+written as comma lists (``evaluate.target_heights=0.2,0.3``) or JSON lists. An empty tuple is
+``[]``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import typing
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+TASKS = ("stretch-reach", "highway")
+PRESET_NAMES = ("tiny", "quick", "paper")
+METHODS = ("vae", "beta_vae", "qvae")
+MASKINGS = ("masked", "unmasked")
+STAGES = ("collect", "train-vae", "analyze", "train-world", "evaluate", "report")
+#: Which config sections each stage reads (its hash covers these and the task / seed).
+STAGE_SECTIONS = {
+    "collect": ("collect",),
+    "train-vae": ("train", "methods"),
+    "analyze": ("analyze",),
+    "train-world": ("world",),
+    "evaluate": ("evaluate",),
+    "report": ("report",),
+}
+
+
+class ConfigError(ValueError):
+    """An invalid run config; ``key`` is the dotted name of the offending field."""
+
+    def __init__(self, key: str, message: str):
+        self.key = key
+        super().__init__(f"{key}: {message}")
+
+
+# --------------------------------------------------------------------------- sections
+
+
+@dataclasses.dataclass
+class CollectConfig:
+    """Dataset collection (stage ``collect``).
+
+    ``preset``: the environment's own collection preset (``envs.<task>.collect(preset=...)``:
+    ``quick`` or ``paper``); ``sizes``: ``(train, val, test)`` tuple counts replacing the
+    preset's, or empty to keep them; ``seed``: collection seed.
+    """
+
+    preset: str = "quick"
+    sizes: tuple[int, ...] = ()
+    seed: int = 0
+
+
+@dataclasses.dataclass
+class MethodConfig:
+    """q-VAE hyperparameters of one method (eq. ``mqvae``); see :class:`mqvae_jax.losses.QVAEConfig`."""
+
+    q: float = 1.0
+    q_c: tuple[float, ...] = (1.0, 1.0)
+    zeta: tuple[float, ...] = (50.0, 1.0)
+    beta: float = 1.0
+    gamma: float = 1.0
+
+    def to_qvae(self):
+        from mqvae_jax.losses import QVAEConfig
+
+        return QVAEConfig(q=self.q, q_c=tuple(self.q_c), zeta=tuple(self.zeta), beta=self.beta, gamma=self.gamma)
+
+
+@dataclasses.dataclass
+class MethodsConfig:
+    """The three methods' hyperparameters (``methods.vae``, ``methods.beta_vae``, ``methods.qvae``)."""
+
+    vae: MethodConfig = dataclasses.field(default_factory=MethodConfig)
+    beta_vae: MethodConfig = dataclasses.field(default_factory=MethodConfig)
+    qvae: MethodConfig = dataclasses.field(default_factory=MethodConfig)
+
+
+@dataclasses.dataclass
+class TrainStageConfig:
+    """VAE training (stage ``train-vae``, Table learn): ``num_seeds`` models per method, the
+    median one kept. ``max_train`` > 0 subsamples the training split (CPU presets)."""
+
+    methods: tuple[str, ...] = ("beta_vae", "qvae")
+    num_seeds: int = 25
+    epochs: int = 100
+    batch_size: int = 256
+    learning_rate: float = 1e-4
+    latent_dim: int = 30
+    k_dof: float = 1.0
+    checkpoint_every: int = 10
+    keep_checkpoints: int = 2
+    max_train: int = 0
+
+
+@dataclasses.dataclass
+class AnalyzeConfig:
+    """Latent analysis (stage ``analyze``): Hoyer sparsity, per-dimension std of encoder means,
+    the mask ``std > threshold`` and ``num_recon`` reconstruction samples (Fig. sim_recon).
+    ``split``: which dataset split the statistics are computed on."""
+
+    threshold: float = 0.15
+    num_recon: int = 5
+    split: str = "train"
+    batch_size: int = 512
+
+
+@dataclasses.dataclass
+class WorldStageConfig:
+    """World models (stage ``train-world``, Tables net_world / learn) on masked and unmasked
+    latents; ``horizon`` is the open-loop prediction length of Fig. exp_pred."""
+
+    maskings: tuple[str, ...] = ("masked", "unmasked")
+    dyn_hidden: tuple[int, ...] = (10, 10)
+    rew_hidden: tuple[int, ...] = (10, 10)
+    dyn_lr: float = 1e-3
+    rew_lr: float = 3e-4
+    batch_size: int = 512
+    epochs: int = 300
+    predict_delta: bool = False
+    horizon: int = 5
+    num_pred: int = 4
+
+
+@dataclasses.dataclass
+class EvalConfig:
+    """Closed-loop control with the real-time CEM (stage ``evaluate``, Tables param_highway /
+    param_stretch).
+
+    ``combos``: ``method:masking`` pairs to evaluate. ``budget_s``: the real-time budget per
+    control step (0.56 s stretch-reach, 0.1 s highway). ``cpu_constrained``: plan on the CPU
+    even when an accelerator is present (the paper's situation). stretch-reach runs
+    ``trials`` episodes at each of ``target_heights``; highway runs ``episodes`` episodes of
+    at most ``max_steps`` steps.
+    """
+
+    combos: tuple[str, ...] = ("beta_vae:unmasked", "qvae:masked")
+    budget_s: float = 0.56
+    cpu_constrained: bool = False
+    num_candidates: int = 10000
+    horizon: int = 5
+    max_iterations: int = 20
+    elite_ratio: float = 0.01
+    smoothing: float = 0.4
+    init_std: float = 0.5  # a quarter of the [-1, 1] action range
+    target_heights: tuple[float, ...] = (0.2, 0.3, 0.4)
+    trials: int = 5
+    episodes: int = 300
+    max_steps: int = 20
+
+
+@dataclasses.dataclass
+class ReportConfig:
+    """Report (stage ``report``): figure resolution."""
+
+    dpi: int = 110
+
+
+@dataclasses.dataclass
+class RunConfig:
+    """One pipeline run. ``label`` is printed at the top of the report (honest preset naming)."""
+
+    task: str = "stretch-reach"
+    preset: str = "quick"
+    seed: int = 0
+    label: str = ""
+    collect: CollectConfig = dataclasses.field(default_factory=CollectConfig)
+    methods: MethodsConfig = dataclasses.field(default_factory=MethodsConfig)
+    train: TrainStageConfig = dataclasses.field(default_factory=TrainStageConfig)
+    analyze: AnalyzeConfig = dataclasses.field(default_factory=AnalyzeConfig)
+    world: WorldStageConfig = dataclasses.field(default_factory=WorldStageConfig)
+    evaluate: EvalConfig = dataclasses.field(default_factory=EvalConfig)
+    report: ReportConfig = dataclasses.field(default_factory=ReportConfig)
+
+    # ---- helpers
+    def to_dict(self) -> dict:
+        return to_dict(self)
+
+    def qvae_config(self, method: str):
+        """Validated :class:`mqvae_jax.losses.QVAEConfig` of ``method``."""
+        return getattr(self.methods, method).to_qvae().validate()
+
+    def combos(self) -> list[tuple[str, str]]:
+        """``[(method, masking)]`` of ``evaluate.combos``."""
+        return [tuple(c.split(":", 1)) for c in self.evaluate.combos]
+
+
+# --------------------------------------------------------------------------- presets
+
+
+def _methods_from_paper(task: str) -> MethodsConfig:
+    from mqvae_jax.losses import PRESETS
+
+    def conv(c):
+        return MethodConfig(q=c.q, q_c=tuple(c.q_c), zeta=tuple(c.zeta), beta=c.beta, gamma=c.gamma)
+
+    return MethodsConfig(**{m: conv(PRESETS[task][m]) for m in METHODS})
+
+
+def paper_config(task: str) -> RunConfig:
+    """The paper's settings for ``task`` (Tables comp_*, net_*, learn, param_*).
+
+    Where the paper is silent (epochs, world-model epochs) the values are our choice and are
+    listed as such in docs/pipeline.md.
+    """
+    if task not in TASKS:
+        raise ConfigError("task", f"unknown task {task!r}; expected one of {list(TASKS)}")
+    if task == "stretch-reach":
+        return RunConfig(
+            task=task, preset="paper", label="paper settings (Tables comp_stretch, net_vae, net_world, learn, param_stretch)",
+            collect=CollectConfig(preset="paper", seed=0),
+            methods=_methods_from_paper(task),
+            train=TrainStageConfig(methods=("beta_vae", "qvae"), num_seeds=25, epochs=300, latent_dim=30),
+            analyze=AnalyzeConfig(),
+            world=WorldStageConfig(maskings=("masked", "unmasked"), dyn_hidden=(10, 10), rew_hidden=(10, 10),
+                                   epochs=300, horizon=5),
+            evaluate=EvalConfig(combos=("beta_vae:unmasked", "qvae:masked", "beta_vae:masked", "qvae:unmasked"),
+                                budget_s=0.56, num_candidates=10000, horizon=5, max_iterations=20,
+                                elite_ratio=0.01, smoothing=0.4, target_heights=(0.2, 0.3, 0.4), trials=10,
+                                max_steps=20),
+        )
+    return RunConfig(
+        task=task, preset="paper", label="paper settings (Tables comp_highway, net_vae, net_world, learn, param_highway)",
+        collect=CollectConfig(preset="paper", seed=0),
+        methods=_methods_from_paper(task),
+        train=TrainStageConfig(methods=("vae", "beta_vae", "qvae"), num_seeds=25, epochs=50, latent_dim=50),
+        analyze=AnalyzeConfig(),
+        world=WorldStageConfig(maskings=("masked", "unmasked"), dyn_hidden=(50, 50), rew_hidden=(20, 10),
+                               epochs=100, horizon=10),
+        evaluate=EvalConfig(combos=tuple(f"{m}:{k}" for m in ("vae", "beta_vae", "qvae") for k in MASKINGS),
+                            budget_s=0.1, num_candidates=10000, horizon=10, max_iterations=10,
+                            elite_ratio=0.01, smoothing=0.4, episodes=300, max_steps=200),
+    )
+
+
+def make_config(task: str, preset: str = "quick") -> RunConfig:
+    """The ``preset`` config for ``task``.
+
+    * ``paper``: the paper's settings (:func:`paper_config`).
+    * ``quick``: the README's main job, end to end on a 2-core CPU in about 10 minutes
+      (stretch-reach): few seeds, few epochs, a subsampled training set, one trial per
+      target height, the paper's CEM and real-time budget. The report labels every
+      deviation from the paper.
+    * ``tiny``: seconds-scale settings for tests and the walkthrough notebook.
+    """
+    if preset not in PRESET_NAMES:
+        raise ConfigError("preset", f"unknown preset {preset!r}; expected one of {list(PRESET_NAMES)}")
+    cfg = paper_config(task)
+    if preset == "paper":
+        return cfg
+    cfg.preset = preset
+    t, w, e = cfg.train, cfg.world, cfg.evaluate
+    if preset == "quick":
+        cfg.label = "quick: CPU-sized settings (few seeds, epochs and trials), NOT the paper's scale"
+        cfg.collect.preset = "quick"
+        # ~200 t-Adam steps per seed: a 10x learning rate makes them count (labelled in the report).
+        t.num_seeds, t.epochs, t.batch_size, t.learning_rate, t.checkpoint_every = 2, 10, 32, 1e-3, 5
+        w.epochs = 500  # the world models are small; 600 tuples give ~1 step per epoch at batch 512
+        e.trials, e.episodes = 1, 3
+        if task == "stretch-reach":
+            e.combos = ("beta_vae:unmasked", "qvae:masked")
+        else:
+            t.methods = ("beta_vae", "qvae")
+            e.combos = tuple(f"{m}:{k}" for m in t.methods for k in MASKINGS)
+            e.max_steps = 50
+        return cfg
+    # tiny
+    cfg.label = "tiny: test-sized settings, numbers are meaningless"
+    cfg.collect.preset, cfg.collect.sizes = "quick", (64, 16, 24)
+    t.num_seeds, t.epochs, t.batch_size, t.max_train, t.checkpoint_every = 2, 1, 32, 0, 1
+    t.methods = ("beta_vae", "qvae")
+    t.latent_dim = 8
+    cfg.analyze.num_recon = 3
+    w.epochs, w.batch_size, w.num_pred = 3, 32, 2
+    e.combos = ("beta_vae:unmasked", "qvae:masked")
+    e.num_candidates, e.max_iterations, e.trials, e.episodes = 64, 2, 1, 1
+    e.horizon = min(e.horizon, 3)
+    e.budget_s = 5.0  # generous: tests must not depend on the machine's speed
+    e.target_heights = (0.2, 0.4)
+    e.max_steps = 3
+    e.elite_ratio = 0.1
+    w.horizon = 2
+    cfg.report.dpi = 60
+    return cfg
+
+
+# --------------------------------------------------------------------------- dict round trip
+
+
+def to_dict(obj) -> dict:
+    """Plain JSON-able dict of a config dataclass (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(obj)))
+
+
+def _type_hints(cls) -> dict:
+    return typing.get_type_hints(cls)
+
+
+def _coerce(key: str, value: Any, tp) -> Any:
+    """Convert ``value`` (a Python value or an override string) to ``tp``; ConfigError if not."""
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        (elem,) = {a for a in typing.get_args(tp) if a is not Ellipsis}
+        if isinstance(value, str):
+            s = value.strip()
+            if s.startswith("["):
+                try:
+                    value = json.loads(s)
+                except json.JSONDecodeError as e:
+                    raise ConfigError(key, f"invalid JSON list {value!r} ({e})") from None
+            else:
+                value = [] if s == "" else [v.strip() for v in s.split(",")]
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(key, f"expected a list of {elem.__name__}, got {value!r}")
+        return tuple(_coerce(f"{key}[{i}]", v, elem) for i, v in enumerate(value))
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.strip().lower() in ("true", "1", "yes", "on"):
+            return True
+        if isinstance(value, str) and value.strip().lower() in ("false", "0", "no", "off"):
+            return False
+        raise ConfigError(key, f"expected a bool (true/false), got {value!r}")
+    if tp is int:
+        if isinstance(value, bool):
+            raise ConfigError(key, f"expected an int, got {value!r}")
+        if isinstance(value, int):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        if isinstance(value, str):
+            try:
+                return int(value.strip())
+            except ValueError:
+                pass
+        raise ConfigError(key, f"expected an int, got {value!r}")
+    if tp is float:
+        if isinstance(value, bool):
+            raise ConfigError(key, f"expected a number, got {value!r}")
+        if isinstance(value, (int, float)):
+            return float(value)
+        if isinstance(value, str):
+            try:
+                return float(value.strip())
+            except ValueError:
+                pass
+        raise ConfigError(key, f"expected a number, got {value!r}")
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(key, f"expected a string, got {value!r}")
+        return value
+    raise TypeError(f"{key}: unsupported config field type {tp}")
+
+
+def from_dict(d: Mapping, cls=RunConfig, prefix: str = ""):
+    """Build ``cls`` from a (possibly partial) nested dict; unknown keys raise ConfigError."""
+    hints = _type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if k not in names:
+            raise ConfigError(key, f"unknown key; expected one of {sorted(names)}")
+        tp = hints[k]
+        if dataclasses.is_dataclass(tp):
+            if not isinstance(v, Mapping):
+                raise ConfigError(key, f"expected a section (mapping), got {v!r}")
+            kwargs[k] = from_dict(v, tp, prefix=f"{key}.")
+        else:
+            kwargs[k] = _coerce(key, v, tp)
+    return cls(**kwargs)
+
+
+def load_config(path) -> RunConfig:
+    """Read a resolved config (``config.json`` of a run, or a file with a ``config`` key)."""
+    d = json.loads(Path(path).read_text())
+    if "config" in d and isinstance(d["config"], Mapping):
+        d = d["config"]
+    return validate(from_dict(d))
+
+
+def save_config(cfg: RunConfig, path, **extra) -> None:
+    """Write the resolved config as JSON (with ``extra`` top-level fields such as overrides)."""
+    import os
+    import tempfile
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {**extra, "config": to_dict(cfg), "stage_hashes": {s: stage_hash(cfg, s) for s in STAGES}}
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".config.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(payload, f, indent=2, sort_keys=True)
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------- overrides
+
+
+def apply_overrides(cfg: RunConfig, overrides: Sequence[str]) -> RunConfig:
+    """Apply ``a.b=value`` strings in order; returns a new config (``cfg`` is not changed).
+
+    Unknown keys, sections assigned a value and values of the wrong type raise
+    :class:`ConfigError` naming the key.
+    """
+    cfg = copy_config(cfg)
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(item, "override must look like section.key=value")
+        key, value = item.split("=", 1)
+        key = key.strip()
+        parts = key.split(".")
+        obj = cfg
+        for i, p in enumerate(parts):
+            names = {f.name for f in dataclasses.fields(obj)}
+            here = ".".join(parts[: i + 1])
+            if p not in names:
+                raise ConfigError(here, f"unknown key; expected one of {sorted(names)}")
+            tp = _type_hints(type(obj))[p]
+            if i == len(parts) - 1:
+                if dataclasses.is_dataclass(tp):
+                    sub = sorted(f.name for f in dataclasses.fields(tp))
+                    raise ConfigError(here, f"is a section; set one of its keys {sub}")
+                setattr(obj, p, _coerce(here, value, tp))
+            else:
+                if not dataclasses.is_dataclass(tp):
+                    raise ConfigError(here, f"is a value, not a section (cannot set {key})")
+                obj = getattr(obj, p)
+    return cfg
+
+
+def copy_config(cfg: RunConfig) -> RunConfig:
+    return from_dict(to_dict(cfg))
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _require(cond: bool, key: str, message: str):
+    if not cond:
+        raise ConfigError(key, message)
+
+
+def validate(cfg: RunConfig) -> RunConfig:
+    """Check every rule; raise :class:`ConfigError` naming the first bad key. Returns ``cfg``."""
+    from mqvae_jax.losses import SparsityConditionError
+
+    _require(cfg.task in TASKS, "task", f"unknown task {cfg.task!r}; expected one of {list(TASKS)}")
+    _require(cfg.preset in PRESET_NAMES, "preset", f"unknown preset {cfg.preset!r}; expected one of {list(PRESET_NAMES)}")
+    _require(cfg.seed >= 0, "seed", f"must be >= 0, got {cfg.seed}")
+    _require(cfg.collect.seed >= 0, "collect.seed", f"must be >= 0, got {cfg.collect.seed}")
+    _require(cfg.collect.preset in ("quick", "paper"), "collect.preset",
+             f"must be quick or paper (the environments' collection presets), got {cfg.collect.preset!r}")
+    if cfg.collect.sizes:
+        _require(len(cfg.collect.sizes) == 3 and all(n >= 1 for n in cfg.collect.sizes), "collect.sizes",
+                 f"needs three positive counts (train, val, test) or [] for the preset's, got {list(cfg.collect.sizes)}")
+        _require(cfg.collect.sizes[1] >= 2, "collect.sizes", "the validation split needs >= 2 tuples")
+
+    t = cfg.train
+    _require(len(t.methods) > 0, "train.methods", "needs at least one method")
+    for m in t.methods:
+        _require(m in METHODS, "train.methods", f"unknown method {m!r}; expected some of {list(METHODS)}")
+    _require(len(set(t.methods)) == len(t.methods), "train.methods", f"duplicate methods in {list(t.methods)}")
+    for name, low in (("num_seeds", 1), ("epochs", 1), ("batch_size", 1), ("latent_dim", 2),
+                      ("checkpoint_every", 1), ("keep_checkpoints", 1)):
+        v = getattr(t, name)
+        _require(v >= low, f"train.{name}", f"must be >= {low}, got {v}")
+    _require(t.max_train >= 0, "train.max_train", f"must be >= 0 (0 = whole split), got {t.max_train}")
+    _finite_pos(t.learning_rate, "train.learning_rate")
+    _require(t.k_dof > 0, "train.k_dof", f"must be > 0, got {t.k_dof}")
+
+    for m in t.methods:
+        mc = getattr(cfg.methods, m)
+        try:
+            mc.to_qvae().validate()
+        except SparsityConditionError as e:
+            msg = str(e)
+            field = msg.split(":", 1)[0].strip()
+            fields = {f.name for f in dataclasses.fields(MethodConfig)}
+            if field in fields:
+                key = f"methods.{m}.{field}"
+            elif "broken: beta " in msg:  # the chain's first link: beta too small
+                key = f"methods.{m}.beta"
+            elif "sparsity condition" in msg:  # a later link: the per-class weights
+                key = f"methods.{m}.zeta"
+            else:
+                key = f"methods.{m}"
+            raise ConfigError(key, msg) from None
+        _require(len(mc.q_c) == 2, f"methods.{m}.q_c",
+                 f"needs one entry per observation class (vec, img): 2, got {len(mc.q_c)}")
+
+    a = cfg.analyze
+    _finite_pos(a.threshold, "analyze.threshold")
+    _require(a.num_recon >= 1, "analyze.num_recon", f"must be >= 1, got {a.num_recon}")
+    _require(a.split in ("train", "val", "test"), "analyze.split", f"must be train, val or test, got {a.split!r}")
+    _require(a.batch_size >= 1, "analyze.batch_size", f"must be >= 1, got {a.batch_size}")
+
+    w = cfg.world
+    _require(len(w.maskings) > 0, "world.maskings", "needs at least one of masked / unmasked")
+    for k in w.maskings:
+        _require(k in MASKINGS, "world.maskings", f"unknown masking {k!r}; expected some of {list(MASKINGS)}")
+    _require(len(set(w.maskings)) == len(w.maskings), "world.maskings", "duplicates")
+    for name in ("dyn_hidden", "rew_hidden"):
+        h = getattr(w, name)
+        _require(len(h) >= 1 and all(u >= 1 for u in h), f"world.{name}",
+                 f"needs >= 1 hidden layer of >= 1 unit, got {list(h)}")
+    _finite_pos(w.dyn_lr, "world.dyn_lr")
+    _finite_pos(w.rew_lr, "world.rew_lr")
+    for name in ("batch_size", "epochs", "horizon", "num_pred"):
+        v = getattr(w, name)
+        _require(v >= 1, f"world.{name}", f"must be >= 1, got {v}")
+
+    e = cfg.evaluate
+    _require(len(e.combos) > 0, "evaluate.combos", "needs at least one method:masking pair")
+    for c in e.combos:
+        _require(c.count(":") == 1, "evaluate.combos", f"entries look like method:masking, got {c!r}")
+        m, k = c.split(":")
+        _require(m in t.methods, "evaluate.combos", f"{c!r}: method {m!r} is not trained (train.methods = {list(t.methods)})")
+        _require(k in w.maskings, "evaluate.combos", f"{c!r}: masking {k!r} has no world model (world.maskings = {list(w.maskings)})")
+    _require(len(set(e.combos)) == len(e.combos), "evaluate.combos", "duplicates")
+    _finite_pos(e.budget_s, "evaluate.budget_s")
+    _require(e.num_candidates >= 2, "evaluate.num_candidates", f"must be >= 2, got {e.num_candidates}")
+    _require(0.0 < e.elite_ratio <= 1.0, "evaluate.elite_ratio", f"must be in (0, 1], got {e.elite_ratio}")
+    _require(0.0 <= e.smoothing < 1.0, "evaluate.smoothing", f"must be in [0, 1), got {e.smoothing}")
+    _finite_pos(e.init_std, "evaluate.init_std")
+    for name in ("horizon", "max_iterations", "trials", "episodes", "max_steps"):
+        v = getattr(e, name)
+        _require(v >= 1, f"evaluate.{name}", f"must be >= 1, got {v}")
+    if cfg.task == "stretch-reach":
+        _require(len(e.target_heights) > 0, "evaluate.target_heights", "needs at least one height")
+        for h in e.target_heights:
+            # The object is placed in z in [0.15, 0.45] m (paper, Experiment / Task).
+            _require(0.15 <= h <= 0.45, "evaluate.target_heights", f"{h} m is outside the object range [0.15, 0.45] m")
+
+    _require(cfg.report.dpi >= 20, "report.dpi", f"must be >= 20, got {cfg.report.dpi}")
+    return cfg
+
+
+def _finite_pos(v: float, key: str):
+    _require(math.isfinite(v) and v > 0, key, f"must be finite and > 0, got {v}")
+
+
+# --------------------------------------------------------------------------- hashing
+
+
+def _digest(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:16]
+
+
+def stage_config(cfg: RunConfig, stage: str) -> dict:
+    """The part of ``cfg`` that ``stage`` reads (what its hash covers)."""
+    if stage not in STAGE_SECTIONS:
+        raise ConfigError("stage", f"unknown stage {stage!r}; expected one of {list(STAGES)}")
+    d = to_dict(cfg)
+    out = {"task": d["task"], "seed": d["seed"]}
+    for sec in STAGE_SECTIONS[stage]:
+        out[sec] = d[sec]
+    if stage == "train-vae":
+        # Only the trained methods' hyperparameters matter.
+        out["methods"] = {m: d["methods"][m] for m in cfg.train.methods}
+    if stage == "report":
+        # The report prints the run's label / preset and the settings table.
+        out["label"], out["preset"], out["all"] = d["label"], d["preset"], d
+    return out
+
+
+def stage_hash(cfg: RunConfig, stage: str) -> str:
+    """16-hex-digit hash of :func:`stage_config`."""
+    return _digest(stage_config(cfg, stage))
+
+
+def diff_from(cfg: RunConfig, reference: RunConfig) -> list[tuple[str, Any, Any]]:
+    """``[(key, value, reference_value)]`` for every leaf that differs (for the report's
+    "settings vs paper" table)."""
+    out = []
+
+    def walk(a, b, prefix):
+        for k in a:
+            key = f"{prefix}{k}"
+            if isinstance(a[k], dict):
+                walk(a[k], b.get(k, {}), f"{key}.")
+            elif a[k] != b.get(k):
+                out.append((key, a[k], b.get(k)))
+
+    walk(to_dict(cfg), to_dict(reference), "")
+    return out
+
+
+def config_from_args(task: str, preset: str, overrides: Sequence[str] = ()) -> RunConfig:
+    """Preset + overrides, validated (what the CLI does)."""
+    return validate(apply_overrides(make_config(task, preset), overrides))

@@ -1,0 +1,372 @@
+"""Cross-entropy method (Botev et al.) for model predictive control, real-time version.
+
+One CEM iteration: draw ``K`` action sequences ``a_{t:t+H}^k ~ N(mu, sigma)`` clipped to the
+action bounds, roll each out through the model (``jax.lax.scan`` over the horizon,
+vectorised over candidates), score ``R^k = sum_h r_{t+h}``, take the top ``ceil(nu K)`` as
+elites (``lax.top_k``: no full sort) and smooth ``theta <- eta theta + (1 - eta) theta_elite``
+for ``theta = [mu, sigma]``. The best sequence seen so far is kept alongside.
+
+The model
+---------
+``model_fn`` is any pure ``(state [S], action [A]) -> (next_state [S], reward [])``. It is
+passed to the jitted functions as a *pytree argument*, so that weights it carries are traced
+rather than baked in as constants: a new model of the same shapes reuses the compiled
+planner. Two ways to get that:
+
+* :func:`mqvae_jax.world_model.model_fn` returns such a pytree-callable for a learned model;
+* any other function: wrap its parameters as ``jax.tree_util.Partial(f, params)`` where
+  ``f(params, state, action)``. A plain function (e.g. a true simulator step) also works; it
+  is wrapped in ``Partial`` here and recompiles only when the function object changes.
+
+If ``model_fn`` has a ``score_hak(s0 [S], actions [H,A,K]) -> [K]`` (or
+``score(s0, actions [K,H,A])``) method, the planner uses it instead of the generic scan; the
+learned world model provides a fused rollout there. Internally candidates are ``[H, A, K]``.
+
+Static configuration (``K``, ``H``, ``nu``, ``eta``, bounds) is the hashable
+:class:`CEMConfig`; the planner's mutable parameters are the :class:`CEMState` pytree.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any, Callable
+
+import flax.struct as struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class CEMConfig:
+    """Static CEM settings (Tables param_highway / param_stretch).
+
+    ``action_low`` / ``action_high`` are scalars or length-``action_dim`` tuples.
+    ``init_std`` (scalar or tuple) is the proposal's std at the start of each plan; ``None``
+    gives a quarter of the action range (mbrl-lib's default). ``return_mean`` picks the
+    returned sequence: the final proposal mean instead of the best candidate seen (both are
+    the paper's options). ``key_impl`` is the PRNG implementation of the state's key.
+    """
+
+    horizon: int = 10
+    max_iterations: int = 10
+    action_dim: int = 2
+    action_low: Any = -1.0
+    action_high: Any = 1.0
+    num_candidates: int = 10_000
+    elite_ratio: float = 0.01
+    smoothing: float = 0.4
+    init_std: Any = None
+    return_mean: bool = False
+    key_impl: str = "threefry2x32"
+
+    def __post_init__(self):
+        def vec(name, v):
+            t = tuple(float(x) for x in np.broadcast_to(np.asarray(v, np.float64), (self.action_dim,)))
+            object.__setattr__(self, name, t)
+
+        if self.action_dim < 1:
+            raise ValueError(f"action_dim: must be >= 1, got {self.action_dim}")
+        vec("action_low", self.action_low)
+        vec("action_high", self.action_high)
+        if self.init_std is None:
+            object.__setattr__(self, "init_std", tuple((h - l) / 4.0 for l, h in zip(self.action_low, self.action_high)))
+        else:
+            vec("init_std", self.init_std)
+        self.validate()
+
+    @classmethod
+    def highway(cls, **kw) -> "CEMConfig":
+        """Table param_highway: H = 10, K = 10,000, 10 iterations, nu = 0.01, eta = 0.4."""
+        return cls(**{"horizon": 10, "max_iterations": 10, **kw})
+
+    @classmethod
+    def stretch_reach(cls, **kw) -> "CEMConfig":
+        """Table param_stretch: H = 5, K = 10,000, 20 iterations, nu = 0.01, eta = 0.4."""
+        return cls(**{"horizon": 5, "max_iterations": 20, **kw})
+
+    @property
+    def num_elites(self) -> int:
+        return max(1, math.ceil(self.elite_ratio * self.num_candidates - 1e-9))
+
+    def validate(self) -> "CEMConfig":
+        if self.horizon < 1:
+            raise ValueError(f"horizon: must be >= 1, got {self.horizon}")
+        if self.max_iterations < 1:
+            raise ValueError(f"max_iterations: must be >= 1, got {self.max_iterations}")
+        if self.num_candidates < 2:
+            raise ValueError(f"num_candidates: must be >= 2, got {self.num_candidates}")
+        if not 0.0 < self.elite_ratio <= 1.0:
+            raise ValueError(f"elite_ratio: must be in (0, 1], got {self.elite_ratio}")
+        if not 0.0 <= self.smoothing < 1.0:
+            raise ValueError(f"smoothing: eta must be in [0, 1), got {self.smoothing}")
+        if any(not l < h for l, h in zip(self.action_low, self.action_high)):
+            raise ValueError(f"action_low < action_high required, got {self.action_low}, {self.action_high}")
+        if any(not s > 0 for s in self.init_std):
+            raise ValueError(f"init_std: must be > 0, got {self.init_std}")
+        if self.key_impl not in ("threefry2x32", "rbg", "unsafe_rbg"):
+            raise ValueError(f"key_impl: unknown PRNG implementation {self.key_impl!r}")
+        return self
+
+    def bounds(self):
+        return jnp.asarray(self.action_low, jnp.float32), jnp.asarray(self.action_high, jnp.float32)
+
+
+@struct.dataclass
+class CEMState:
+    """Planner parameters: proposal ``mean``/``std`` ``[H, A]``, best sequence ``[H, A]`` seen
+    since the last (warm) start with its score ``[]``, and the PRNG ``key``."""
+
+    mean: jax.Array
+    std: jax.Array
+    best_seq: jax.Array
+    best_score: jax.Array
+    key: jax.Array
+
+
+def _key(config: CEMConfig, key):
+    if key is None:
+        key = 0
+    if isinstance(key, (int, np.integer)):
+        return jax.random.key(int(key), impl=config.key_impl)
+    key = jnp.asarray(key) if not jax.dtypes.issubdtype(getattr(key, "dtype", None), jax.dtypes.prng_key) else key
+    if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        return key
+    # raw uint32 key data (jax.random.PRNGKey): derive a key of the configured impl from it
+    return jax.random.key(jax.random.randint(jax.random.wrap_key_data(key), (), 0, 2**31 - 1), impl=config.key_impl)
+
+
+def init_state(config: CEMConfig, key=None) -> CEMState:
+    """Fresh proposal: mean at the centre of the bounds, std ``init_std``."""
+    lo, hi = config.bounds()
+    H, A = config.horizon, config.action_dim
+    mean = jnp.broadcast_to((lo + hi) / 2, (H, A))
+    std = jnp.broadcast_to(jnp.asarray(config.init_std, jnp.float32), (H, A))
+    return CEMState(mean=mean, std=std, best_seq=mean, best_score=jnp.asarray(-jnp.inf, jnp.float32),
+                    key=_key(config, key))
+
+
+def _sample_hak(config: CEMConfig, state: CEMState, key) -> jax.Array:
+    # Candidates are drawn and kept as [H, A, K] (candidates minor): with A = 2 minor, every
+    # elementwise op on [K, H, A] runs at a fraction of the vector width on CPU.
+    lo, hi = config.bounds()
+    eps = jax.random.normal(key, (config.horizon, config.action_dim, config.num_candidates), state.mean.dtype)
+    return jnp.clip(state.mean[..., None] + state.std[..., None] * eps, lo[:, None], hi[:, None])
+
+
+def sample(config: CEMConfig, state: CEMState, key) -> jax.Array:
+    """``[K, H, A]`` candidates ``clip(mean + std * eps, low, high)``."""
+    return jnp.transpose(_sample_hak(config, state, key), (2, 0, 1))
+
+
+def _update_hak(config: CEMConfig, state: CEMState, cand, scores) -> CEMState:
+    scores = jnp.where(jnp.isfinite(scores), scores, -jnp.inf)
+    top, idx = jax.lax.top_k(scores, config.num_elites)  # partial selection, no full sort
+    elites = jnp.take(cand, idx, axis=2)  # [H, A, n_elite]
+    eta = config.smoothing
+    mean = eta * state.mean + (1 - eta) * jnp.mean(elites, axis=2)
+    std = eta * state.std + (1 - eta) * jnp.std(elites, axis=2)
+    better = top[0] > state.best_score
+    return state.replace(mean=mean, std=std,
+                         best_seq=jnp.where(better, elites[:, :, 0], state.best_seq),
+                         best_score=jnp.where(better, top[0], state.best_score))
+
+
+def update(config: CEMConfig, state: CEMState, candidates, scores) -> CEMState:
+    """Elite refit and smoothing. ``candidates [K,H,A]``, ``scores [K]`` (higher is better;
+    NaN / inf count as the worst score)."""
+    return _update_hak(config, state, jnp.transpose(candidates, (1, 2, 0)), scores)
+
+
+def rollout_scores(model_fn, s0, candidates) -> jax.Array:
+    """``[K]`` sums of rewards ``sum_h r(s_h, a_h)`` of ``candidates [K, H, A]`` from ``s0``:
+    the model's own ``score`` if it has one, else the generic ``scan`` over the horizon of
+    ``vmap(model_fn)`` over the ``K`` candidates."""
+    if hasattr(model_fn, "score"):
+        return model_fn.score(s0, candidates)
+    return _generic_scores_hak(model_fn, s0, jnp.transpose(candidates, (1, 2, 0)))
+
+
+def _generic_scores_hak(model_fn, s0, cand):
+    K = cand.shape[2]
+    s = jnp.broadcast_to(jnp.asarray(s0), (K,) + jnp.shape(s0))
+    step = jax.vmap(model_fn)
+
+    def body(carry, a):  # a [A, K]
+        s, total = carry
+        s_next, r = step(s, a.T)
+        return (s_next, total + r), None
+
+    (_, total), _ = jax.lax.scan(body, (s, jnp.zeros((K,), jnp.float32)), cand)
+    return total
+
+
+def _scores_hak(model_fn, s0, cand):
+    if hasattr(model_fn, "score_hak"):
+        return model_fn.score_hak(s0, cand)
+    if hasattr(model_fn, "score"):
+        return model_fn.score(s0, jnp.transpose(cand, (2, 0, 1)))
+    return _generic_scores_hak(model_fn, s0, cand)
+
+
+def _as_pytree(model_fn):
+    """A registered pytree (Partial, flax struct, ...) passes through; a bare function (a
+    pytree leaf, which jit cannot take as an argument) is wrapped in ``Partial``."""
+    if not callable(model_fn):
+        raise TypeError(f"model_fn: expected a callable (state, action) -> (state', reward), got {type(model_fn)}")
+    if jax.tree_util.all_leaves([model_fn]):
+        return jax.tree_util.Partial(model_fn)
+    return model_fn
+
+
+def _iterate(config: CEMConfig, model_fn, state: CEMState, s0) -> CEMState:
+    key, sub = jax.random.split(state.key)
+    cand = _sample_hak(config, state, sub)
+    return _update_hak(config, state.replace(key=key), cand, _scores_hak(model_fn, s0, cand))
+
+
+_iterate_jit = jax.jit(_iterate, static_argnums=0)
+
+
+def iterate(config: CEMConfig, model_fn, state: CEMState, s0) -> CEMState:
+    """One CEM iteration (sample, evaluate, refit), jit-compiled."""
+    return _iterate_jit(config, _as_pytree(model_fn), state, jnp.asarray(s0))
+
+
+def _plan(config, model_fn, state, s0, iterations):
+    return jax.lax.fori_loop(0, iterations, lambda i, st: _iterate(config, model_fn, st, s0), state)
+
+
+_plan_jit = jax.jit(_plan, static_argnums=0)
+
+
+def plan(config: CEMConfig, model_fn, s0, state: CEMState | None = None, iterations: int | None = None,
+         key=None) -> CEMState:
+    """Run ``iterations`` (default ``max_iterations``) CEM iterations in one dispatch (a
+    ``fori_loop`` inside one jit; the count is a traced value, so changing it does not
+    recompile). Read the result with :func:`solution`."""
+    state = init_state(config, key) if state is None else state
+    iterations = config.max_iterations if iterations is None else int(iterations)
+    if iterations < 0:
+        raise ValueError(f"iterations: must be >= 0, got {iterations}")
+    return _plan_jit(config, _as_pytree(model_fn), state, jnp.asarray(s0), jnp.asarray(iterations, jnp.int32))
+
+
+def solution(config: CEMConfig, state: CEMState) -> jax.Array:
+    """``[H, A]`` planned sequence: best candidate seen, or the proposal mean if
+    ``config.return_mean`` (or if no candidate has been scored yet)."""
+    if config.return_mean:
+        return state.mean
+    return jnp.where(jnp.isfinite(state.best_score), state.best_seq, state.mean)
+
+
+def warm_start(config: CEMConfig, state: CEMState) -> CEMState:
+    """Shift the previous solution by one step for the next control period: ``mean`` and
+    ``best_seq`` drop their first action and repeat the centre of the bounds at the end,
+    ``std`` returns to ``init_std`` and ``best_score`` to ``-inf`` (the old scores were for
+    the old state)."""
+    lo, hi = config.bounds()
+    mid = ((lo + hi) / 2)[None]
+
+    def shift(x):
+        return jnp.concatenate([x[1:], mid.astype(x.dtype)], axis=0)
+
+    std = jnp.broadcast_to(jnp.asarray(config.init_std, jnp.float32), state.std.shape)
+    return state.replace(mean=shift(state.mean), std=std, best_seq=shift(solution(config, state)),
+                         best_score=jnp.full_like(state.best_score, -jnp.inf))
+
+
+class RealtimeCEM:
+    """CEM inside a wall-clock budget (0.1 s for highway at 10 Hz, 0.56 s for stretch-reach).
+
+    ``act(s0)`` warm-starts from the previous solution, then runs iterations one dispatch at
+    a time until ``max_iterations`` or until the next iteration is predicted to overrun
+    ``budget_s``. The prediction is the slowest iteration of this call so far (of the
+    previous call for the first one), plus the measured cost of the final device-to-host
+    copy; so the budget is exceeded by at most one iteration, and only when one iteration
+    is slower than any seen before. At least one iteration always runs. The elapsed time
+    counts the host-to-device transfer of ``s0``, every dispatch, the blocking waits and the
+    copy of the first action back to the host. Compilation is not counted: it happens in
+    :meth:`compile` (called by the first ``act`` if needed, reported as ``compile_s``).
+
+    ``device``: put the weights, state and computation on this device (e.g. the CPU even
+    when a GPU is present, the paper's situation).
+    """
+
+    def __init__(self, model_fn, config: CEMConfig, budget_s: float, key=0, device=None):
+        if not budget_s > 0:
+            raise ValueError(f"budget_s: must be > 0, got {budget_s}")
+        self.config = config.validate()
+        self.budget_s = float(budget_s)
+        self.device = device
+        self.model_fn = self._put(_as_pytree(model_fn))
+        self._key0 = key
+        self._compiled = None
+        self._s_shape = None
+        self.reset()
+
+    def _put(self, x):
+        return jax.device_put(x, self.device) if self.device is not None else x
+
+    def reset(self):
+        """Forget the previous solution (new episode). Keeps the compiled iteration."""
+        self.state = self._put(init_state(self.config, self._key0))
+        self._fresh = True
+        if self._compiled is None:
+            self._iter_est, self._copy_est = None, 0.0
+
+    def compile(self, s0) -> float:
+        """AOT-compile one iteration for states shaped like ``s0``; returns seconds taken."""
+        t = time.perf_counter()
+        s0 = self._put(jnp.asarray(s0, jnp.float32))
+        self._compiled = _iterate_jit.lower(self.config, self.model_fn, self.state, s0).compile()
+        self._warm = _warm_jit.lower(self.config, self.state).compile()
+        self._first = _first_action_jit.lower(self.config, self.state).compile()
+        self._s_shape = s0.shape
+        # One throw-away run primes allocations and gives the first per-iteration estimate.
+        t1 = time.perf_counter()
+        st = self._compiled(self.model_fn, self.state, s0)
+        jax.block_until_ready(st)
+        self._iter_est = time.perf_counter() - t1
+        t1 = time.perf_counter()
+        jax.device_get(self._first(self._warm(st)))
+        self._copy_est = time.perf_counter() - t1
+        return time.perf_counter() - t
+
+    def act(self, s0):
+        """Plan from ``s0 [S]``; returns ``(action np [A], info)``, ``info`` with
+        ``iterations``, ``elapsed_s``, ``best_score``, ``iteration_s`` (list), ``copy_s``
+        (the final device-to-host copy) and ``compile_s`` (0 unless this call compiled)."""
+        compile_s = 0.0
+        if self._compiled is None or np.shape(s0) != self._s_shape:
+            compile_s = self.compile(s0)
+        t0 = time.perf_counter()
+        s0 = self._put(jnp.asarray(s0, jnp.float32))
+        state = self.state if self._fresh else self._warm(self.state)
+        est = self._iter_est
+        times = []
+        n = 0
+        while n < self.config.max_iterations:
+            now = time.perf_counter()
+            if n > 0 and (now - t0) + est + self._copy_est > self.budget_s:
+                break
+            state = self._compiled(self.model_fn, state, s0)
+            jax.block_until_ready(state.best_score)
+            dt = time.perf_counter() - now
+            times.append(dt)
+            est = max(dt, est if n > 0 else 0.0)
+            n += 1
+        tc = time.perf_counter()
+        action, best = jax.device_get(self._first(state))
+        end = time.perf_counter()
+        self._copy_est = max(end - tc, 0.5 * self._copy_est)
+        self._iter_est = max(times)
+        self.state, self._fresh = state, False
+        return np.asarray(action), {"iterations": n, "elapsed_s": end - t0, "best_score": float(best),
+                                    "iteration_s": times, "copy_s": end - tc, "compile_s": compile_s}
+
+
+_warm_jit = jax.jit(warm_start, static_argnums=0)
+_first_action_jit = jax.jit(lambda config, state: (solution(config, state)[0], state.best_score), static_argnums=0)

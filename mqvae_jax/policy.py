@@ -1,0 +1,81 @@
+"""Latent-space MPC policy: VAE encoder mean -> mask -> real-time CEM over the world model."""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mqvae_jax.latent import mask_indices
+from mqvae_jax.networks import image_to_unit
+from mqvae_jax.planning import CEMConfig, RealtimeCEM
+from mqvae_jax.world_model import WorldModel, model_fn
+
+
+class LatentCEMPolicy:
+    """``policy(img_uint8 [64,64,3], vec [Dv]) -> (action np [A], info)``.
+
+    The state is the encoder mean ``E_{p(z|x)}[z]`` restricted to ``mask`` (or all ``|Z|``
+    dims with ``mask=None``), as the world model was trained. Planning is
+    :class:`~mqvae_jax.planning.RealtimeCEM` within ``budget_s``; encoding is not part of that
+    budget (the paper's 0.56 s for stretch-reach is what is left after encoding), and is
+    reported as ``info["encode_s"]``.
+
+    ``cpu_constrained=True`` runs encoding and planning on the host CPU even when an
+    accelerator is present (the paper's setting: the controller's computer, not a GPU).
+    """
+
+    def __init__(self, vae_model, vae_params, mask, wm: WorldModel, cem_config: CEMConfig, budget_s: float,
+                 cpu_constrained: bool = False, key=0, fuse: str = "auto"):
+        if cem_config.action_dim != wm.action_dim:
+            raise ValueError(f"cem_config.action_dim: {cem_config.action_dim} != world model's {wm.action_dim}")
+        if mask is not None:
+            m = np.asarray(mask, bool).reshape(-1)
+            if int(m.sum()) != wm.state_dim:
+                raise ValueError(f"mask: keeps {int(m.sum())} dims but the world model's state has {wm.state_dim}")
+            if wm.mask is not None and tuple(m.tolist()) != tuple(wm.mask):
+                raise ValueError("mask: differs from the mask the world model was trained with")
+            self._idx = mask_indices(m)
+        else:
+            if wm.mask is not None:
+                raise ValueError("mask: None, but the world model was trained on a masked state (pass its mask)")
+            self._idx = None
+        self.device = jax.devices("cpu")[0] if cpu_constrained else None
+        put = (lambda x: jax.device_put(x, self.device)) if self.device is not None else (lambda x: x)
+        self.vae_model = vae_model
+        self.vae_params = put(vae_params)
+        self.wm = wm
+        idx = None if self._idx is None else put(self._idx)
+
+        def encode(params, img, vec):
+            mean, _ = vae_model.apply(params, image_to_unit(img)[None], jnp.asarray(vec, jnp.float32)[None],
+                                      method=vae_model.encode)
+            s = mean[0]
+            return s if idx is None else jnp.take(s, idx)
+
+        self._encode = jax.jit(encode)
+        chunk = 1000 if cpu_constrained else None  # the CPU's block size even on a GPU host
+        self.planner = RealtimeCEM(model_fn(wm, fuse=fuse, chunk=chunk), cem_config, budget_s, key=key,
+                                   device=self.device)
+
+    def reset(self):
+        """New episode: forget the warm-start solution."""
+        self.planner.reset()
+
+    def encode(self, img_uint8, vec) -> jax.Array:
+        """``[S]`` masked encoder mean of one observation."""
+        img = np.asarray(img_uint8)
+        if img.dtype != np.uint8 or img.ndim != 3:
+            raise ValueError(f"img_uint8: expected uint8 [H, W, C], got {img.dtype} {img.shape}")
+        put = (lambda x: jax.device_put(x, self.device)) if self.device is not None else jnp.asarray
+        return self._encode(self.vae_params, put(img), put(np.asarray(vec, np.float32)))
+
+    def __call__(self, img_uint8, vec):
+        t = time.perf_counter()
+        s = jax.block_until_ready(self.encode(img_uint8, vec))
+        encode_s = time.perf_counter() - t
+        action, info = self.planner.act(s)
+        info["encode_s"] = encode_s
+        return action, info

@@ -1,0 +1,332 @@
+#!/usr/bin/env python
+"""Full-plan latency of the JAX CEM planner vs mbrl-lib's CEMOptimizer on the same network.
+
+For each of the paper's settings (|Z| = 50 / 8: K = 10,000, H = 10, 10 iterations, dynamics
+(50, 50), reward (20, 10); |Z| = 30 / 6: H = 5, 20 iterations, (10, 10) / (10, 10)) this
+
+1. builds one world model with fixed random weights (LayerNorm affines perturbed so nothing
+   passes by symmetry) and times a full plan (all iterations, one dispatch, plus the
+   device-to-host copy of the first action) for several JAX rollout variants;
+2. checks every variant's candidate scores against the straightforward version;
+3. runs the real-time driver with budgets 0.1 s and 0.56 s (no iteration cap) and reports how
+   many iterations fit;
+4. runs mbrl-lib's ``mbrl.planning.CEMOptimizer`` (PyTorch) over the *same* weights, in a
+   separate process started with ``--torch-python`` (the benchmark venv on CPU), and checks
+   its scores of the same candidates against JAX's;
+5. measures a large-matmul roofline of the device and reports GFLOP/s of each variant
+   (nominal FLOPs of the unfused model, so fused variants can exceed the FLOPs they do).
+
+Usage::
+
+    python scripts/bench_cem.py --out results.json                       # CPU, with mbrl-lib
+    python scripts/bench_cem.py --out results.json --device-only         # JAX only
+    python scripts/bench_cem.py --out gpu.json --torch-device cuda --torch-python python3
+
+Without mbrl installed for ``--torch-python`` the torch worker falls back to a verbatim copy
+of CEMOptimizer's clipped-normal path (reported as ``impl`` in the JSON).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+SETTINGS = {
+    "sim50": dict(S=50, dyn=(50, 50), rew=(20, 10), H=10, iters=10, budget=0.1),
+    "sim8": dict(S=8, dyn=(50, 50), rew=(20, 10), H=10, iters=10, budget=0.1),
+    "exp30": dict(S=30, dyn=(10, 10), rew=(10, 10), H=5, iters=20, budget=0.56),
+    "exp6": dict(S=6, dyn=(10, 10), rew=(10, 10), H=5, iters=20, budget=0.56),
+}
+A_DIM = 2
+# name -> kwargs of mqvae_jax.world_model.model_fn (None: the straightforward version)
+VARIANTS = {
+    "base": None,  # vmap(flax apply of dynamics / reward means) scanned over the horizon
+    "default": dict(),  # world_model.model_fn defaults on this backend
+    "kf": dict(layout="kf", chunk=0),
+    "fk": dict(layout="fk", chunk=0),
+    "kf_c1000": dict(layout="kf", chunk=1000),
+    "kf_c500": dict(layout="kf", chunk=500),
+    "kf_c2500": dict(layout="kf", chunk=2500),
+    "fk_c1000": dict(layout="fk", chunk=1000),
+    "kf_c1000_nofuse": dict(layout="kf", chunk=1000, fuse="no"),
+    "kf_c1000_xlatanh": dict(layout="kf", chunk=1000, tanh="xla"),
+    "kf_xlatanh": dict(layout="kf", chunk=0, tanh="xla"),
+    "fk_xlatanh": dict(layout="fk", chunk=0, tanh="xla"),
+    "kf_bf16": dict(layout="kf", chunk=0, dtype="bfloat16"),
+    "fk_bf16": dict(layout="fk", chunk=0, dtype="bfloat16"),
+}
+DEFAULT_VARIANTS = "base,kf,fk,kf_c500,kf_c1000,kf_c2500,fk_c1000,kf_c1000_nofuse,kf_c1000_xlatanh"
+GPU_VARIANTS = "base,kf,fk,kf_xlatanh,fk_xlatanh,kf_bf16,fk_bf16,kf_c2500"
+
+
+def nominal_flops(S, dyn, rew, K, H, iters):
+    """2 * MACs of the plain (unfused, means-only) model over a full plan."""
+    def macs(hidden, out):
+        sizes = [S + A_DIM, *hidden, out]
+        return sum(sizes[i] * sizes[i + 1] for i in range(len(sizes) - 1))
+    return 2.0 * (macs(dyn, S) + macs(rew, 1)) * K * H * iters
+
+
+# ----------------------------------------------------------------------------- torch worker
+
+
+def torch_worker(npz_path, cfg_json):
+    """Runs in the benchmark venv: mbrl-lib CEMOptimizer over the world model in the npz."""
+    import numpy as np
+    import torch
+    import torch.nn.functional as Fn
+
+    cfg = json.loads(cfg_json)
+    torch.set_num_threads(cfg["torch_threads"] or os.cpu_count())
+    dev = torch.device(cfg["torch_device"])
+    data = np.load(npz_path)
+
+    def net(prefix, n_hidden):
+        layers = [tuple(torch.tensor(data[f"{prefix}{i}_{k}"], device=dev) for k in ("w", "b", "g", "be"))
+                  for i in range(n_hidden)]
+        return layers, (torch.tensor(data[f"{prefix}m_w"], device=dev), torch.tensor(data[f"{prefix}m_b"], device=dev))
+
+    dyn, rew = net("dyn", len(cfg["dyn"])), net("rew", len(cfg["rew"]))
+
+    def mlp(x, n):
+        for w, b, g, be in n[0]:
+            x = torch.tanh(Fn.layer_norm(x @ w + b, (w.shape[1],), g, be, eps=1e-6))
+        return x @ n[1][0] + n[1][1]
+
+    S, H = cfg["S"], cfg["H"]
+    s0 = torch.tensor(data["s0"], device=dev)
+
+    def obj(pop):  # [K, H, A] -> [K]
+        s = s0.expand(pop.shape[0], S)
+        total = torch.zeros(pop.shape[0], device=dev)
+        for h in range(H):
+            x = torch.cat([s, pop[:, h]], dim=1)
+            total = total + mlp(x, rew)[:, 0]
+            s = mlp(x, dyn)
+        return total
+
+    try:
+        from mbrl.planning import CEMOptimizer
+        impl = "mbrl-lib " + __import__("mbrl").__version__
+    except Exception as e:  # noqa: BLE001 - any import failure means: use the copy
+        CEMOptimizer = _inline_cem_optimizer(torch, np)
+        impl = f"inline copy of mbrl-lib CEMOptimizer, clipped normal ({type(e).__name__})"
+    opt = CEMOptimizer(num_iterations=cfg["iters"], elite_ratio=0.01, population_size=cfg["K"],
+                       lower_bound=[[-1.0] * A_DIM] * H, upper_bound=[[1.0] * A_DIM] * H, alpha=0.4,
+                       device=dev, clipped_normal=True)
+    x0 = torch.zeros(H, A_DIM, device=dev)
+    times = []
+    with torch.no_grad():
+        for i in range(cfg["repeats"] + 2):
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+            t = time.perf_counter()
+            sol = opt.optimize(obj, x0)
+            first = sol[0].cpu().numpy()
+            dt = time.perf_counter() - t
+            if i >= 2:  # two warm-up plans (allocator, cuBLAS handles)
+                times.append(dt)
+        check = obj(torch.tensor(data["check"], device=dev)).cpu().numpy().tolist()
+    print(json.dumps({"impl": impl, "torch": torch.__version__, "device": str(dev), "times": times,
+                      "threads": torch.get_num_threads(),
+                      "first_action": first.tolist(), "check_scores": check}))
+
+
+def _inline_cem_optimizer(torch, np):
+    class CEMOptimizer:  # mbrl-lib 0.2.0 mbrl/planning/trajectory_opt.py, clipped_normal=True path
+        def __init__(self, num_iterations, elite_ratio, population_size, lower_bound, upper_bound, alpha,
+                     device, return_mean_elites=False, clipped_normal=True):
+            self.num_iterations, self.population_size, self.alpha = num_iterations, population_size, alpha
+            self.elite_num = np.ceil(population_size * elite_ratio).astype(np.int32)
+            self.lower_bound = torch.tensor(lower_bound, device=device, dtype=torch.float32)
+            self.upper_bound = torch.tensor(upper_bound, device=device, dtype=torch.float32)
+            self.device, self.return_mean_elites = device, return_mean_elites
+
+        def optimize(self, obj_fun, x0):
+            mu, dispersion = x0.clone(), torch.ones_like(x0)
+            best_solution, best_value = torch.empty_like(mu), -np.inf
+            population = torch.zeros((self.population_size,) + x0.shape).to(device=self.device)
+            for _ in range(self.num_iterations):
+                pop = mu + dispersion * torch.randn_like(population)
+                pop = torch.where(pop > self.lower_bound, pop, self.lower_bound)
+                population = torch.where(pop < self.upper_bound, pop, self.upper_bound)
+                values = obj_fun(population)
+                values[values.isnan()] = -1e-10
+                best_values, elite_idx = values.topk(self.elite_num)
+                elite = population[elite_idx]
+                mu = self.alpha * mu + (1 - self.alpha) * torch.mean(elite, dim=0)
+                dispersion = self.alpha * dispersion + (1 - self.alpha) * torch.std(elite, dim=0)
+                if best_values[0] > best_value:
+                    best_value = best_values[0]
+                    best_solution = population[elite_idx[0]].clone()
+            return mu if self.return_mean_elites else best_solution
+
+    return CEMOptimizer
+
+
+# ----------------------------------------------------------------------------- JAX side
+
+
+def roofline(jax, jnp, n):
+    """GFLOP/s of an n x n float32 (and bfloat16 off-CPU) matmul on the default device."""
+    out = {}
+    dtypes = ["float32"] + (["bfloat16"] if jax.default_backend() != "cpu" else [])
+    for dt in dtypes:
+        a = jax.random.normal(jax.random.PRNGKey(0), (n, n)).astype(dt)
+        f = jax.jit(lambda x: x @ x)
+        f(a).block_until_ready()
+        ts = []
+        for _ in range(10):
+            t = time.perf_counter()
+            f(a).block_until_ready()
+            ts.append(time.perf_counter() - t)
+        out[dt] = 2 * n ** 3 / min(ts) / 1e9
+    return out
+
+
+def perturbed_world_model(W, jax, np, S, dyn, rew, seed):
+    cfg = W.WorldModelConfig(dyn_hidden=dyn, rew_hidden=rew)
+    wm = W.init_world_model(S, A_DIM, cfg, jax.random.PRNGKey(seed))
+    rng = np.random.default_rng(seed)
+    leaves, tdef = jax.tree.flatten(wm)
+    return jax.tree.unflatten(tdef, [x + 0.1 * rng.normal(size=x.shape).astype(np.float32) for x in leaves])
+
+
+def export_weights(W, np, wm, path, s0, check):
+    arrays = {"s0": np.asarray(s0), "check": np.asarray(check)}
+    for prefix, params, n in (("dyn", wm.dyn_params, len(wm.dyn_hidden)), ("rew", wm.rew_params, len(wm.rew_hidden))):
+        hidden, (wm_, bm) = W._layers(params, n)
+        for i, (w, b, g, be) in enumerate(hidden):
+            arrays.update({f"{prefix}{i}_w": w, f"{prefix}{i}_b": b, f"{prefix}{i}_g": g, f"{prefix}{i}_be": be})
+        arrays.update({f"{prefix}m_w": wm_, f"{prefix}m_b": bm})
+    np.savez(path, **{k: np.asarray(v, np.float32) for k, v in arrays.items()})
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="bench_cem.json")
+    ap.add_argument("--settings", default=",".join(SETTINGS))
+    ap.add_argument("--variants", default=None,
+                    help=f"comma list of {sorted(VARIANTS)} (default: a CPU or a GPU set by backend)")
+    ap.add_argument("--K", type=int, default=10_000)
+    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--device-only", action="store_true", help="skip the mbrl-lib / torch part")
+    ap.add_argument("--torch-device", default="cpu")
+    ap.add_argument("--torch-threads", type=int, default=0,
+                    help="torch intra-op threads (0: all cores; 1 avoids OpenMP spin on a loaded machine)")
+    ap.add_argument("--torch-python", default=str(Path(__file__).resolve().parents[1] / ".bench_venv/bin/python"))
+    ap.add_argument("--roofline-n", type=int, default=0, help="matmul size (0: 2048 on CPU, 8192 otherwise)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--torch-worker", nargs=2, metavar=("NPZ", "CFG_JSON"), help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.torch_worker:
+        return torch_worker(*args.torch_worker)
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from mqvae_jax import planning as P
+    from mqvae_jax import world_model as W
+
+    if args.variants is None:
+        args.variants = DEFAULT_VARIANTS if jax.default_backend() == "cpu" else GPU_VARIANTS
+    variants = [v for v in args.variants.split(",") if v]
+    for v in variants:
+        if v not in VARIANTS:
+            raise SystemExit(f"--variants: unknown variant {v!r} (choose from {sorted(VARIANTS)})")
+    dev = jax.devices()[0]
+    n_roof = args.roofline_n or (2048 if jax.default_backend() == "cpu" else 8192)
+    roof = roofline(jax, jnp, n_roof)
+    results = {"device": f"{dev.platform}:{dev.device_kind}", "jax": jax.__version__, "cpu_count": os.cpu_count(),
+               "roofline_gflops": roof, "roofline_n": n_roof, "K": args.K, "repeats": args.repeats, "settings": {}}
+    print(f"device {results['device']}  jax {jax.__version__}  matmul roofline {roof} GFLOP/s (n={n_roof})", flush=True)
+
+    for name in [s for s in args.settings.split(",") if s]:
+        st_cfg = SETTINGS[name]
+        S, H, iters = st_cfg["S"], st_cfg["H"], st_cfg["iters"]
+        cfg = P.CEMConfig(horizon=H, max_iterations=iters, num_candidates=args.K, elite_ratio=0.01, smoothing=0.4)
+        wm = perturbed_world_model(W, jax, np, S, st_cfg["dyn"], st_cfg["rew"], args.seed)
+        s0 = jnp.asarray(np.random.default_rng(args.seed + 1).normal(size=S).astype(np.float32))
+        check = jax.random.uniform(jax.random.PRNGKey(7), (256, H, A_DIM), minval=-1, maxval=1)
+        flops = nominal_flops(S, st_cfg["dyn"], st_cfg["rew"], args.K, H, iters)
+        res = {"config": {**st_cfg, "K": args.K}, "nominal_gflop": flops / 1e9, "jax": {}}
+        base_model = jax.tree_util.Partial(lambda m, s, a: (m.dynamics(s, a)[0], m.reward(s, a)[0]), wm)
+        score = jax.jit(lambda m, c: P._scores_hak(m, s0, jnp.transpose(c, (1, 2, 0))))
+        ref_scores = np.asarray(score(base_model, check))
+        first = jax.jit(lambda st: P.solution(cfg, st)[0])
+        for v in variants:
+            model = base_model if VARIANTS[v] is None else W.model_fn(wm, **VARIANTS[v])
+            err = float(np.max(np.abs(np.asarray(score(model, check)) - ref_scores)))
+            state = P.init_state(cfg, 0)
+            t = time.perf_counter()
+            jax.device_get(first(P.plan(cfg, model, s0, state, iters)))
+            compile_s = time.perf_counter() - t
+            ts = []
+            for _ in range(args.repeats):
+                t = time.perf_counter()
+                jax.device_get(first(P.plan(cfg, model, s0, state, iters)))
+                ts.append(time.perf_counter() - t)
+            med = statistics.median(ts)
+            res["jax"][v] = {"median_s": med, "min_s": min(ts), "gflops": flops / med / 1e9,
+                             "max_abs_score_err_vs_base": err, "first_call_s": compile_s}
+            print(f"  {name:6s} {v:11s} plan {med * 1e3:8.2f} ms (min {min(ts) * 1e3:.2f})  "
+                  f"{flops / med / 1e9:7.1f} GFLOP/s  score err {err:.1e}", flush=True)
+        best = min(res["jax"], key=lambda v: res["jax"][v]["median_s"])
+        res["best_variant"] = best
+        model = base_model if VARIANTS[best] is None else W.model_fn(wm, **VARIANTS[best])
+        res["realtime_iterations"] = {}
+        for budget in (0.1, 0.56):
+            rt = P.RealtimeCEM(model, P.CEMConfig(horizon=H, max_iterations=10_000, num_candidates=args.K), budget)
+            counts, elapsed = [], []
+            for _ in range(5):
+                _, info = rt.act(s0)
+                counts.append(info["iterations"])
+                elapsed.append(info["elapsed_s"])
+            res["realtime_iterations"][str(budget)] = {"iterations": counts, "elapsed_s": elapsed}
+        print(f"  {name:6s} best {best}: iterations in 0.1 s {res['realtime_iterations']['0.1']['iterations']}, "
+              f"in 0.56 s {res['realtime_iterations']['0.56']['iterations']}", flush=True)
+
+        if not args.device_only:
+            with tempfile.TemporaryDirectory() as tmp:
+                npz = Path(tmp) / "weights.npz"
+                export_weights(W, np, wm, npz, s0, check)
+                wcfg = {"S": S, "H": H, "iters": iters, "K": args.K, "dyn": st_cfg["dyn"], "rew": st_cfg["rew"],
+                        "repeats": args.repeats, "torch_device": args.torch_device,
+                        "torch_threads": args.torch_threads}
+                proc = subprocess.run([args.torch_python, str(Path(__file__).resolve()), "--torch-worker", str(npz),
+                                       json.dumps(wcfg)], capture_output=True, text=True)
+            if proc.returncode != 0:
+                res["mbrl"] = {"error": proc.stderr[-2000:]}
+                print(f"  {name:6s} mbrl-lib FAILED: {proc.stderr[-500:]}", flush=True)
+            else:
+                tr = json.loads(proc.stdout.strip().splitlines()[-1])
+                med = statistics.median(tr["times"])
+                err = float(np.max(np.abs(np.asarray(tr["check_scores"]) - ref_scores)))
+                res["mbrl"] = {"impl": tr["impl"], "torch": tr["torch"], "device": tr["device"],
+                               "threads": tr["threads"], "median_s": med,
+                               "min_s": min(tr["times"]), "gflops": flops / med / 1e9,
+                               "max_abs_score_err_vs_jax": err}
+                jbest = res["jax"][best]["median_s"]
+                res["ratio_mbrl_over_jax_best"] = med / jbest
+                if "base" in res["jax"]:
+                    res["ratio_mbrl_over_jax_base"] = med / res["jax"]["base"]["median_s"]
+                print(f"  {name:6s} mbrl-lib ({tr['impl']}, {tr['device']}) plan {med * 1e3:8.2f} ms  "
+                      f"{flops / med / 1e9:7.1f} GFLOP/s  score err vs JAX {err:.1e}  "
+                      f"ratio mbrl/jax-best {med / jbest:.2f}x", flush=True)
+        results["settings"][name] = res
+
+    Path(args.out).write_text(json.dumps(results, indent=2))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,194 @@
+#!/usr/bin/env python
+"""Training throughput of the VAE engine (mqvae_jax.train): vmapped seeds vs sequential seeds.
+
+Highway configuration: 64x64x3 image + 2-D velocity, |Z| = 50, q-VAE preset, t-Adam,
+batch 256. Measures training images/s (compile excluded; one warm-up epoch first) for
+
+* 1 seed,
+* S seeds vmapped in one program (sharded over all local devices),
+* the same S seeds trained one after another in the same process (the 1-seed program,
+  compiled once, called per seed),
+
+prints the ratios, checks that sequential and vmapped seeds compute the same numbers,
+times one validation pass, and extrapolates the paper-scale sweep
+(25 seeds x 52,365 samples x 100 epochs + per-epoch validation on 971 tuples).
+``--end-to-end`` additionally runs :func:`mqvae_jax.train.train_vae` itself (eval,
+JSONL, checkpoints, median model) on a synthetic dataset of ``--samples`` tuples.
+
+    python scripts/bench_train.py --out results.json                     # defaults: GPU scale
+    python scripts/bench_train.py --out r.json --samples 512 --seeds 4   # small CPU run
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mqvae_jax import train
+from mqvae_jax.losses import preset
+
+PAPER = {"seeds": 25, "samples": 52365, "val": 971, "epochs": 100, "batch": 256}
+
+
+def _data(n, rng):
+    img = rng.integers(0, 256, size=(n, 64, 64, 3), dtype=np.uint8)
+    vec = rng.normal(0, 1, size=(n, 2)).astype(np.float32)
+    return img, vec
+
+
+def _time_epochs(progs, state, seed_idx, img, vec, epochs, start=0):
+    t0 = time.perf_counter()
+    for e in range(epochs):
+        state, m = progs.epoch(state, seed_idx, jnp.asarray(start + e, jnp.int32), img, vec)
+    jax.block_until_ready(state.alive)
+    return state, m, time.perf_counter() - t0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", required=True, help="results JSON")
+    p.add_argument("--samples", type=int, default=8192, help="training tuples on device (paper: 52365)")
+    p.add_argument("--val-samples", type=int, default=PAPER["val"])
+    p.add_argument("--seeds", type=int, default=25)
+    p.add_argument("--epochs", type=int, default=2, help="timed epochs per measurement (after 1 warm-up)")
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--latent-dim", type=int, default=50)
+    p.add_argument("--method", default="qvae", choices=["vae", "beta_vae", "qvae"])
+    p.add_argument("--skip-sequential", action="store_true", help="skip the S-seeds-one-after-another run")
+    p.add_argument("--end-to-end", action="store_true", help="also time train_vae on a synthetic dataset")
+    p.add_argument("--e2e-epochs", type=int, default=3)
+    a = p.parse_args(argv)
+
+    qc = preset("highway", a.method)
+    rng = np.random.default_rng(0)
+    img_np, vec_np = _data(a.samples, rng)
+    val_img_np, val_vec_np = _data(a.val_samples, rng)
+    dev = jax.devices()
+    res = {
+        "device": f"{len(dev)} x {dev[0].device_kind}", "platform": dev[0].platform, "jax": jax.__version__,
+        "host": platform.node(), "python": sys.version.split()[0],
+        "config": {**vars(a), "qvae": qc.to_dict()},
+        "command": "python scripts/bench_train.py " + " ".join(sys.argv[1:] if argv is None else argv),
+    }
+    steps = a.samples // a.batch_size
+    print(f"device: {res['device']}; {a.samples} samples, {steps} steps/epoch, batch {a.batch_size}, "
+          f"|Z|={a.latent_dim}, {a.seeds} seeds", flush=True)
+
+    def layout(num_seeds, devices=None):
+        tc = train.TrainConfig(batch_size=a.batch_size, num_seeds=num_seeds, latent_dim=a.latent_dim,
+                               eval_batch_size=512)
+        progs = train.build_programs(qc, tc, vec_dim=2, n_train=a.samples, n_val=a.val_samples, devices=devices)
+        return tc, progs
+
+    def on_device(progs):
+        put = lambda x: jax.device_put(x, progs.replicated)  # noqa: E731
+        eb = min(512, a.val_samples)
+        pad = -(-a.val_samples // eb) * eb - a.val_samples
+        vi = np.concatenate([val_img_np, np.zeros((pad, 64, 64, 3), np.uint8)])
+        vv = np.concatenate([val_vec_np, np.zeros((pad, 2), np.float32)])
+        return put(img_np), put(vec_np), put(vi), put(vv)
+
+    out = {}
+    # ---- 1 seed (also the program of the sequential run)
+    tc1, p1 = layout(1, devices=jax.devices()[:1])  # one seed never pads to several devices
+    img, vec, vimg, vvec = on_device(p1)
+    si1, act1 = train.seed_inputs(p1, 1)
+    t0 = time.perf_counter()
+    st = p1.init(si1, act1)
+    st, _, _ = _time_epochs(p1, st, si1, img, vec, 1)
+    out["compile_plus_first_epoch_s_1seed"] = time.perf_counter() - t0
+    st, m1, dt = _time_epochs(p1, st, si1, img, vec, a.epochs, start=1)
+    ips1 = steps * a.batch_size * a.epochs / dt
+    out["images_per_s_1seed"] = ips1
+    print(f"1 seed:            {ips1:10.0f} images/s", flush=True)
+
+    # ---- S seeds vmapped
+    tcs, ps = layout(a.seeds)
+    img, vec, vimg, vvec = on_device(ps)
+    sis, acts = train.seed_inputs(ps, a.seeds)
+    t0 = time.perf_counter()
+    sts = ps.init(sis, acts)
+    sts, _, _ = _time_epochs(ps, sts, sis, img, vec, 1)
+    out["compile_plus_first_epoch_s_vmapped"] = time.perf_counter() - t0
+    sts, ms, dt = _time_epochs(ps, sts, sis, img, vec, a.epochs, start=1)
+    ipsS = a.seeds * steps * a.batch_size * a.epochs / dt
+    out["images_per_s_vmapped"] = ipsS
+    out["epoch_s_vmapped"] = dt / a.epochs
+    print(f"{a.seeds} seeds vmapped: {ipsS:10.0f} images/s  ({dt / a.epochs:.3f} s/epoch)", flush=True)
+    vm = ps.evaluate(sts.params, sis, vimg, vvec)
+    jax.block_until_ready(vm)
+    t0 = time.perf_counter()
+    for _ in range(3):
+        vm = ps.evaluate(sts.params, sis, vimg, vvec)
+    jax.block_until_ready(vm)
+    out["val_pass_s_vmapped"] = (time.perf_counter() - t0) / 3
+
+    # ---- the same S seeds one after another (1-seed program reused)
+    if not a.skip_sequential:
+        total, losses = 0.0, []
+        for i in range(a.seeds):
+            si = jax.device_put(np.array([i], np.int32), p1.seed_sharding)
+            st = p1.init(si, act1)
+            st, _, _ = _time_epochs(p1, st, si, img, vec, 1)  # same epochs as the vmapped seeds saw
+            st, m, dt = _time_epochs(p1, st, si, img, vec, a.epochs, start=1)
+            total += dt
+            losses.append(float(np.asarray(m["train_loss"])[0]))
+        ipsq = a.seeds * steps * a.batch_size * a.epochs / total
+        out["images_per_s_sequential"] = ipsq
+        out["speedup_vmapped_vs_sequential"] = ipsS / ipsq
+        vl = np.asarray(ms["train_loss"])[: a.seeds]
+        out["max_rel_diff_train_loss_sequential_vs_vmapped"] = float(
+            np.max(np.abs(vl - np.array(losses)) / np.maximum(np.abs(vl), 1e-6)))
+        print(f"{a.seeds} seeds sequential: {ipsq:8.0f} images/s", flush=True)
+        print(f"speedup vmapped / sequential: {ipsS / ipsq:.2f}x  (max rel. diff of the seeds' losses: "
+              f"{out['max_rel_diff_train_loss_sequential_vs_vmapped']:.2e})", flush=True)
+    out["speedup_vmapped_vs_1seed_throughput"] = ipsS / ips1
+
+    # ---- paper-scale extrapolation (throughput is per image: steps scale linearly)
+    paper_imgs = PAPER["seeds"] * (PAPER["samples"] // PAPER["batch"]) * PAPER["batch"] * PAPER["epochs"]
+    val_per_epoch = out["val_pass_s_vmapped"] * (PAPER["seeds"] / a.seeds) * (PAPER["val"] / a.val_samples)
+    sweep = paper_imgs / ipsS + PAPER["epochs"] * val_per_epoch
+    out["paper_sweep_extrapolated_s"] = sweep
+    out["paper_sweep_note"] = ("25 x 52,365 x 100 at the measured vmapped images/s plus 100 validation passes; "
+                               "valid when --seeds is 25 (throughput at other seed counts differs)")
+    print(f"paper-scale sweep (25 seeds x 52,365 x 100 epochs), extrapolated: {sweep / 60:.1f} min", flush=True)
+
+    if a.end_to_end:
+        from mqvae_jax import data
+
+        with tempfile.TemporaryDirectory() as tmp:
+            def split(n, seed):
+                r = np.random.default_rng(seed)
+                im, v = _data(n, r)
+                return {"img": im, "vec": v, "action": np.zeros((n, 2), np.float32), "next_img": im,
+                        "next_vec": v, "reward": np.zeros(n, np.float32), "done": np.zeros(n, bool),
+                        "episode": np.zeros(n, np.int32), "step": np.arange(n, dtype=np.int32)}
+
+            data.save_dataset(Path(tmp) / "ds", {"train": split(a.samples, 1), "val": split(a.val_samples, 2),
+                                                 "test": split(8, 3)}, {"task": "bench"})
+            tc = train.TrainConfig(epochs=a.e2e_epochs, batch_size=a.batch_size, num_seeds=a.seeds,
+                                   latent_dim=a.latent_dim, checkpoint_every=1)
+            t0 = time.perf_counter()
+            summ = train.train_vae(Path(tmp) / "ds", Path(tmp) / "run", qc, tc, progress=True)
+            wall = time.perf_counter() - t0
+        out["end_to_end"] = {"epochs": a.e2e_epochs, "wall_s": wall, "train_images_per_s": summ["images_per_s"],
+                             "wall_per_epoch_s": wall / a.e2e_epochs}
+        print(f"end to end: {wall:.1f} s for {a.e2e_epochs} epochs (incl. compile, eval, checkpoints)", flush=True)
+
+    res["results"] = out
+    Path(a.out).write_text(json.dumps(res, indent=2))
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,237 @@
+"""The experiment pipeline: stage skipping and --force (on stub stages, fast), the CLI's
+config checks, and the whole pipeline end to end on tiny settings through the real stages."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mqvae_jax import config as C
+from mqvae_jax import pipeline as P
+
+
+# --------------------------------------------------------------------------- stub stages
+
+
+@pytest.fixture
+def stubs(monkeypatch):
+    """Replace every stage by one that writes a file derived from its config and inputs and
+    counts its calls: the bookkeeping is tested without training anything."""
+    calls = {s: 0 for s in C.STAGES}
+
+    def make(stage):
+        def fn(ctx):
+            calls[stage] += 1
+            payload = {"stage": stage, "config": C.stage_config(ctx.cfg, stage)}
+            # Read the upstream outputs, as a real stage would.
+            for dep in P.STAGE_DEPS[stage]:
+                payload[dep] = (ctx.path(dep) / "out.json").read_text()
+            (ctx.dir / "out.json").write_text(json.dumps(payload, sort_keys=True))
+            return {"n": calls[stage]}
+        return fn
+
+    monkeypatch.setattr(P, "STAGE_FUNCS", {s: make(s) for s in C.STAGES})
+    return calls
+
+
+def _cfg(*overrides):
+    return C.validate(C.apply_overrides(C.make_config("stretch-reach", "tiny"), list(overrides)))
+
+
+def test_first_run_runs_every_stage_and_records_it(tmp_path, stubs):
+    res = P.run_pipeline(_cfg(), tmp_path, progress=False)
+    assert all(not r.skipped for r in res.values())
+    assert all(n == 1 for n in stubs.values())
+    for s in C.STAGES:
+        rec = json.loads((tmp_path / s / "stage.json").read_text())
+        assert rec["config_hash"] == C.stage_hash(_cfg(), s)
+        assert "out.json" in rec["outputs"] and len(rec["outputs"]["out.json"]["sha256"]) == 64
+        assert set(rec["inputs"]) == set(P.STAGE_DEPS[s]) | set(P.OPTIONAL_DEPS.get(s, ()))
+        assert not (tmp_path / s / "attempt.json").exists()
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert C.from_dict(saved["config"]) == _cfg()
+
+
+def test_rerun_with_unchanged_config_skips_every_stage(tmp_path, stubs):
+    P.run_pipeline(_cfg(), tmp_path, progress=False)
+    res = P.run_pipeline(_cfg(), tmp_path, progress=False)
+    assert all(r.skipped for r in res.values())
+    assert all(n == 1 for n in stubs.values())
+
+
+def test_force_all_reruns_every_stage(tmp_path, stubs):
+    P.run_pipeline(_cfg(), tmp_path, progress=False)
+    res = P.run_pipeline(_cfg(), tmp_path, progress=False, force=True)
+    assert not any(r.skipped for r in res.values())
+    assert all(n == 2 for n in stubs.values())
+
+
+def test_force_one_stage_reruns_it_and_downstream_only_if_its_outputs_change(tmp_path, stubs):
+    P.run_pipeline(_cfg(), tmp_path, progress=False)
+    # Same config -> same output bytes -> same fingerprint: downstream stays valid.
+    res = P.run_pipeline(_cfg(), tmp_path, progress=False, force=["analyze"])
+    assert not res["analyze"].skipped and stubs["analyze"] == 2
+    assert res["train-world"].skipped and res["collect"].skipped
+    # A forced stage whose output changes invalidates everything downstream of it.
+    P.STAGE_FUNCS["analyze"] = _writer("analyze", "different bytes")
+    res = P.run_pipeline(_cfg(), tmp_path, progress=False, force=["analyze"])
+    assert [s for s, r in res.items() if not r.skipped] == ["analyze", "train-world", "evaluate", "report"]
+
+
+def _writer(stage, text):
+    def fn(ctx):
+        (ctx.dir / "out.json").write_text(text)
+    return fn
+
+
+def test_config_change_reruns_the_stages_that_read_it_and_their_downstream(tmp_path, stubs):
+    P.run_pipeline(_cfg(), tmp_path, progress=False)
+    res = P.run_pipeline(_cfg("world.epochs=4"), tmp_path, progress=False)
+    assert [s for s, r in res.items() if not r.skipped] == ["train-world", "evaluate", "report"]
+    res = P.run_pipeline(_cfg("world.epochs=4", "report.dpi=40"), tmp_path, progress=False)
+    assert [s for s, r in res.items() if not r.skipped] == ["report"]
+
+
+def test_missing_output_makes_a_stage_stale(tmp_path, stubs):
+    P.run_pipeline(_cfg(), tmp_path, progress=False)
+    (tmp_path / "train-world" / "out.json").unlink()
+    assert P.stage_status(tmp_path, _cfg(), "train-world")[0] == "stale"
+    res = P.run_pipeline(_cfg(), tmp_path, progress=False)
+    assert not res["train-world"].skipped and res["analyze"].skipped
+
+
+def test_stage_without_its_upstream_fails_naming_the_command(tmp_path, stubs):
+    with pytest.raises(P.StageError, match="needs stage 'collect'.*mqvae collect"):
+        P.run_stage("train-vae", _cfg(), tmp_path, progress=False)
+    assert stubs["train-vae"] == 0
+
+
+def test_interrupted_stage_keeps_its_folder_and_a_config_change_clears_it(tmp_path, stubs):
+    P.run_pipeline(_cfg(), tmp_path, stages=["collect"], progress=False)
+    seen = []
+
+    def crash(ctx):
+        seen.append(sorted(p.name for p in ctx.dir.iterdir()))
+        (ctx.dir / "partial.ckpt").write_text("epoch 3")
+        raise KeyboardInterrupt
+
+    P.STAGE_FUNCS["train-vae"] = crash
+    with pytest.raises(KeyboardInterrupt):
+        P.run_stage("train-vae", _cfg(), tmp_path, progress=False)
+    assert not (tmp_path / "train-vae" / "stage.json").exists()
+    with pytest.raises(KeyboardInterrupt):
+        P.run_stage("train-vae", _cfg(), tmp_path, progress=False)
+    assert "partial.ckpt" in seen[1], "same config: the interrupted work is kept for resuming"
+    with pytest.raises(KeyboardInterrupt):
+        P.run_stage("train-vae", _cfg("train.epochs=2"), tmp_path, progress=False)
+    assert "partial.ckpt" not in seen[2], "new config: the stage starts from an empty folder"
+
+
+def test_cli_stage_subcommand_reuses_the_saved_config_and_honours_force(tmp_path, stubs):
+    out = str(tmp_path)
+    assert P.run_main(["stretch-reach", "--preset", "tiny", "--out", out, "--no-progress",
+                       "--set", "world.epochs=2"]) == 0
+    assert P.analyze_main(["--out", out, "--no-progress"]) == 0  # no TASK: OUT/config.json
+    assert stubs["analyze"] == 1
+    assert P.analyze_main(["--out", out, "--no-progress", "--force"]) == 0
+    assert stubs["analyze"] == 2
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert saved["config"]["world"]["epochs"] == 2
+    assert P.run_main(["stretch-reach", "--preset", "tiny", "--out", out, "--no-progress",
+                       "--set", "world.epochs=2", "--force", "report", "--force", "collect"]) == 0
+    assert stubs["report"] == 2 and stubs["collect"] == 2 and stubs["train-vae"] == 1
+
+
+@pytest.mark.parametrize("item, key", [("evaluate.budget_s=-1", "evaluate.budget_s"),
+                                       ("methods.qvae.beta=1", "methods.qvae.beta"),
+                                       ("train.epoch=3", "train.epoch")])
+def test_cli_rejects_a_bad_config_before_any_work(tmp_path, stubs, capsys, item, key):
+    rc = P.run_main(["stretch-reach", "--preset", "tiny", "--out", str(tmp_path / "run"), "--set", item])
+    assert rc == 2
+    assert key in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+    assert sum(stubs.values()) == 0
+
+
+def test_window_starts_stay_inside_one_episode():
+    split = {"episode": np.array([0, 0, 0, 1, 1, 1, 1, 2], np.int32),
+             "step": np.array([0, 1, 2, 0, 1, 2, 3, 0], np.int32)}
+    assert P._window_starts(split, 2).tolist() == [0, 1, 3, 4, 5]
+    assert P._window_starts(split, 3).tolist() == [0, 3, 4]
+
+
+def test_normalize_record_fills_the_pipeline_vocabulary():
+    hw = P.normalize_record({"steps": 4, "reward": 2.0, "survived": False, "iterations": [3, 5]})
+    assert (hw["total_reward"], hw["mean_reward"], hw["mean_iterations"], hw["success"]) == (2.0, 0.5, 4.0, False)
+    sr = P.normalize_record({"steps": 2, "rewards": [-0.5, -0.1], "success": True, "target_z": 0.2})
+    assert sr["total_reward"] == pytest.approx(-0.6) and sr["success"] is True
+
+
+# --------------------------------------------------------------------------- end to end
+
+
+EXPECTED_FIGURES = {"learn", "recon_img", "recon_vec", "sparse", "latent", "world_nll", "pred_img", "pred_vec",
+                    "reward", "result"}
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny_run")
+    rc = P.run_main(["stretch-reach", "--preset", "tiny", "--out", str(out), "--no-progress"])
+    assert rc == 0
+    return out
+
+
+@pytest.mark.slow
+def test_tiny_pipeline_produces_every_artifact_and_figure(tiny_run):
+    cfg = C.make_config("stretch-reach", "tiny")
+    for s in C.STAGES:
+        assert P.stage_status(tiny_run, cfg, s)[0] == "done", s
+    from mqvae_jax.data import load_dataset
+
+    splits, meta = load_dataset(tiny_run / "collect" / "dataset")
+    assert splits["train"]["vec"].shape[1] == 4
+    for m in cfg.train.methods:
+        a = json.loads((tiny_run / "analyze" / m / "analysis.json").read_text())
+        std = np.asarray(a["std"])
+        assert a["mask"] == (std > cfg.analyze.threshold).tolist()
+        assert a["n_active"] == int(np.sum(a["mask"])) and len(std) == cfg.train.latent_dim
+        assert 0.0 <= a["hoyer"]["train"] <= 1.0
+        with np.load(tiny_run / "analyze" / m / "latents.npz") as f:
+            assert f["test_z_mean"].shape == (splits["test"]["img"].shape[0], cfg.train.latent_dim)
+    for m, k in cfg.combos():
+        s = json.loads((tiny_run / "train-world" / P.world_name(m, k) / "summary.json").read_text())
+        if k == "masked":
+            mask = json.loads((tiny_run / "analyze" / m / "analysis.json").read_text())["mask"]
+            assert s["state_dim"] == sum(mask)
+        else:
+            assert s["state_dim"] == cfg.train.latent_dim
+        ep = json.loads((tiny_run / "evaluate" / P.world_name(m, k) / "episodes.json").read_text())["records"]
+        assert len(ep) == len(cfg.evaluate.target_heights) * cfg.evaluate.trials
+        assert all(1 <= r["steps"] <= cfg.evaluate.max_steps and r["mean_iterations"] >= 1 for r in ep)
+    ev = json.loads((tiny_run / "evaluate" / "summary.json").read_text())
+    assert ev["mode"].startswith("native") and ev["budget_s"] == cfg.evaluate.budget_s
+    figs = {p.stem for p in (tiny_run / "report" / "figures").glob("*.png")}
+    assert EXPECTED_FIGURES <= figs, EXPECTED_FIGURES - figs
+    md = (tiny_run / "report" / "report.md").read_text()
+    for name in EXPECTED_FIGURES:
+        assert f"figures/{name}.png" in md
+    assert "not** at the paper's scale" in md and "This run beside the paper" in md
+    assert "Not produced" not in md
+
+
+@pytest.mark.slow
+def test_tiny_pipeline_rerun_skips_and_forced_report_reruns(tiny_run):
+    before = {s: json.loads((tiny_run / s / "stage.json").read_text())["finished"] for s in C.STAGES}
+    assert P.run_main(["stretch-reach", "--preset", "tiny", "--out", str(tiny_run), "--no-progress"]) == 0
+    after = {s: json.loads((tiny_run / s / "stage.json").read_text())["finished"] for s in C.STAGES}
+    assert before == after
+    assert P.report_main(["--out", str(tiny_run), "--no-progress", "--force"]) == 0
+    rec = json.loads((tiny_run / "report" / "stage.json").read_text())
+    assert rec["finished"] > before["report"]
+    # A changed world-model setting makes exactly train-world and what follows it stale.
+    cfg = C.apply_overrides(C.make_config("stretch-reach", "tiny"), ["world.epochs=1"])
+    status = {s: P.stage_status(tiny_run, cfg, s)[0] for s in C.STAGES}
+    assert status == {"collect": "done", "train-vae": "done", "analyze": "done", "train-world": "stale",
+                      "evaluate": "done", "report": "stale"}

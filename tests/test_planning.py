@@ -1,0 +1,134 @@
+"""CEM planner: optimum of a linear-quadratic problem, real-time budget, warm start, policy."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mqvae_jax import planning as P
+
+A_LQ = np.array([[1.0, 0.1], [0.0, 1.0]])
+B_LQ = np.array([[0.0, 0.5], [0.5, 0.0]])
+RHO = 0.1
+S0 = np.array([0.6, -0.4])
+
+
+def lq_step(s, a):
+    """A non-learned pure model: x' = A x + B a, r = -(|x|^2 + rho |a|^2)."""
+    return jnp.asarray(A_LQ, jnp.float32) @ s + jnp.asarray(B_LQ, jnp.float32) @ a, -(s @ s + RHO * a @ a)
+
+
+def lq_optimum(H):
+    """Exact minimiser of sum_h |s_h|^2 + rho |a_h|^2 over the stacked actions (least squares)."""
+    S = [np.zeros((2, 2 * H)) for _ in range(H)]
+    c = [S0.copy()] + [None] * (H - 1)
+    for h in range(1, H):
+        c[h] = A_LQ @ c[h - 1]
+        S[h] = A_LQ @ S[h - 1]
+        S[h][:, 2 * (h - 1):2 * h] += B_LQ
+    M = sum(Sh.T @ Sh for Sh in S) + RHO * np.eye(2 * H)
+    v = sum(Sh.T @ ch for Sh, ch in zip(S, c))
+    a = np.linalg.solve(M, -v)
+    return a.reshape(H, 2), float(sum(ch @ ch for ch in c) + v @ a)  # J* = sum c^T c + v^T a*
+
+
+def test_cem_reaches_lq_optimum():
+    H = 4
+    a_opt, cost_opt = lq_optimum(H)
+    assert np.all(np.abs(a_opt) < 1.0)  # interior optimum: clipping does not change it
+    cfg = P.CEMConfig(horizon=H, max_iterations=25, num_candidates=1000, elite_ratio=0.02)
+    state = P.plan(cfg, lq_step, S0, key=0)
+    sol = np.asarray(P.solution(cfg, state))
+    assert np.abs(sol - a_opt).max() < 0.02
+    assert -float(state.best_score) == pytest.approx(cost_opt, abs=1e-3)
+    # The proposal has concentrated around the optimum too.
+    assert np.abs(np.asarray(state.mean) - a_opt).max() < 0.05
+    assert float(jnp.max(state.std)) < 0.05
+
+
+def test_candidates_respect_bounds_and_elite_count():
+    cfg = P.CEMConfig(horizon=3, max_iterations=1, num_candidates=150, elite_ratio=0.01,
+                      action_low=(-0.5, 0.0), action_high=(0.5, 2.0), init_std=5.0)
+    assert cfg.num_elites == math.ceil(0.01 * 150) == 2
+    st = P.init_state(cfg, 1)
+    cand = P.sample(cfg, st, jax.random.PRNGKey(0))
+    assert cand.shape == (150, 3, 2)
+    assert float(cand[..., 0].min()) >= -0.5 and float(cand[..., 0].max()) <= 0.5
+    assert float(cand[..., 1].min()) >= 0.0 and float(cand[..., 1].max()) <= 2.0
+    scores = jnp.arange(150.0).at[3].set(jnp.nan).at[7].set(jnp.inf)
+    new = P.update(cfg, st, cand, scores)
+    elites = cand[jnp.array([149, 148])]
+    np.testing.assert_allclose(new.mean, 0.4 * st.mean + 0.6 * elites.mean(0), rtol=1e-6)
+    np.testing.assert_allclose(new.std, 0.4 * st.std + 0.6 * elites.std(0), rtol=1e-6)
+    np.testing.assert_array_equal(new.best_seq, cand[149])
+    assert float(new.best_score) == 149.0
+    with pytest.raises(ValueError, match="elite_ratio"):
+        P.CEMConfig(elite_ratio=0.0)
+    with pytest.raises(ValueError, match="action_low"):
+        P.CEMConfig(action_low=1.0, action_high=1.0)
+
+
+def test_warm_start_shifts_solution_by_one_step():
+    cfg = P.CEMConfig(horizon=3, max_iterations=1, num_candidates=8, elite_ratio=0.25, action_dim=1)
+    st = P.init_state(cfg, 0).replace(mean=jnp.array([[0.1], [0.2], [0.3]]),
+                                      best_seq=jnp.array([[0.5], [0.6], [0.7]]),
+                                      best_score=jnp.asarray(1.0), std=jnp.full((3, 1), 0.01))
+    w = P.warm_start(cfg, st)
+    np.testing.assert_allclose(w.mean[:, 0], [0.2, 0.3, 0.0])
+    np.testing.assert_allclose(w.best_seq[:, 0], [0.6, 0.7, 0.0])
+    np.testing.assert_allclose(w.std, 0.5)  # back to init_std = range / 4
+    assert float(w.best_score) == -np.inf
+
+
+def test_realtime_driver_stays_within_budget_plus_one_iteration():
+    cfg = P.CEMConfig(horizon=4, max_iterations=30, num_candidates=20_000, elite_ratio=0.01)
+    rt = P.RealtimeCEM(lq_step, cfg, budget_s=1e-6)
+    a, info = rt.act(S0)
+    assert a.shape == (2,) and np.all(np.abs(a) <= 1.0)
+    assert info["iterations"] == 1 == len(info["iteration_s"])  # always at least one iteration
+    assert info["compile_s"] > 0
+    per_iter = float(np.median(info["iteration_s"]))
+    for budget in (3.5 * per_iter, 8.0 * per_iter):
+        rt = P.RealtimeCEM(lq_step, cfg, budget_s=budget)
+        for _ in range(3):
+            a, info = rt.act(S0)
+            n = info["iterations"]
+            assert 1 <= n <= cfg.max_iterations and n == len(info["iteration_s"])
+            # Overrun is bounded by the last iteration (plus the final host copy it reports).
+            assert info["elapsed_s"] <= budget + max(info["iteration_s"]) + info["copy_s"] + 2e-3
+            if n < cfg.max_iterations:  # it stopped early only because the next one would not fit
+                assert info["elapsed_s"] + 0.5 * min(info["iteration_s"]) > 0.5 * budget
+    rt = P.RealtimeCEM(lq_step, cfg.__class__(**{**cfg.__dict__, "max_iterations": 3}), budget_s=60.0)
+    _, info = rt.act(S0)
+    assert info["iterations"] == 3 and info["compile_s"] > 0
+    _, info = rt.act(S0)
+    assert info["iterations"] == 3 and info["compile_s"] == 0.0
+
+
+def test_latent_policy_plans_on_masked_encoder_mean():
+    from mqvae_jax import world_model as W
+    from mqvae_jax.networks import VAE
+    from mqvae_jax.policy import LatentCEMPolicy
+
+    vae = VAE(latent_dim=6, vec_dim=2)
+    img = np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)
+    vec = np.array([0.3, -0.1], np.float32)
+    # Only the encoder's parameters are needed (init of the full VAE compiles the decoder too).
+    enc_params = jax.jit(lambda k: vae.init(k, jnp.zeros((1, 64, 64, 3)), jnp.zeros((1, 2)), method=vae.encode))(
+        jax.random.PRNGKey(0))
+    params = enc_params
+    mask = np.array([True, False, True, False, False, True])
+    wm = W.init_world_model(3, 2, W.WorldModelConfig.experiment(), jax.random.PRNGKey(2), mask=mask)
+    cfg = P.CEMConfig.stretch_reach(num_candidates=64, max_iterations=2)
+    pol = LatentCEMPolicy(vae, params, mask, wm, cfg, budget_s=5.0, cpu_constrained=True)
+    s = pol.encode(img, vec)
+    # Reference through the decoder-free path only; the policy must match its masked mean.
+    full = jax.jit(lambda p, x, v: vae.apply(p, x, v, method=vae.encode)[0][0])(
+        params, jnp.asarray(img, jnp.float32)[None] / 255.0, vec[None])
+    np.testing.assert_allclose(s, full[mask], rtol=1e-5, atol=1e-6)
+    a, info = pol(img, vec)
+    assert a.shape == (2,) and info["iterations"] == 2 and "encode_s" in info
+    with pytest.raises(ValueError, match="mask"):
+        LatentCEMPolicy(vae, params, None, wm, cfg, budget_s=1.0)

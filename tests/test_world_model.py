@@ -1,0 +1,146 @@
+"""World model: NLL training, masking, fused rollout, persistence."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mqvae_jax import planning
+from mqvae_jax import world_model as W
+
+
+def _linear_system(n, s_dim=4, a_dim=2, seed=0, noise=0.05):
+    rng = np.random.default_rng(seed)
+    A = 0.9 * np.eye(s_dim) + 0.05 * rng.normal(size=(s_dim, s_dim))
+    B = 0.3 * rng.normal(size=(a_dim, s_dim))
+    s = rng.normal(size=(n, s_dim))
+    a = rng.uniform(-1, 1, (n, a_dim))
+    s_next = s @ A + a @ B + noise * rng.normal(size=(n, s_dim))
+    r = -(s ** 2).sum(1) - 0.1 * (a ** 2).sum(1) + noise * rng.normal(size=n)
+    return W.latent_transitions(s, s_next, a, r)
+
+
+def test_nll_falls_on_synthetic_linear_system():
+    train, val = _linear_system(2048, seed=0), _linear_system(512, seed=1)
+    cfg = W.WorldModelConfig(dyn_hidden=(16, 16), rew_hidden=(16, 8), epochs=12, batch_size=128, seed=0)
+    before = W.nll(W.init_world_model(4, 2, cfg, jax.random.PRNGKey(cfg.seed)), val)
+    wm, hist = W.train_world_model(train, val, cfg, progress=False)
+    after = W.nll(wm, val)
+    assert len(hist["val_dyn"]) == cfg.epochs and len(hist["train_rew"]) == cfg.epochs
+    # The dynamics NLL (4 dims, noise std 0.05) must fall by a wide margin, not by noise.
+    assert float(after["dyn"].mean()) < float(before["dyn"].mean()) - 3.0
+    assert float(after["rew"].mean()) < float(before["rew"].mean()) - 1.0
+    assert hist["val_dyn"][-1] < hist["val_dyn"][0]
+    # Same seed -> same numbers.
+    wm2, hist2 = W.train_world_model(train, val, cfg, progress=False)
+    np.testing.assert_allclose(hist2["val_dyn"], hist["val_dyn"], rtol=1e-6)
+
+
+def _expected_params(in_dim, hidden, out_dim):
+    sizes = [in_dim, *hidden]
+    n = sum(sizes[i] * sizes[i + 1] + 3 * sizes[i + 1] for i in range(len(hidden)))  # W, b, LN scale+bias
+    return n + 2 * (hidden[-1] * out_dim + out_dim)  # mean and log-std heads
+
+
+def test_masking_shrinks_model_inputs_and_outputs():
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(64, 50)).astype(np.float32)
+    mask = np.zeros(50, bool)
+    mask[[1, 4, 9, 16, 25, 36, 41, 49]] = True
+    full = W.latent_transitions(z, z, rng.normal(size=(64, 2)), rng.normal(size=64))
+    masked = W.latent_transitions(z, z, rng.normal(size=(64, 2)), rng.normal(size=64), mask=mask)
+    assert full["s"].shape == (64, 50) and masked["s"].shape == (64, 8)
+    np.testing.assert_array_equal(masked["s"], z[:, mask])
+    cfg = W.WorldModelConfig.simulation()
+    wm_full = W.init_world_model(50, 2, cfg, jax.random.PRNGKey(0))
+    wm_mask = W.init_world_model(8, 2, cfg, jax.random.PRNGKey(0), mask=mask)
+    pf, pm = W.param_count(wm_full), W.param_count(wm_mask)
+    assert pf["dynamics"] == _expected_params(52, (50, 50), 50)
+    assert pm["dynamics"] == _expected_params(10, (50, 50), 8)
+    assert pm["reward"] == _expected_params(10, (20, 10), 1)
+    assert pm["total"] < pf["total"] and pm["reward"] < pf["reward"]
+    lf, lm = W.layer_sizes(wm_full), W.layer_sizes(wm_mask)
+    assert lf["dynamics"]["layers"][0] == (52, 50) and lm["dynamics"]["layers"][0] == (10, 50)
+    assert lf["dynamics"]["layers"][-1] == (50, 100) and lm["dynamics"]["layers"][-1] == (50, 16)
+    assert lm["total_io"] < lf["total_io"]
+    with pytest.raises(ValueError, match="mask"):
+        W.latent_transitions(z, z, rng.normal(size=(64, 2)), rng.normal(size=64), mask=np.ones(49, bool))
+
+
+@pytest.mark.parametrize("predict_delta", [False, True])
+def test_fused_score_equals_step_by_step_rollout(predict_delta):
+    cfg = W.WorldModelConfig(dyn_hidden=(12, 9), rew_hidden=(7, 5), predict_delta=predict_delta)
+    wm = W.init_world_model(6, 2, cfg, jax.random.PRNGKey(3))
+    # Random LayerNorm affine parameters so the check does not pass by symmetry.
+    leaves, tdef = jax.tree.flatten(wm)
+    rng = np.random.default_rng(4)
+    wm = jax.tree.unflatten(tdef, [x + 0.3 * rng.normal(size=x.shape).astype(np.float32) for x in leaves])
+    s0 = jax.random.normal(jax.random.PRNGKey(5), (6,))
+    acts = jax.random.uniform(jax.random.PRNGKey(6), (9, 4, 2), minval=-1, maxval=1)
+    f = W.model_fn(wm, fuse="no")
+    ref = jnp.stack([W.open_loop(wm, s0, a)[1].sum() for a in acts])
+    generic = jax.jit(planning.rollout_scores)(jax.tree_util.Partial(lambda s, a: f(s, a)), s0, acts)
+    for fuse in ("yes", "no"):
+        score = jax.jit(lambda m, s, a: m.score(s, a))(W.model_fn(wm, fuse=fuse), s0, acts)
+        np.testing.assert_allclose(score, ref, rtol=1e-4, atol=1e-4)
+    # The planner's layout ([H, A, K]) in both hidden layouts, in blocks that need padding.
+    hak = jnp.transpose(acts, (1, 2, 0))
+    for kw in (dict(layout="kf", chunk=4, fuse="yes"), dict(layout="fk", chunk=0, fuse="no")):
+        score = jax.jit(lambda m, s, a: m.score_hak(s, a))(W.model_fn(wm, **kw), s0, hak)
+        np.testing.assert_allclose(score, ref, rtol=1e-4, atol=1e-4, err_msg=str(kw))
+    np.testing.assert_allclose(generic, ref, rtol=1e-4, atol=1e-4)
+    # The hand-written forward used for planning equals the flax module's means.
+    s, a = jax.random.normal(jax.random.PRNGKey(7), (3, 6)), acts[0, :3]
+    mine = jax.jit(lambda m, s, a: m(s, a))(f, s, a)
+    flax_means = jax.jit(lambda m, s, a: (m.dynamics(s, a)[0], m.reward(s, a)[0]))(wm, s, a)
+    np.testing.assert_allclose(mine[0], flax_means[0], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(mine[1], flax_means[1], rtol=1e-5, atol=1e-5)
+    states, rewards = W.open_loop(wm, s0, acts[0])
+    assert states.shape == (5, 6) and rewards.shape == (4,)
+    np.testing.assert_allclose(states[0], s0)
+
+
+def test_new_weights_do_not_recompile_the_planner():
+    cfg = W.WorldModelConfig(dyn_hidden=(5,), rew_hidden=(4,))
+    ccfg = planning.CEMConfig(horizon=2, max_iterations=2, num_candidates=16, elite_ratio=0.25)
+    st = planning.init_state(ccfg, 0)
+    planning.iterate(ccfg, W.model_fn(W.init_world_model(3, 2, cfg, jax.random.PRNGKey(0))), st, jnp.zeros(3))
+    n = planning._iterate_jit._cache_size()
+    planning.iterate(ccfg, W.model_fn(W.init_world_model(3, 2, cfg, jax.random.PRNGKey(1))), st, jnp.ones(3))
+    assert planning._iterate_jit._cache_size() == n
+
+
+def test_save_load_roundtrip_and_clear_errors(tmp_path):
+    mask = np.array([True, False, True, True, False])
+    wm = W.init_world_model(3, 2, W.WorldModelConfig.experiment(), jax.random.PRNGKey(0), mask=mask)
+    path = tmp_path / "wm.npz"
+    W.save_world_model(path, wm)
+    back = W.load_world_model(path)
+    assert back.mask == wm.mask and back.dyn_hidden == (10, 10) and back.latent_dim == 5
+    for x, y in zip(jax.tree.leaves(wm), jax.tree.leaves(back)):
+        np.testing.assert_array_equal(x, y)
+    with pytest.raises(W.WorldModelError, match="state_dim"):
+        W.load_world_model(path, expect_state_dim=4)
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(path.read_bytes()[:200])
+    with pytest.raises(W.WorldModelError, match="corrupt"):
+        W.load_world_model(bad)
+    with pytest.raises(W.WorldModelError, match="no such"):
+        W.load_world_model(tmp_path / "missing.npz")
+
+
+def test_unmask_latent_fills_dropped_dims():
+    mask = np.array([False, True, False, True])
+    s = jnp.array([[1.0, 2.0], [3.0, 4.0]])
+    np.testing.assert_array_equal(W.unmask_latent(s, mask), [[0, 1, 0, 2], [0, 3, 0, 4]])
+    np.testing.assert_array_equal(W.unmask_latent(s, mask, fill=jnp.full(4, 9.0)), [[9, 1, 9, 2], [9, 3, 9, 4]])
+    with pytest.raises(ValueError, match="mask keeps"):
+        W.unmask_latent(jnp.ones((2, 3)), mask)
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="dyn_lr"):
+        W.WorldModelConfig(dyn_lr=0.0)
+    with pytest.raises(ValueError, match="rew_hidden"):
+        W.WorldModelConfig(rew_hidden=())
+    assert W.WorldModelConfig.experiment().dyn_hidden == (10, 10)
