@@ -486,9 +486,11 @@ def write_report(root, out_dir, cfg, progress: bool = True) -> dict:
         md.append(f"Real-time CEM: K = {cfg.evaluate.num_candidates:,}, H = {cfg.evaluate.horizon}, at most "
                   f"{cfg.evaluate.max_iterations} iterations, budget {ev['budget_s']} s per step "
                   f"(paper {paper['budget_s']} s). Planning mode: **{ev['mode']}**"
-                  + (" — on the CPU although an accelerator is present, as in the paper." if cfg.evaluate.cpu_constrained
-                     else " — an accelerator may finish every iteration within the budget, unlike the paper's CPU; "
-                          "`--set evaluate.cpu_constrained=true` plans on the CPU.") + "\n")
+                  + (" — planning on the host CPU even if an accelerator is present, as in the paper."
+                     if cfg.evaluate.cpu_constrained else
+                     " — planning on this machine's CPU, as in the paper." if ev.get("backend") == "cpu" else
+                     " — an accelerator may finish every iteration within the budget, unlike the paper's CPU; "
+                     "`--set evaluate.cpu_constrained=true` plans on the host CPU.") + "\n")
         episodes = {}
         for n, s in ev["combos"].items():
             rec = _read(root / "evaluate" / n / "episodes.json")
