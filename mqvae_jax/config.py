@@ -396,16 +396,10 @@ def load_config(path) -> RunConfig:
 
 def save_config(cfg: RunConfig, path, **extra) -> None:
     """Write the resolved config as JSON (with ``extra`` top-level fields such as overrides)."""
-    import os
-    import tempfile
+    from mqvae_jax.data import atomic_write_text
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     payload = {**extra, "config": to_dict(cfg), "stage_hashes": {s: stage_hash(cfg, s) for s in STAGES}}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".config.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(payload, f, indent=2, sort_keys=True)
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(payload, indent=2, sort_keys=True))
 
 
 # --------------------------------------------------------------------------- overrides

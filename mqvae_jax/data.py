@@ -88,17 +88,32 @@ def validate_split(arrays: Mapping[str, np.ndarray], name: str = "split", img_sh
     return out
 
 
-def _atomic_write(path: Path, write_fn):
+def atomic_write(path, write_fn) -> None:
+    """Write ``path`` through ``write_fn(tmp_path)`` into a temporary file beside it, then
+    rename: a killed writer leaves the old file (or none), never a partial one. The one
+    atomic-write helper of the project (datasets, configs, metrics, world models)."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     try:
         write_fn(tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def atomic_write_text(path, text: str) -> None:
+    """:func:`atomic_write` for a text file."""
+    def write(tmp):
+        with open(tmp, "w") as f:
+            f.write(text)
+
+    atomic_write(path, write)
 
 
 def save_split(path, arrays: Mapping[str, np.ndarray]) -> None:
@@ -110,7 +125,7 @@ def save_split(path, arrays: Mapping[str, np.ndarray]) -> None:
         with open(tmp, "wb") as f:
             np.savez(f, **data)
 
-    _atomic_write(path, write)
+    atomic_write(path, write)
 
 
 def load_split(path, img_shape=(64, 64, 3)) -> dict:
@@ -133,7 +148,7 @@ def save_meta(folder, meta: Mapping) -> None:
         with open(tmp, "w") as f:
             json.dump(dict(meta), f, indent=2, sort_keys=True, default=str)
 
-    _atomic_write(folder / "meta.json", write)
+    atomic_write(folder / "meta.json", write)
 
 
 def load_meta(folder) -> dict:

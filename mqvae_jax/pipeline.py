@@ -33,13 +33,13 @@ import os
 import platform
 import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from mqvae_jax.data import atomic_write_text
 from mqvae_jax.config import (
     PRESET_NAMES,
     STAGES,
@@ -167,11 +167,7 @@ def _fingerprint(config_hash: str, inputs: Mapping, outputs: Mapping) -> str:
 
 
 def _write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True, default=_json_default)
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default))
 
 
 def _json_default(o):

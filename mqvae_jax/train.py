@@ -59,7 +59,6 @@ import math
 import os
 import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, NamedTuple, Sequence
@@ -71,6 +70,7 @@ import numpy as np
 import optax
 
 from mqvae_jax import data as data_lib
+from mqvae_jax.data import atomic_write_text
 from mqvae_jax.distributions import (
     continuous_bernoulli_log_prob,
     continuous_bernoulli_mean,
@@ -535,19 +535,6 @@ def seed_inputs(progs: Programs, num_seeds: int):
 
 
 # ---------------------------------------------------------------------------- helpers
-def _atomic_write_text(path: Path, text: str):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _dumps(obj) -> str:
@@ -661,7 +648,7 @@ def _save_median(out_dir: Path, params_host, model_meta: Mapping):
     with ocp.StandardCheckpointer() as ckptr:
         ckptr.save((mdir / "params").absolute(), params_host, force=True)
         ckptr.wait_until_finished()
-    _atomic_write_text(mdir / "model.json", _dumps(dict(model_meta)))
+    atomic_write_text(mdir / "model.json", _dumps(dict(model_meta)))
 
 
 # -------------------------------------------------------------------------- train_vae
@@ -758,7 +745,7 @@ def train_vae(dataset_dir, out_dir, qvae_config: QVAEConfig, train_config: Train
             if d.exists():
                 shutil.rmtree(d)
     if is_main:
-        _atomic_write_text(config_path, _dumps(resolved))
+        atomic_write_text(config_path, _dumps(resolved))
 
     progs = build_programs(qc, tc, vec_dim=vec_dim, img_shape=img_shape, n_train=n_train, n_val=n_val,
                            devices=devices)
@@ -783,7 +770,7 @@ def train_vae(dataset_dir, out_dir, qvae_config: QVAEConfig, train_config: Train
             state = state.replace(alive=_put(np.arange(S_pad) < S, progs.seed_sharding) & state.alive)
         rows = [r for r in _read_metrics(metrics_path) if r.get("epoch", 0) <= start_epoch]
         if is_main:
-            _atomic_write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
+            atomic_write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
     else:
         state = progs.init(seed_idx, active)
         if is_main and metrics_path.exists():
@@ -907,7 +894,7 @@ def train_vae(dataset_dir, out_dir, qvae_config: QVAEConfig, train_config: Train
     else:
         print(f"[train-vae] every seed diverged; no median model saved in {out_dir}", file=sys.stderr)
     if is_main:
-        _atomic_write_text(out_dir / "summary.json", _dumps(summary))
+        atomic_write_text(out_dir / "summary.json", _dumps(summary))
     mngr.close()
     return summary
 

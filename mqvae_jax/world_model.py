@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from mqvae_jax.data import atomic_write
 from mqvae_jax.distributions import gaussian_log_prob
 from mqvae_jax.latent import mask_indices
 from mqvae_jax.networks import GaussianMLP, count_params
@@ -708,9 +709,6 @@ def _flatten(tree, prefix) -> dict:
 
 def save_world_model(path, wm: WorldModel) -> None:
     """Write ``wm`` to one ``.npz`` (weights + JSON metadata), atomically."""
-    import os
-    import tempfile
-
     path = Path(path)
     meta = {"format_version": FORMAT_VERSION, "state_dim": wm.state_dim, "action_dim": wm.action_dim,
             "latent_dim": wm.latent_dim, "dyn_hidden": list(wm.dyn_hidden), "rew_hidden": list(wm.rew_hidden),
@@ -718,15 +716,11 @@ def save_world_model(path, wm: WorldModel) -> None:
             "min_log_std": wm.min_log_std, "max_log_std": wm.max_log_std}
     arrays = {**_flatten(wm.dyn_params, "dyn"), **_flatten(wm.rew_params, "rew"),
               "__meta__": np.frombuffer(json.dumps(meta).encode(), np.uint8)}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+
+    atomic_write(path, write)
 
 
 def load_world_model(path, expect_state_dim: int | None = None, expect_action_dim: int | None = None) -> WorldModel:
