@@ -11,7 +11,7 @@ import numpy as np
 from mqvae_jax.latent import mask_indices
 from mqvae_jax.networks import image_to_unit
 from mqvae_jax.planning import CEMConfig, RealtimeCEM
-from mqvae_jax.world_model import WorldModel, model_fn
+from mqvae_jax.world_model import WorldModel, default_rollout_layout, model_fn
 
 
 class LatentCEMPolicy:
@@ -56,8 +56,9 @@ class LatentCEMPolicy:
             return s if idx is None else jnp.take(s, idx)
 
         self._encode = jax.jit(encode)
-        chunk = 1000 if cpu_constrained else None  # the CPU's block size even on a GPU host
-        self.planner = RealtimeCEM(model_fn(wm, fuse=fuse, chunk=chunk), cem_config, budget_s, key=key,
+        # The CPU's rollout layout even on a GPU host.
+        layout, chunk = default_rollout_layout(wm, "cpu") if cpu_constrained else (None, None)
+        self.planner = RealtimeCEM(model_fn(wm, fuse=fuse, layout=layout, chunk=chunk), cem_config, budget_s, key=key,
                                    device=self.device)
 
     def reset(self):

@@ -649,26 +649,41 @@ class WorldModelFn:
         return total + reward_only(s @ w1s + pre_a[-1])
 
 
+def default_rollout_layout(wm: WorldModel, backend: str) -> tuple[str, int]:
+    """``(layout, chunk)`` of the fastest measured rollout for ``wm`` on ``backend``.
+
+    From the quiet 2-core CPU runs of scripts/bench_cem.py (docs/performance.md): ``kf`` in
+    blocks of 2500 candidates for the simulation-size networks (hidden width >= 50; blocks
+    keep a block's activations in cache over the horizon), ``fk`` in one block for the
+    experiment-size ones. On accelerators one block (a block loop only adds launches)."""
+    if backend != "cpu":
+        return "kf", 0
+    wide = max(tuple(wm.dyn_hidden) + tuple(wm.rew_hidden)) >= 50
+    return ("kf", 2500) if wide else ("fk", 0)
+
+
 def model_fn(wm: WorldModel, fuse: str = "auto", unroll: bool = True, tanh: str = "rational",
-             dtype: str = "float32", layout: str = "kf", chunk: int | None = None) -> WorldModelFn:
+             dtype: str = "float32", layout: str | None = None, chunk: int | None = None) -> WorldModelFn:
     """Pure ``(state [S], action [A]) -> (next_state [S], reward [])`` on predicted means, as a
     pytree-callable with batched ``score`` / ``score_hak`` rollouts for :mod:`mqvae_jax.planning`.
     ``tanh`` / ``dtype`` select the tanh implementation and matmul operand dtype of
     ``score_hak`` (``"bfloat16"`` halves operand traffic on GPUs; accumulation stays float32),
-    ``layout`` the hidden-state layout and ``chunk`` the candidate block size (``None``: 1000
-    when the default backend is the CPU, else 0 = one block). See docs/perf/cem.md."""
+    ``layout`` the hidden-state layout and ``chunk`` the candidate block size (``None`` for
+    either: chosen from the quiet 2-core CPU measurements in docs/performance.md -- on the
+    CPU ``kf`` in blocks of 2500 for the simulation-size networks (hidden width >= 50) and
+    ``fk`` in one block for the experiment-size ones; elsewhere ``kf`` in one block)."""
     if fuse not in ("auto", "yes", "no"):
         raise ValueError(f"fuse: must be 'auto', 'yes' or 'no', got {fuse!r}")
     if tanh not in ("rational", "xla"):
         raise ValueError(f"tanh: must be 'rational' or 'xla', got {tanh!r}")
     if dtype not in ("float32", "bfloat16"):
         raise ValueError(f"dtype: must be 'float32' or 'bfloat16', got {dtype!r}")
+    auto_layout, auto_chunk = default_rollout_layout(wm, jax.default_backend())
+    layout = auto_layout if layout is None else layout
     if layout not in ("kf", "fk"):
         raise ValueError(f"layout: must be 'kf' or 'fk', got {layout!r}")
     if chunk is None:
-        # Blocks of 1000 candidates measured fastest on the 2-core CPU (activations stay in
-        # cache over the horizon); on accelerators a sequential block loop only adds launches.
-        chunk = 1000 if jax.default_backend() == "cpu" else 0
+        chunk = auto_chunk if layout == auto_layout else 0
     if chunk < 0:
         raise ValueError(f"chunk: must be >= 0, got {chunk}")
     return WorldModelFn(wm, fuse=fuse, unroll=unroll, tanh=tanh, dtype=dtype, layout=layout, chunk=int(chunk))
