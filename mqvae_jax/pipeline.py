@@ -47,7 +47,6 @@ from mqvae_jax.config import (
     ConfigError,
     RunConfig,
     apply_overrides,
-    from_dict,
     make_config,
     save_config,
     stage_config,
@@ -571,7 +570,7 @@ def _open_loop_predictions(wmod, wm, model, params, test, lat, mask, starts, hor
         return {"pred_start": np.zeros((0,), np.int64)}
     z = lat["test_z_mean"]
     fill = lat["z_fill"]
-    true_img, true_vec, pred_img, pred_vec, pred_rew, true_rew, pred_img_onestep = [], [], [], [], [], [], []
+    true_img, true_vec, pred_img, pred_vec, pred_rew, true_rew = [], [], [], [], [], []
     for i in starts:
         idx = np.arange(i, i + horizon)
         s0 = z[i][mask] if mask is not None else z[i]

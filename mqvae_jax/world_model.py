@@ -27,7 +27,7 @@ import functools
 import json
 import math
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping
 
 import flax.struct as struct
 import jax
@@ -601,7 +601,6 @@ class WorldModelFn:
         b1 = jnp.concatenate([dh[0][1], rh[0][1]])
         w1s, w1a = w1[:S], w1[S:]
         pre_a = jnp.einsum("kha,af->hkf", actions, w1a) + b1  # [H, K, F]
-        H = actions.shape[1]
         fused = self.use_fused()
 
         def heads(pre):
