@@ -58,12 +58,17 @@ class CollectConfig:
 
     ``preset``: the environment's own collection preset (``envs.<task>.collect(preset=...)``:
     ``quick`` or ``paper``); ``sizes``: ``(train, val, test)`` tuple counts replacing the
-    preset's, or empty to keep them; ``seed``: collection seed.
+    preset's, or empty to keep them; ``seed``: collection seed. ``explore_prob``
+    (stretch-reach only): per-step probability of a uniform random action instead of the
+    feedback controller's (our addition to the paper's collector, see
+    ``envs.stretch_reach.collect``; 0 reproduces the paper's; highway's expert has its own
+    N(0, I) action noise, so it must be 0 there).
     """
 
     preset: str = "quick"
     sizes: tuple[int, ...] = ()
     seed: int = 0
+    explore_prob: float = 0.0
 
 
 @dataclasses.dataclass
@@ -223,12 +228,14 @@ def paper_config(task: str) -> RunConfig:
     if task == "stretch-reach":
         return RunConfig(
             task=task, preset="paper", label="paper settings (Tables comp_stretch, net_vae, net_world, learn, param_stretch)",
-            collect=CollectConfig(preset="paper", seed=0),
+            collect=CollectConfig(preset="paper", seed=0, explore_prob=0.3),
             methods=_methods_from_paper(task),
             train=TrainStageConfig(methods=("beta_vae", "qvae"), num_seeds=25, epochs=300, latent_dim=30),
             analyze=AnalyzeConfig(),
+            # ~10k Adam steps (2,983 tuples: 5 batches of 512 per epoch); fewer left the reward
+            # model visibly unconverged in closed loop (docs/stretch_reach.md).
             world=WorldStageConfig(maskings=("masked", "unmasked"), dyn_hidden=(10, 10), rew_hidden=(10, 10),
-                                   epochs=300, horizon=5),
+                                   epochs=2000, horizon=5),
             evaluate=EvalConfig(combos=("beta_vae:unmasked", "qvae:masked", "beta_vae:masked", "qvae:unmasked"),
                                 budget_s=0.56, num_candidates=10000, horizon=5, max_iterations=20,
                                 elite_ratio=0.01, smoothing=0.4, target_heights=(0.2, 0.3, 0.4), trials=10,
@@ -268,9 +275,11 @@ def make_config(task: str, preset: str = "quick") -> RunConfig:
     if preset == "quick":
         cfg.label = "quick: CPU-sized settings (few seeds, epochs and trials), NOT the paper's scale"
         cfg.collect.preset = "quick"
-        # ~200 t-Adam steps per seed: a 10x learning rate makes them count (labelled in the report).
-        t.num_seeds, t.epochs, t.batch_size, t.learning_rate, t.checkpoint_every = 2, 10, 32, 1e-3, 5
-        w.epochs = 500  # the world models are small; 600 tuples give ~1 step per epoch at batch 512
+        # ~370 t-Adam steps per seed: a 10x learning rate makes them count (labelled in the report).
+        t.num_seeds, t.epochs, t.batch_size, t.learning_rate, t.checkpoint_every = 2, 20, 32, 1e-3, 5
+        # 600 tuples are one batch of 512 per epoch: 5k Adam steps (smaller batches left the
+        # reward model too imprecise for the 2 cm success radius, docs/stretch_reach.md).
+        w.epochs = 5000
         e.trials, e.episodes = 1, 3
         if task == "stretch-reach":
             e.combos = ("beta_vae:unmasked", "qvae:masked")
@@ -457,6 +466,10 @@ def validate(cfg: RunConfig) -> RunConfig:
     _require(cfg.preset in PRESET_NAMES, "preset", f"unknown preset {cfg.preset!r}; expected one of {list(PRESET_NAMES)}")
     _require(cfg.seed >= 0, "seed", f"must be >= 0, got {cfg.seed}")
     _require(cfg.collect.seed >= 0, "collect.seed", f"must be >= 0, got {cfg.collect.seed}")
+    _require(0.0 <= cfg.collect.explore_prob <= 1.0, "collect.explore_prob",
+             f"must be in [0, 1], got {cfg.collect.explore_prob}")
+    _require(cfg.task == "stretch-reach" or cfg.collect.explore_prob == 0.0, "collect.explore_prob",
+             "applies to stretch-reach only (highway's expert adds N(0, I) action noise); must be 0")
     _require(cfg.collect.preset in ("quick", "paper"), "collect.preset",
              f"must be quick or paper (the environments' collection presets), got {cfg.collect.preset!r}")
     if cfg.collect.sizes:

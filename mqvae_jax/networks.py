@@ -15,6 +15,13 @@ How the tables are read where they are ambiguous:
   channels (128,64,32,16,8) are read as each layer's *input* channels, mirroring the
   encoder, so the layers map 128->64->32->16->8->3 and the last one (no norm, no
   activation) outputs the continuous-Bernoulli logits of the 64x64x3 image.
+
+``conv_impl`` selects how the (transposed) convolutions are computed, with the same
+parameters either way: ``"xla"`` uses ``nn.Conv`` / ``nn.ConvTranspose``; ``"matmul"`` uses
+:class:`MatmulConv` / :class:`MatmulConvTranspose`, which gather the kernel windows by
+slicing and multiply them with the kernel in one ``dot_general``. Under ``jax.vmap`` over
+per-seed parameters the first become grouped convolutions (slow in cuDNN), the second a
+batched matmul with the seed as its batch dimension.
 """
 
 from __future__ import annotations
@@ -24,6 +31,9 @@ from typing import Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+CONV_IMPLS = ("xla", "matmul")
 
 
 class _DenseBlock(nn.Module):
@@ -37,6 +47,135 @@ class _DenseBlock(nn.Module):
         return nn.swish(x) if self.activation == "swish" else jnp.tanh(x)
 
 
+def _check_conv_impl(conv_impl: str) -> None:
+    if conv_impl not in CONV_IMPLS:
+        raise ValueError(f"conv_impl: must be one of {CONV_IMPLS}, got {conv_impl!r}")
+
+
+def _matmul(x, w):
+    """``x [..., K] @ w [K, N] -> [..., N]``."""
+    return jax.lax.dot_general(x, w, (((x.ndim - 1,), (0,)), ((), ())))
+
+
+def _shifted_windows(x, k: int, stride: int, out_hw: tuple[int, int]):
+    """Kernel windows of ``x [..., Hp, Wp, C]`` (already padded) by strided slicing.
+
+    Returns ``[..., Ho, Wo, k*k*C]``, tap-major (``(i, j, c)``) like ``kernel.reshape(k*k*C, -1)``
+    for a ``[k, k, C, O]`` kernel: ``out[..., p, q, (i, j, c)] = x[..., stride*p + i, stride*q + j, c]``.
+    Pure data movement, so it never becomes a convolution, and its transpose (for the
+    gradient) is a sum of interior-padded copies.
+    """
+    ho, wo = out_hw
+    lead = x.ndim - 3
+    taps = []
+    for i in range(k):
+        for j in range(k):
+            start = (0,) * lead + (i, j, 0)
+            limit = x.shape[:lead] + (i + stride * (ho - 1) + 1, j + stride * (wo - 1) + 1, x.shape[-1])
+            taps.append(jax.lax.slice(x, start, limit, (1,) * lead + (stride, stride, 1)))
+    return jnp.concatenate(taps, axis=-1)
+
+
+def _same_pads(n: int, k: int, stride: int) -> tuple[int, int]:
+    """``(low, high)`` zero padding of a 'SAME' convolution (as ``lax.padtype_to_pads``)."""
+    total = max((-(-n // stride) - 1) * stride + k - n, 0)
+    return total // 2, total - total // 2
+
+
+def conv_same(x, kernel, stride: int):
+    """``nn.Conv(O, (k, k), strides=stride, padding="SAME")`` without bias, as a matmul.
+
+    ``x [..., H, W, C]``, ``kernel [k, k, C, O]`` -> ``[..., ceil(H/s), ceil(W/s), O]``.
+    """
+    k, _, c, o = kernel.shape
+    h, w = x.shape[-3], x.shape[-2]
+    ph, pw = _same_pads(h, k, stride), _same_pads(w, k, stride)
+    xp = jnp.pad(x, [(0, 0)] * (x.ndim - 3) + [ph, pw, (0, 0)])
+    win = _shifted_windows(xp, k, stride, (-(-h // stride), -(-w // stride)))
+    return _matmul(win, kernel.reshape(k * k * c, o))
+
+
+def _transpose_phase_taps(k: int, stride: int) -> tuple[np.ndarray, int]:
+    """Which kernel tap feeds which output phase of a 'SAME' ``lax.conv_transpose``, per axis.
+
+    ``lax.conv_transpose`` (``transpose_kernel=False``: no flip) correlates the kernel with
+    the input dilated by ``stride`` and padded by ``pad_lo`` (``k + s - 2`` in total,
+    ``pad_lo = k - 1`` if ``s > k - 1`` else ``ceil((k + s - 2) / 2)``): k=3, s=2 pads
+    (2, 1), k=4, s=2 pads (2, 2). Output ``o = s*p + r`` then only sees the taps ``t`` with
+    ``r + t - pad_lo`` divisible by ``s``, each reading the undilated input at
+    ``p + d``, ``d = (r + t - pad_lo) / s``. Returns ``(sel [D, s, k], d_min)`` with
+    ``sel[d - d_min, r, t] = 1`` for those pairs (``D`` offsets cover all of them;
+    ``d_min <= 0 <= d_min + D - 1`` since ``0 <= pad_lo <= s + k - 2``).
+    """
+    pad_lo = k - 1 if stride > k - 1 else -(-(k + stride - 2) // 2)
+    pairs = [(r, t, (r + t - pad_lo) // stride) for r in range(stride) for t in range(k)
+             if (r + t - pad_lo) % stride == 0]
+    d_min = min(d for _, _, d in pairs)
+    sel = np.zeros((max(d for _, _, d in pairs) - d_min + 1, stride, k), np.float32)
+    for r, t, d in pairs:
+        sel[d - d_min, r, t] = 1.0
+    return sel, d_min
+
+
+def conv_transpose_same(x, kernel, stride: int):
+    """``nn.ConvTranspose(O, (k, k), strides=stride, padding="SAME")`` without bias, as a matmul.
+
+    ``x [..., H, W, C]``, ``kernel [k, k, C, O]`` -> ``[..., s*H, s*W, O]``.
+
+    Sub-pixel form: instead of multiplying the zeros of the dilated input, every output
+    phase ``(r_h, r_w)`` is a stride-1 correlation of the undilated input with the taps that
+    reach it (:func:`_transpose_phase_taps`). All phases read the same ``D x D`` input
+    windows (D = 2 for k = 3, 3 for k = 4), so they share one window tensor and one matmul
+    with a ``[D*D*C, s*s*O]`` kernel that holds each phase's taps (zeros where a phase has
+    none); the phases are then interleaved into the ``s``-times larger image.
+    """
+    k, _, c, o = kernel.shape
+    sel, d_min = _transpose_phase_taps(k, stride)
+    n_off = sel.shape[0]
+    sel = jnp.asarray(sel, kernel.dtype)
+    # [D, D, C, s, s, O]: phase (rh, rw) weight of the input at offset (dh, dw). HIGHEST so
+    # that selecting taps is exact (and so is its transpose, the kernel gradient) where the
+    # default precision multiplies float32 in TF32/bf16 passes.
+    phase_kernel = jnp.einsum("art,bsu,tuco->abcrso", sel, sel, kernel, precision=jax.lax.Precision.HIGHEST)
+    phase_kernel = phase_kernel.reshape(n_off * n_off * c, stride**2 * o)
+    pad = [(0, 0)] * (x.ndim - 3) + [(-d_min, d_min + n_off - 1)] * 2 + [(0, 0)]
+    h, w = x.shape[-3], x.shape[-2]
+    y = _matmul(_shifted_windows(jnp.pad(x, pad), n_off, 1, (h, w)), phase_kernel)
+    y = y.reshape(y.shape[:-1] + (stride, stride, o))  # [..., H, W, rh, rw, O]
+    y = jnp.swapaxes(y, -4, -3)  # [..., H, rh, W, rw, O]
+    return y.reshape(y.shape[:-5] + (h * stride, w * stride, o))
+
+
+class MatmulConv(nn.Module):
+    """:func:`conv_same` plus bias; parameters (names, shapes, initialisers) as ``nn.Conv``."""
+
+    features: int
+    kernel_size: int
+    stride: int = 2
+
+    @nn.compact
+    def __call__(self, x):
+        k = self.kernel_size
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        return conv_same(x, kernel, self.stride) + bias
+
+
+class MatmulConvTranspose(nn.Module):
+    """:func:`conv_transpose_same` plus bias; parameters as ``nn.ConvTranspose``."""
+
+    features: int
+    kernel_size: int
+    stride: int = 2
+
+    @nn.compact
+    def __call__(self, x):
+        k = self.kernel_size
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        return conv_transpose_same(x, kernel, self.stride) + bias
+
+
 class Encoder(nn.Module):
     """``(img [B,H,W,C] in [0,1], vec [B,Dv]) -> (mean [B,|Z|], log_std [B,|Z|])``."""
 
@@ -45,12 +184,17 @@ class Encoder(nn.Module):
     conv_channels: Sequence[int] = (8, 16, 32, 64, 128)
     vec_units: Sequence[int] = (8, 32, 128)
     joint_units: Sequence[int] = (100, 80, 60)
+    conv_impl: str = "xla"
 
     @nn.compact
     def __call__(self, img, vec):
+        _check_conv_impl(self.conv_impl)
         h = img
-        for k, c in zip(self.conv_kernels, self.conv_channels):
-            h = nn.Conv(c, (k, k), strides=(2, 2), padding="SAME")(h)
+        for i, (k, c) in enumerate(zip(self.conv_kernels, self.conv_channels)):
+            if self.conv_impl == "matmul":
+                h = MatmulConv(c, k, name=f"Conv_{i}")(h)  # nn.Conv's automatic name
+            else:
+                h = nn.Conv(c, (k, k), strides=(2, 2), padding="SAME")(h)
             h = nn.LayerNorm()(h)
             h = nn.swish(h)
         h = h.reshape(h.shape[:-3] + (-1,))
@@ -74,9 +218,11 @@ class Decoder(nn.Module):
     vec_units: Sequence[int] = (128, 32, 8)
     deconv_kernels: Sequence[int] = (3, 3, 3, 3, 4)
     deconv_channels: Sequence[int] = (128, 64, 32, 16, 8)
+    conv_impl: str = "xla"
 
     @nn.compact
     def __call__(self, z):
+        _check_conv_impl(self.conv_impl)
         x = z
         for u in self.joint_units:
             x = _DenseBlock(u)(x)
@@ -95,7 +241,10 @@ class Decoder(nn.Module):
         h = h.reshape(h.shape[:-1] + (h0, w0, self.deconv_channels[0]))
         out_channels = tuple(self.deconv_channels[1:]) + (C,)
         for i, (k, c) in enumerate(zip(self.deconv_kernels, out_channels)):
-            h = nn.ConvTranspose(c, (k, k), strides=(2, 2), padding="SAME")(h)
+            if self.conv_impl == "matmul":
+                h = MatmulConvTranspose(c, k, name=f"ConvTranspose_{i}")(h)  # nn.ConvTranspose's name
+            else:
+                h = nn.ConvTranspose(c, (k, k), strides=(2, 2), padding="SAME")(h)
             if i < n_up - 1:
                 h = nn.LayerNorm()(h)
                 h = nn.swish(h)
@@ -103,15 +252,20 @@ class Decoder(nn.Module):
 
 
 class VAE(nn.Module):
-    """The paper's VAE (Fig. impl_vae). ``vec_dim`` 2 (highway velocity) or 4 (stretch arm)."""
+    """The paper's VAE (Fig. impl_vae). ``vec_dim`` 2 (highway velocity) or 4 (stretch arm).
+
+    ``conv_impl`` (``"xla"`` or ``"matmul"``, see the module docstring) does not change the
+    parameters, so a model trained with one can be applied with the other.
+    """
 
     latent_dim: int = 50
     vec_dim: int = 2
     img_shape: Sequence[int] = (64, 64, 3)
+    conv_impl: str = "xla"
 
     def setup(self):
-        self.encoder = Encoder(latent_dim=self.latent_dim)
-        self.decoder = Decoder(vec_dim=self.vec_dim, img_shape=tuple(self.img_shape))
+        self.encoder = Encoder(latent_dim=self.latent_dim, conv_impl=self.conv_impl)
+        self.decoder = Decoder(vec_dim=self.vec_dim, img_shape=tuple(self.img_shape), conv_impl=self.conv_impl)
 
     def encode(self, img, vec):
         return self.encoder(img, vec)

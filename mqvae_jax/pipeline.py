@@ -356,6 +356,8 @@ def stage_collect(ctx: StageContext) -> dict:
     out = ctx.dir / "dataset"
     c = ctx.cfg.collect
     kw = {"sizes": dict(zip(("train", "val", "test"), (int(n) for n in c.sizes)))} if c.sizes else {}
+    if ctx.cfg.task == "stretch-reach":
+        kw["explore_prob"] = float(c.explore_prob)
     env.collect(out, preset=c.preset, seed=c.seed, progress=ctx.progress, **kw)
     from mqvae_jax.data import load_meta
 

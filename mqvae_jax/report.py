@@ -369,6 +369,12 @@ def write_report(root, out_dir, cfg, progress: bool = True) -> dict:
         sizes = stages["collect"]["summary"].get("sizes") or {}
         md.append("## Dataset\n\n" + _table(["split", "tuples"], [[k, v] for k, v in sizes.items()]) + "\n")
         summary["dataset"] = sizes
+        if cfg.task == "stretch-reach":
+            p_explore = cfg.collect.explore_prob
+            md.append("Collector: the paper's feedback controller + N(0, 0.025²) action noise"
+                      + (f", and in {p_explore:.0%} of the steps a uniform random action instead (`collect.explore_prob`, "
+                         "ours: without it the world model never sees the actions CEM tries; docs/stretch_reach.md)."
+                         if p_explore > 0 else " (the paper's collector, `collect.explore_prob = 0`).") + "\n")
 
     # ---- VAEs: learning curves, reconstructions, sparsity, latent std
     methods = list(cfg.train.methods)

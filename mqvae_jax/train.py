@@ -79,7 +79,7 @@ from mqvae_jax.distributions import (
 )
 from mqvae_jax.latent import ACTIVE_THRESHOLD
 from mqvae_jax.losses import QVAEConfig, mqvae_terms, preset, vae_objective
-from mqvae_jax.networks import VAE, image_to_unit
+from mqvae_jax.networks import CONV_IMPLS, VAE, image_to_unit
 from mqvae_jax.optim import tadam
 
 #: Checked in this order at every step; the first non-finite one is reported as the
@@ -127,6 +127,11 @@ class TrainConfig:
       eval_batch_size: validation batch size (memory only; results do not depend on it
         beyond float summation order).
       max_devices: use at most this many devices for seed sharding (``None``: all).
+      conv_impl: how the VAE computes its convolutions (:data:`mqvae_jax.networks.CONV_IMPLS`):
+        ``"xla"`` (``nn.Conv``) or ``"matmul"`` (window slicing + one matmul, which stays
+        a batched matmul when the seeds are vmapped instead of becoming a grouped
+        convolution; on CPU it is also several times faster for one seed). Same
+        parameters and, up to float rounding, the same numbers.
       plant_nan: ``(seed_index, epoch, step)`` -- fault injection for testing the
         divergence guard: that seed's vector input is set to NaN at that (1-based) epoch
         and (0-based) step. ``None`` in real runs.
@@ -146,6 +151,7 @@ class TrainConfig:
     eps: float = 1e-8
     eval_batch_size: int = 512
     max_devices: int | None = None
+    conv_impl: str = "matmul"
     plant_nan: tuple[int, int, int] | None = None
 
     def __post_init__(self):
@@ -172,6 +178,8 @@ class TrainConfig:
             raise ValueError(f"eps: must be > 0, got {self.eps}")
         if self.max_devices is not None and self.max_devices < 1:
             raise ValueError(f"max_devices: must be >= 1 or None, got {self.max_devices}")
+        if self.conv_impl not in CONV_IMPLS:
+            raise ValueError(f"conv_impl: must be one of {CONV_IMPLS}, got {self.conv_impl!r}")
         if self.plant_nan is not None:
             if len(self.plant_nan) != 3:
                 raise ValueError(f"plant_nan: must be (seed_index, epoch, step), got {self.plant_nan}")
@@ -202,8 +210,11 @@ class TrainConfig:
         return cls(**d)
 
 
-# Fields that may change between a run and its resumption (they do not change numbers).
-_RESUMABLE_FIELDS = ("epochs", "checkpoint_every", "keep_checkpoints", "eval_batch_size", "max_devices")
+# Fields that may change between a run and its resumption (they do not change numbers, or
+# only their float rounding: eval_batch_size, conv_impl). Being here also keeps them out of
+# the run fingerprint, so runs saved before conv_impl existed still resume.
+_RESUMABLE_FIELDS = ("epochs", "checkpoint_every", "keep_checkpoints", "eval_batch_size", "max_devices",
+                     "conv_impl")
 
 
 # ------------------------------------------------------------------------------ state
@@ -267,8 +278,9 @@ def make_optimizer(tc: TrainConfig) -> optax.GradientTransformation:
     return tadam(tc.learning_rate, b1=tc.b1, b2=tc.b2, eps=tc.eps, k_dof=tc.k_dof)
 
 
-def make_model(latent_dim: int, vec_dim: int, img_shape=(64, 64, 3)) -> VAE:
-    return VAE(latent_dim=int(latent_dim), vec_dim=int(vec_dim), img_shape=tuple(int(v) for v in img_shape))
+def make_model(latent_dim: int, vec_dim: int, img_shape=(64, 64, 3), conv_impl: str = "xla") -> VAE:
+    return VAE(latent_dim=int(latent_dim), vec_dim=int(vec_dim), img_shape=tuple(int(v) for v in img_shape),
+               conv_impl=conv_impl)
 
 
 _TRUNC_STD = 0.87962566103423978  # std of a standard normal truncated to [-2, 2] (flax/JAX constant)
@@ -464,10 +476,11 @@ def _numeric_key(tc: TrainConfig) -> tuple:
 
 @functools.lru_cache(maxsize=16)
 def _programs(qvae_config: QVAEConfig, numeric: tuple, latent_dim: int, vec_dim: int, img_shape: tuple,
-              n_train: int, n_val: int, num_seeds: int, eval_bs: int, device_ids: tuple) -> Programs:
+              n_train: int, n_val: int, num_seeds: int, eval_bs: int, device_ids: tuple,
+              conv_impl: str) -> Programs:
     batch_size, lr, base_seed, k_dof, b1, b2, eps, plant_nan = numeric
     tc = TrainConfig(batch_size=batch_size, learning_rate=lr, seed=base_seed, k_dof=k_dof, b1=b1, b2=b2, eps=eps)
-    model = make_model(latent_dim, vec_dim, img_shape)
+    model = make_model(latent_dim, vec_dim, img_shape, conv_impl)
     tx = make_optimizer(tc)
     by_id = {d.id: d for d in jax.devices()}
     devices = [by_id[i] for i in device_ids]
@@ -511,7 +524,7 @@ def build_programs(qvae_config: QVAEConfig, tc: TrainConfig, *, vec_dim: int, im
     devices = devices if devices is not None else select_devices(tc.max_devices)
     eval_bs = min(tc.eval_batch_size, n_val)
     return _programs(qvae_config, _numeric_key(tc), tc.latent_dim, vec_dim, tuple(img_shape), n_train, n_val,
-                     tc.num_seeds, eval_bs, tuple(d.id for d in devices))
+                     tc.num_seeds, eval_bs, tuple(d.id for d in devices), tc.conv_impl)
 
 
 def _put(x, sharding):
@@ -749,7 +762,7 @@ def train_vae(dataset_dir, out_dir, qvae_config: QVAEConfig, train_config: Train
 
     progs = build_programs(qc, tc, vec_dim=vec_dim, img_shape=img_shape, n_train=n_train, n_val=n_val,
                            devices=devices)
-    model = make_model(tc.latent_dim, vec_dim, img_shape)
+    model = make_model(tc.latent_dim, vec_dim, img_shape, tc.conv_impl)
     tx = make_optimizer(tc)
     S, S_pad, steps = tc.num_seeds, progs.num_seeds_padded, progs.steps
     seed_idx, active = seed_inputs(progs, S)

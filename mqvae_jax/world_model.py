@@ -474,12 +474,23 @@ class WorldModelFn:
 
     layout: str = struct.field(pytree_node=False, default="kf")  # hidden states [K, F] or [F, K]
     chunk: int = struct.field(pytree_node=False, default=0)  # candidates per sequential block (0: all)
+    impl: str = struct.field(pytree_node=False, default="xla")  # "xla" | "pallas" (score_hak)
+    block_k: int = struct.field(pytree_node=False, default=64)  # candidates per Pallas program
+    num_warps: int = struct.field(pytree_node=False, default=4)  # Triton warps per Pallas program
 
     def score_hak(self, s0, actions):
         """Same as :meth:`score` with ``actions [H, A, K]`` (candidates minor, the planner's
         internal layout). Hidden states are ``[K, F]`` (``layout="kf"``) or ``[F, K]``;
         ``chunk > 0`` rolls the candidates out in sequential blocks of that many, so each
-        block's activations stay in cache for the whole horizon."""
+        block's activations stay in cache for the whole horizon. ``impl="pallas"`` runs the
+        whole horizon in one kernel instead (:mod:`mqvae_jax.pallas_rollout`; interpreted on
+        the CPU backend); ``layout`` and ``chunk`` do not apply there."""
+        if self.impl == "pallas":
+            from mqvae_jax.pallas_rollout import score_hak_pallas  # imports this module
+
+            fuse = {"auto": None, "yes": True, "no": False}[self.fuse]
+            return score_hak_pallas(self.wm, s0, actions, block_k=self.block_k, num_warps=self.num_warps,
+                                    fuse=fuse, tanh=self.tanh, dtype=self.dtype)
         H, A, K = actions.shape
         if self.chunk and K > self.chunk:
             nc = -(-K // self.chunk)
@@ -662,7 +673,8 @@ def default_rollout_layout(wm: WorldModel, backend: str) -> tuple[str, int]:
 
 
 def model_fn(wm: WorldModel, fuse: str = "auto", unroll: bool = True, tanh: str = "rational",
-             dtype: str = "float32", layout: str | None = None, chunk: int | None = None) -> WorldModelFn:
+             dtype: str = "float32", layout: str | None = None, chunk: int | None = None,
+             impl: str = "xla", block_k: int = 64, num_warps: int = 4) -> WorldModelFn:
     """Pure ``(state [S], action [A]) -> (next_state [S], reward [])`` on predicted means, as a
     pytree-callable with batched ``score`` / ``score_hak`` rollouts for :mod:`mqvae_jax.planning`.
     ``tanh`` / ``dtype`` select the tanh implementation and matmul operand dtype of
@@ -670,11 +682,21 @@ def model_fn(wm: WorldModel, fuse: str = "auto", unroll: bool = True, tanh: str 
     ``layout`` the hidden-state layout and ``chunk`` the candidate block size (``None`` for
     either: chosen from the quiet 2-core CPU measurements in docs/performance.md -- on the
     CPU ``kf`` in blocks of 2500 for the simulation-size networks (hidden width >= 50) and
-    ``fk`` in one block for the experiment-size ones; elsewhere ``kf`` in one block)."""
+    ``fk`` in one block for the experiment-size ones; elsewhere ``kf`` in one block).
+    ``impl="pallas"`` rolls each block of ``block_k`` candidates out over the whole horizon in
+    one Pallas kernel (``num_warps`` Triton warps a block; ``tanh="approx"``, the GPU's
+    ``tanh.approx.f32``, only there; ``fuse="auto"`` then decides at padded widths)."""
     if fuse not in ("auto", "yes", "no"):
         raise ValueError(f"fuse: must be 'auto', 'yes' or 'no', got {fuse!r}")
-    if tanh not in ("rational", "xla"):
-        raise ValueError(f"tanh: must be 'rational' or 'xla', got {tanh!r}")
+    if impl not in ("xla", "pallas"):
+        raise ValueError(f"impl: must be 'xla' or 'pallas', got {impl!r}")
+    tanhs = ("rational", "xla", "approx") if impl == "pallas" else ("rational", "xla")
+    if tanh not in tanhs:
+        raise ValueError(f"tanh: must be one of {tanhs} with impl={impl!r}, got {tanh!r}")
+    if block_k < 16 or block_k & (block_k - 1):
+        raise ValueError(f"block_k: must be a power of two >= 16, got {block_k}")
+    if num_warps < 1 or num_warps & (num_warps - 1):
+        raise ValueError(f"num_warps: must be a power of two >= 1, got {num_warps}")
     if dtype not in ("float32", "bfloat16"):
         raise ValueError(f"dtype: must be 'float32' or 'bfloat16', got {dtype!r}")
     auto_layout, auto_chunk = default_rollout_layout(wm, jax.default_backend())
@@ -685,7 +707,8 @@ def model_fn(wm: WorldModel, fuse: str = "auto", unroll: bool = True, tanh: str 
         chunk = auto_chunk if layout == auto_layout else 0
     if chunk < 0:
         raise ValueError(f"chunk: must be >= 0, got {chunk}")
-    return WorldModelFn(wm, fuse=fuse, unroll=unroll, tanh=tanh, dtype=dtype, layout=layout, chunk=int(chunk))
+    return WorldModelFn(wm, fuse=fuse, unroll=unroll, tanh=tanh, dtype=dtype, layout=layout, chunk=int(chunk),
+                        impl=impl, block_k=int(block_k), num_warps=int(num_warps))
 
 
 # --------------------------------------------------------------------------- size (Table size)

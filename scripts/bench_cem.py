@@ -60,9 +60,21 @@ VARIANTS = {
     "fk_xlatanh": dict(layout="fk", chunk=0, tanh="xla"),
     "kf_bf16": dict(layout="kf", chunk=0, dtype="bfloat16"),
     "fk_bf16": dict(layout="fk", chunk=0, dtype="bfloat16"),
+    # one Pallas kernel per iteration for the whole horizon (mqvae_jax/pallas_rollout.py)
+    "pallas": dict(impl="pallas"),  # 64 candidates / program, 4 warps, rational tanh
+    "pallas_b32": dict(impl="pallas", block_k=32),
+    "pallas_b32_w2": dict(impl="pallas", block_k=32, num_warps=2),
+    "pallas_b16_w1": dict(impl="pallas", block_k=16, num_warps=1),
+    "pallas_b128": dict(impl="pallas", block_k=128),
+    "pallas_b128_w8": dict(impl="pallas", block_k=128, num_warps=8),
+    "pallas_xlatanh": dict(impl="pallas", tanh="xla"),
+    "pallas_approx": dict(impl="pallas", tanh="approx"),  # PTX tanh.approx.f32 (GPU only)
+    "pallas_bf16": dict(impl="pallas", dtype="bfloat16"),
+    "pallas_nofuse": dict(impl="pallas", fuse="no"),
 }
 DEFAULT_VARIANTS = "base,kf,fk,kf_c500,kf_c1000,kf_c2500,fk_c1000,kf_c1000_nofuse,kf_c1000_xlatanh"
-GPU_VARIANTS = "base,kf,fk,kf_xlatanh,fk_xlatanh,kf_bf16,fk_bf16,kf_c2500"
+GPU_VARIANTS = ("base,kf,fk,kf_xlatanh,fk_xlatanh,kf_bf16,fk_bf16,kf_c2500,pallas,pallas_b32,pallas_b32_w2,"
+                "pallas_b16_w1,pallas_b128,pallas_b128_w8,pallas_xlatanh,pallas_approx,pallas_bf16,pallas_nofuse")
 
 
 def nominal_flops(S, dyn, rew, K, H, iters):
@@ -263,11 +275,16 @@ def main(argv=None):
         first = jax.jit(lambda st: P.solution(cfg, st)[0])
         for v in variants:
             model = base_model if VARIANTS[v] is None else W.model_fn(wm, **VARIANTS[v])
-            err = float(np.max(np.abs(np.asarray(score(model, check)) - ref_scores)))
             state = P.init_state(cfg, 0)
-            t = time.perf_counter()
-            jax.device_get(first(P.plan(cfg, model, s0, state, iters)))
-            compile_s = time.perf_counter() - t
+            try:  # a variant that does not compile on this backend is reported, not fatal
+                err = float(np.max(np.abs(np.asarray(score(model, check)) - ref_scores)))
+                t = time.perf_counter()
+                jax.device_get(first(P.plan(cfg, model, s0, state, iters)))
+                compile_s = time.perf_counter() - t
+            except Exception as e:  # noqa: BLE001
+                res["jax"][v] = {"error": f"{type(e).__name__}: {str(e)[:400]}"}
+                print(f"  {name:6s} {v:11s} FAILED: {res['jax'][v]['error']}", flush=True)
+                continue
             ts = []
             for _ in range(args.repeats):
                 t = time.perf_counter()
@@ -278,7 +295,7 @@ def main(argv=None):
                              "max_abs_score_err_vs_base": err, "first_call_s": compile_s}
             print(f"  {name:6s} {v:11s} plan {med * 1e3:8.2f} ms (min {min(ts) * 1e3:.2f})  "
                   f"{flops / med / 1e9:7.1f} GFLOP/s  score err {err:.1e}", flush=True)
-        best = min(res["jax"], key=lambda v: res["jax"][v]["median_s"])
+        best = min((v for v in res["jax"] if "median_s" in res["jax"][v]), key=lambda v: res["jax"][v]["median_s"])
         res["best_variant"] = best
         model = base_model if VARIANTS[best] is None else W.model_fn(wm, **VARIANTS[best])
         res["realtime_iterations"] = {}

@@ -17,6 +17,7 @@ JSONL, checkpoints, median model) on a synthetic dataset of ``--samples`` tuples
 
     python scripts/bench_train.py --out results.json                     # defaults: GPU scale
     python scripts/bench_train.py --out r.json --samples 512 --seeds 4   # small CPU run
+    python scripts/bench_train.py --out x.json --conv-impl xla           # nn.Conv convolutions
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ import numpy as np
 
 from mqvae_jax import train
 from mqvae_jax.losses import preset
+from mqvae_jax.networks import CONV_IMPLS
 
 PAPER = {"seeds": 25, "samples": 52365, "val": 971, "epochs": 100, "batch": 256}
 
@@ -63,6 +65,9 @@ def main(argv=None) -> int:
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--latent-dim", type=int, default=50)
     p.add_argument("--method", default="qvae", choices=["vae", "beta_vae", "qvae"])
+    p.add_argument("--conv-impl", default=train.TrainConfig.conv_impl, choices=list(CONV_IMPLS),
+                   help="VAE convolutions: nn.Conv (xla) or window slicing + matmul (matmul); "
+                        "default: TrainConfig's")
     p.add_argument("--skip-sequential", action="store_true", help="skip the S-seeds-one-after-another run")
     p.add_argument("--end-to-end", action="store_true", help="also time train_vae on a synthetic dataset")
     p.add_argument("--e2e-epochs", type=int, default=3)
@@ -81,11 +86,11 @@ def main(argv=None) -> int:
     }
     steps = a.samples // a.batch_size
     print(f"device: {res['device']}; {a.samples} samples, {steps} steps/epoch, batch {a.batch_size}, "
-          f"|Z|={a.latent_dim}, {a.seeds} seeds", flush=True)
+          f"|Z|={a.latent_dim}, {a.seeds} seeds, conv_impl {a.conv_impl}", flush=True)
 
     def layout(num_seeds, devices=None):
         tc = train.TrainConfig(batch_size=a.batch_size, num_seeds=num_seeds, latent_dim=a.latent_dim,
-                               eval_batch_size=512)
+                               eval_batch_size=512, conv_impl=a.conv_impl)
         progs = train.build_programs(qc, tc, vec_dim=2, n_train=a.samples, n_val=a.val_samples, devices=devices)
         return tc, progs
 
@@ -176,7 +181,7 @@ def main(argv=None) -> int:
             data.save_dataset(Path(tmp) / "ds", {"train": split(a.samples, 1), "val": split(a.val_samples, 2),
                                                  "test": split(8, 3)}, {"task": "bench"})
             tc = train.TrainConfig(epochs=a.e2e_epochs, batch_size=a.batch_size, num_seeds=a.seeds,
-                                   latent_dim=a.latent_dim, checkpoint_every=1)
+                                   latent_dim=a.latent_dim, checkpoint_every=1, conv_impl=a.conv_impl)
             t0 = time.perf_counter()
             summ = train.train_vae(Path(tmp) / "ds", Path(tmp) / "run", qc, tc, progress=True)
             wall = time.perf_counter() - t0

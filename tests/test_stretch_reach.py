@@ -234,8 +234,10 @@ def test_collect_writes_a_valid_deterministic_dataset(tmp_path):
     from mqvae_jax.data import load_dataset
 
     sizes = {"train": 40, "val": 6, "test": 6}
-    meta = collect(tmp_path / "a", preset="quick", seed=3, progress=False, batch=8, sizes=sizes)
+    # the paper's collector (no exploration), so the reward trend below is the controller's
+    meta = collect(tmp_path / "a", preset="quick", seed=3, progress=False, batch=8, sizes=sizes, explore_prob=0.0)
     splits, meta_read = load_dataset(tmp_path / "a")
+    assert meta_read["collector"]["explore_prob"] == 0.0
     assert meta_read["task"] == "stretch-reach" and meta_read["seed"] == 3 and meta_read["env_version"]
     assert meta_read["sizes"] == sizes and meta["options"]["random_init_prob"] == 0.5
     tr = splits["train"]
@@ -250,8 +252,27 @@ def test_collect_writes_a_valid_deterministic_dataset(tmp_path):
     assert np.all((tr["reward"][ends] >= SUCCESS_REWARD) | (tr["step"][ends] == MAX_STEPS - 1))
     # the noisy controller moves the arm toward the target: reward rises along episodes
     assert np.mean(np.diff(tr["reward"])[same_ep]) > 0
-    collect(tmp_path / "b", preset="quick", seed=3, progress=False, batch=8, sizes=sizes)
+    collect(tmp_path / "b", preset="quick", seed=3, progress=False, batch=8, sizes=sizes, explore_prob=0.0)
     again, _ = load_dataset(tmp_path / "b")
     for k in ("img", "vec", "action", "reward"):
         np.testing.assert_array_equal(again["test"][k], splits["test"][k])
     assert json.loads((tmp_path / "a" / "meta.json").read_text())["preset"] == "quick"
+
+
+def test_exploring_collector_draws_uniform_actions_at_the_given_rate():
+    from envs.stretch_reach.collect import COLLECT_ENV_OPTIONS, make_rollout
+
+    env = StretchReach(**COLLECT_ENV_OPTIONS)
+    traj = jax.device_get(make_rollout(env, noise_std=0.0, explore_prob=0.5)(jax.random.split(jax.random.PRNGKey(0), 16)))
+    valid = np.asarray(traj["valid"])
+    a = np.asarray(traj["action"])[valid]
+    fb = np.asarray(feedback_action(jnp.asarray(np.asarray(traj["vec"])[valid]),
+                                    jnp.asarray(np.stack([np.full(valid.sum(), env.options["target_y"]),
+                                                          np.asarray(traj["target_z"])[valid] + 0.02], 1)),
+                                    v_max=env.options["v_max"]))
+    explored = np.any(np.abs(a - fb) > 1e-5, axis=1)
+    assert 0.35 < explored.mean() < 0.65, explored.mean()
+    # explored actions cover the whole box, not only the controller's saturated corner
+    assert np.all(np.abs(a[explored]).max(0) > 0.9) and np.all(np.abs(a[explored].mean(0)) < 0.2)
+    with pytest.raises(ValueError, match="explore_prob"):
+        collect("/nonexistent", preset="quick", explore_prob=1.5)

@@ -13,7 +13,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -260,8 +259,10 @@ def test_truncated_file_and_bad_configs_are_refused(dataset_dir, tmp_path):
         TC.replace(plant_nan=(9, 1, 0)).validate()
     with pytest.raises(ValueError, match="num_seeds"):
         TC.replace(num_seeds=0).validate()
-    qc, tc = train.apply_overrides(QC, TC, ["beta=20", "latent_dim=30", "q_c=0.99,0.999"])
-    assert qc.beta == 20.0 and tc.latent_dim == 30 and qc.q_c == (0.99, 0.999)
+    with pytest.raises(ValueError, match="conv_impl"):
+        TC.replace(conv_impl="cudnn").validate()
+    qc, tc = train.apply_overrides(QC, TC, ["beta=20", "latent_dim=30", "q_c=0.99,0.999", "conv_impl=xla"])
+    assert qc.beta == 20.0 and tc.latent_dim == 30 and qc.q_c == (0.99, 0.999) and tc.conv_impl == "xla"
     with pytest.raises(ValueError, match="unknown key"):
         train.apply_overrides(QC, TC, ["nope=1"])
 

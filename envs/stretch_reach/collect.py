@@ -1,10 +1,17 @@
 """Dataset collection for stretch-reach (paper appendix "Configurations for experiment").
 
-A feedback controller toward the explicit target point, plus N(0, 0.025^2) action noise, drives
-many episodes at once (``vmap`` over episodes, ``lax.scan`` over the 20 steps, all in one ``jit``).
+A feedback controller toward the explicit target point, plus N(0, 0.025^2) action noise (the
+paper's collector), drives many episodes at once (``vmap`` over episodes, ``lax.scan`` over the 20 steps, all in one ``jit``).
 Tuples ``(x_img, x_arm, a, x'_img, x'_arm, r, done)`` are kept up to each episode's end and written
 with :func:`mqvae_jax.data.save_dataset`. Splits use disjoint episodes (different key streams);
 a split's last episode is cut where the split's tuple count is reached.
+
+Exploration (our addition, ``explore_prob``): at each step, with this probability, the action is
+instead drawn uniformly from [-1, 1]^2. The paper's controller alone saturates toward the target
+almost everywhere (the action is nearly a function of the state), so a world model learnt from it
+cannot tell what other actions do and the CEM exploits its extrapolation: with the true state as
+the latent, a world model on ``explore_prob=0`` data reached no target in 6 trials, on 0.3 all 6
+(docs/stretch_reach.md). ``explore_prob=0`` reproduces the paper's collector.
 
 Presets (tuples train / val / test): ``paper`` 2,983 / 63 / 107 as in the paper; ``quick`` 600 / 40 / 60.
 
@@ -28,6 +35,7 @@ PRESETS = {
     "paper": {"train": 2983, "val": 63, "test": 107},
 }
 NOISE_STD = 0.025            # paper: epsilon ~ N(0, 0.025^2 I)
+EXPLORE_PROB = 0.3           # ours: per-step probability of a uniform random action
 COLLECT_ENV_OPTIONS = {"random_init_prob": 0.5}  # half the episodes start at home, half anywhere
 SPLIT_INDEX = {"train": 0, "val": 1, "test": 2}
 
@@ -35,16 +43,19 @@ SPLIT_INDEX = {"train": 0, "val": 1, "test": 2}
 _ROLLOUTS: dict = {}  # (options, noise) -> (env, jitted rollout): one compile per process
 
 
-def _cached_rollout(options: dict, noise_std: float):
-    key = (repr(sorted(options.items())), float(noise_std))
+def _cached_rollout(options: dict, noise_std: float, explore_prob: float):
+    key = (repr(sorted(options.items())), float(noise_std), float(explore_prob))
     if key not in _ROLLOUTS:
         env = StretchReach(**options)
-        _ROLLOUTS[key] = (env, make_rollout(env, noise_std))
+        _ROLLOUTS[key] = (env, make_rollout(env, noise_std, explore_prob))
     return _ROLLOUTS[key]
 
 
-def make_rollout(env: StretchReach, noise_std: float = NOISE_STD):
-    """``rollout(keys [B, 2]) -> dict of [B, T, ...]`` arrays plus ``valid`` [B, T] (step before episode end)."""
+def make_rollout(env: StretchReach, noise_std: float = NOISE_STD, explore_prob: float = EXPLORE_PROB):
+    """``rollout(keys [B, 2]) -> dict of [B, T, ...]`` arrays plus ``valid`` [B, T] (step before episode end).
+
+    Each step's action is ``clip(feedback + N(0, noise_std^2))``, or with probability ``explore_prob``
+    a uniform draw from [-1, 1]^2."""
     v_max = env.options["v_max"]
     horizon = env.options["max_steps"]
 
@@ -54,7 +65,10 @@ def make_rollout(env: StretchReach, noise_std: float = NOISE_STD):
 
         def body(carry, k):
             s = carry
-            a = feedback_action(s, v_max=v_max) + noise_std * jax.random.normal(k, (2,))
+            k_noise, k_explore, k_uniform = jax.random.split(k, 3)
+            a = feedback_action(s, v_max=v_max) + noise_std * jax.random.normal(k_noise, (2,))
+            explore = jax.random.uniform(k_explore) < explore_prob
+            a = jnp.where(explore, jax.random.uniform(k_uniform, (2,), minval=-1.0, maxval=1.0), a)
             a = jnp.clip(a, -1.0, 1.0)
             s2 = env.step(s, a)
             out = {"img": s.obs["img"], "vec": s.obs["vec"], "action": a, "next_img": s2.obs["img"],
@@ -97,7 +111,8 @@ def collect_split(rollout, key, n_tuples: int, batch: int, pbar=None) -> tuple[d
 
 
 def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True, batch: int = 64,
-            sizes: dict | None = None, env_options: dict | None = None) -> dict:
+            sizes: dict | None = None, env_options: dict | None = None,
+            explore_prob: float = EXPLORE_PROB) -> dict:
     """Collect a stretch-reach dataset into ``out_dir``; returns the metadata written to ``meta.json``.
 
     Args:
@@ -108,6 +123,7 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
       batch: episodes simulated at once.
       sizes: optional override of the split sizes ``{"train": n, "val": n, "test": n}``.
       env_options: extra :class:`StretchReach` options (default: half the episodes start at random).
+      explore_prob: per-step probability of a uniform random action (0: the paper's collector).
     """
     from mqvae_jax.data import save_dataset
 
@@ -115,13 +131,15 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
         raise ValueError(f"preset: must be one of {sorted(PRESETS)}, got {preset!r}")
     if batch < 1:
         raise ValueError(f"batch: must be >= 1, got {batch}")
+    if not 0.0 <= explore_prob <= 1.0:
+        raise ValueError(f"explore_prob: must be in [0, 1], got {explore_prob}")
     sizes = dict(PRESETS[preset] if sizes is None else sizes)
     for s in ("train", "val", "test"):
         if int(sizes.get(s, 0)) < 1:
             raise ValueError(f"sizes[{s!r}]: must be a positive tuple count, got {sizes.get(s)}")
     opts = {**COLLECT_ENV_OPTIONS, **(env_options or {})}
     t0 = time.time()
-    env, rollout = _cached_rollout(opts, NOISE_STD)
+    env, rollout = _cached_rollout(opts, NOISE_STD, explore_prob)
     key = jax.random.PRNGKey(seed)
     pbar = None
     if progress:
@@ -142,7 +160,7 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
         "task": "stretch-reach", "preset": preset, "seed": int(seed), "env_version": ENV_VERSION,
         "options": {k: list(v) if isinstance(v, tuple) else v for k, v in env.options.items()},
         "collector": {"controller": "feedback_action", "gain": FEEDBACK_GAIN, "damping": FEEDBACK_DAMPING,
-                      "noise_std": NOISE_STD, "batch": int(batch)},
+                      "noise_std": NOISE_STD, "explore_prob": float(explore_prob), "batch": int(batch)},
         "episodes": episodes, "success_rate": {s: _success_rate(splits[s]) for s in splits},
         "vec_names": ["y", "z", "vy", "vz"], "action_names": ["vy_cmd", "vz_cmd"],
         "sizes": {s: int(splits[s]["img"].shape[0]) for s in splits},
@@ -170,11 +188,14 @@ def collect_main(argv=None) -> int:
     p.add_argument("--out", required=True, help="dataset folder")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch", type=int, default=64, help="episodes simulated at once")
+    p.add_argument("--explore-prob", type=float, default=EXPLORE_PROB,
+                   help="per-step probability of a uniform random action (0: the paper's collector)")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if args.task != "stretch-reach":
         p.error(f"task: this collector handles stretch-reach, got {args.task!r}")
-    meta = collect(args.out, preset=args.preset, seed=args.seed, progress=not args.no_progress, batch=args.batch)
+    meta = collect(args.out, preset=args.preset, seed=args.seed, progress=not args.no_progress, batch=args.batch,
+                   explore_prob=args.explore_prob)
     print(f"wrote {args.out}: {meta['sizes']} tuples, {meta['episodes']} episodes in {meta['seconds']} s")
     return 0
 
