@@ -274,16 +274,19 @@ def make_config(task: str, preset: str = "quick") -> RunConfig:
     t, w, e = cfg.train, cfg.world, cfg.evaluate
     if preset == "quick":
         cfg.label = "quick: CPU-sized settings (few seeds, epochs and trials), NOT the paper's scale"
-        cfg.collect.preset = "quick"
-        # ~370 t-Adam steps per seed: a 10x learning rate makes them count (labelled in the report).
-        t.num_seeds, t.epochs, t.batch_size, t.learning_rate, t.checkpoint_every = 2, 20, 32, 1e-3, 5
-        # 600 tuples are one batch of 512 per epoch: 5k Adam steps (smaller batches left the
-        # reward model too imprecise for the 2 cm success radius, docs/stretch_reach.md).
-        w.epochs = 5000
-        e.trials, e.episodes = 1, 3
+        # ~1,100 t-Adam steps per seed on stretch-reach: a 10x learning rate makes them count
+        # (labelled in the report).
+        t.num_seeds, t.epochs, t.batch_size, t.learning_rate, t.checkpoint_every = 2, 12, 32, 1e-3, 4
+        e.trials, e.episodes = 2, 3
         if task == "stretch-reach":
+            # The paper's 2,983 tuples (6 s to collect on the CPU) and world-model training: with
+            # 600 tuples no quick policy reached a target, with these they do (docs/pipeline.md).
+            cfg.collect.preset = "paper"
             e.combos = ("beta_vae:unmasked", "qvae:masked")
         else:
+            cfg.collect.preset = "quick"
+            # 1,000 tuples are one batch of 512 per epoch: 5k Adam steps
+            w.epochs = 5000
             t.methods = ("beta_vae", "qvae")
             e.combos = tuple(f"{m}:{k}" for m in t.methods for k in MASKINGS)
             e.max_steps = 50
