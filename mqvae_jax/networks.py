@@ -18,7 +18,7 @@ How the tables are read where they are ambiguous:
 
 ``conv_impl`` selects how the (transposed) convolutions are computed, with the same
 parameters either way: ``"xla"`` uses ``nn.Conv`` / ``nn.ConvTranspose``; ``"matmul"`` uses
-:class:`MatmulConv` / :class:`MatmulConvTranspose`, which gather the kernel windows by
+:class:`MatmulConv` (``transpose=True`` for the decoder), which gather the kernel windows by
 slicing and multiply them with the kernel in one ``dot_general``. Under ``jax.vmap`` over
 per-seed parameters the first become grouped convolutions (slow in cuDNN), the second a
 batched matmul with the seed as its batch dimension.
@@ -47,7 +47,7 @@ class _DenseBlock(nn.Module):
         return nn.swish(x) if self.activation == "swish" else jnp.tanh(x)
 
 
-def _check_conv_impl(conv_impl: str) -> None:
+def check_conv_impl(conv_impl: str) -> None:
     if conv_impl not in CONV_IMPLS:
         raise ValueError(f"conv_impl: must be one of {CONV_IMPLS}, got {conv_impl!r}")
 
@@ -147,33 +147,21 @@ def conv_transpose_same(x, kernel, stride: int):
 
 
 class MatmulConv(nn.Module):
-    """:func:`conv_same` plus bias; parameters (names, shapes, initialisers) as ``nn.Conv``."""
+    """:func:`conv_same` (or, with ``transpose``, :func:`conv_transpose_same`) plus bias;
+    parameters (names, shapes, initialisers) as ``nn.Conv`` / ``nn.ConvTranspose``."""
 
     features: int
     kernel_size: int
     stride: int = 2
+    transpose: bool = False
 
     @nn.compact
     def __call__(self, x):
         k = self.kernel_size
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
-        return conv_same(x, kernel, self.stride) + bias
-
-
-class MatmulConvTranspose(nn.Module):
-    """:func:`conv_transpose_same` plus bias; parameters as ``nn.ConvTranspose``."""
-
-    features: int
-    kernel_size: int
-    stride: int = 2
-
-    @nn.compact
-    def __call__(self, x):
-        k = self.kernel_size
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features))
-        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
-        return conv_transpose_same(x, kernel, self.stride) + bias
+        op = conv_transpose_same if self.transpose else conv_same
+        return op(x, kernel, self.stride) + bias
 
 
 class Encoder(nn.Module):
@@ -188,7 +176,7 @@ class Encoder(nn.Module):
 
     @nn.compact
     def __call__(self, img, vec):
-        _check_conv_impl(self.conv_impl)
+        check_conv_impl(self.conv_impl)
         h = img
         for i, (k, c) in enumerate(zip(self.conv_kernels, self.conv_channels)):
             if self.conv_impl == "matmul":
@@ -222,7 +210,7 @@ class Decoder(nn.Module):
 
     @nn.compact
     def __call__(self, z):
-        _check_conv_impl(self.conv_impl)
+        check_conv_impl(self.conv_impl)
         x = z
         for u in self.joint_units:
             x = _DenseBlock(u)(x)
@@ -242,7 +230,7 @@ class Decoder(nn.Module):
         out_channels = tuple(self.deconv_channels[1:]) + (C,)
         for i, (k, c) in enumerate(zip(self.deconv_kernels, out_channels)):
             if self.conv_impl == "matmul":
-                h = MatmulConvTranspose(c, k, name=f"ConvTranspose_{i}")(h)  # nn.ConvTranspose's name
+                h = MatmulConv(c, k, transpose=True, name=f"ConvTranspose_{i}")(h)  # nn.ConvTranspose's name
             else:
                 h = nn.ConvTranspose(c, (k, k), strides=(2, 2), padding="SAME")(h)
             if i < n_up - 1:

@@ -79,7 +79,7 @@ from mqvae_jax.distributions import (
 )
 from mqvae_jax.latent import ACTIVE_THRESHOLD
 from mqvae_jax.losses import QVAEConfig, mqvae_terms, preset, vae_objective
-from mqvae_jax.networks import CONV_IMPLS, VAE, image_to_unit
+from mqvae_jax.networks import VAE, check_conv_impl, image_to_unit
 from mqvae_jax.optim import tadam
 
 #: Checked in this order at every step; the first non-finite one is reported as the
@@ -178,8 +178,7 @@ class TrainConfig:
             raise ValueError(f"eps: must be > 0, got {self.eps}")
         if self.max_devices is not None and self.max_devices < 1:
             raise ValueError(f"max_devices: must be >= 1 or None, got {self.max_devices}")
-        if self.conv_impl not in CONV_IMPLS:
-            raise ValueError(f"conv_impl: must be one of {CONV_IMPLS}, got {self.conv_impl!r}")
+        check_conv_impl(self.conv_impl)
         if self.plant_nan is not None:
             if len(self.plant_nan) != 3:
                 raise ValueError(f"plant_nan: must be (seed_index, epoch, step), got {self.plant_nan}")
