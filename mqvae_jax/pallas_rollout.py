@@ -65,6 +65,7 @@ class _Spec(NamedTuple):
     tanh: str
     dtype: str
     precision: object
+    prefetch: bool  # issue every step's action loads before the horizon loop
 
 
 def _pack(pieces):
@@ -181,8 +182,11 @@ def _rollout_kernel(spec: _Spec, a_ref, p_ref, o_ref):
         a = plgpu.load(a_ref.at[pl.ds(h, 1), pl.ds(j, 1), :], mask=valid[None, None, :], other=0.0)
         return a.reshape(bk, 1)
 
+    # The actions do not depend on the rollout: issuing all H * A loads up front overlaps
+    # their latencies instead of stalling every step on its own loads.
+    pre = [[action(h, j) for j in range(A)] for h in range(spec.horizon)] if spec.prefetch else None
     for h in range(spec.horizon):  # unrolled: H is small and every step is the same code
-        acts = [action(h, j) for j in range(A)]
+        acts = pre[h] if spec.prefetch else [action(h, j) for j in range(A)]
         if not spec.fused:
             v_d, v_r = dot(s, w1s_d) + b0_d, dot(s, w1s_r) + b0_r
         total = total + jnp.sum(rew(v_r, acts) * wr, axis=1) + br
@@ -200,7 +204,7 @@ def _rollout_kernel(spec: _Spec, a_ref, p_ref, o_ref):
 
 def score_hak_pallas(wm, s0, actions, *, block_k: int = 64, num_warps: int = 4, fuse: bool | None = None,
                      tanh: str = "rational", dtype: str = "float32", precision=None,
-                     interpret: bool | None = None):
+                     interpret: bool | None = None, prefetch: bool = True):
     """``s0 [S]``, ``actions [H, A, K]`` -> ``[K]`` sums over the horizon of predicted reward
     means, the state following the dynamics mean (as :meth:`WorldModelFn.score_hak`).
 
@@ -210,7 +214,8 @@ def score_hak_pallas(wm, s0, actions, *, block_k: int = 64, num_warps: int = 4, 
     ``"xla"`` (``jnp.tanh``) or ``"approx"`` (PTX ``tanh.approx.f32``, GPU only), ``dtype``
     the matmul operand dtype (accumulation float32), ``precision`` that of the dots (``None``:
     the backend default, TF32 on recent NVIDIA GPUs as in XLA). ``interpret`` runs the kernel
-    through the Pallas interpreter (``None``: on the CPU backend)."""
+    through the Pallas interpreter (``None``: on the CPU backend). ``prefetch`` loads every
+    step's actions before the horizon loop (``False``: each step loads its own)."""
     H, A, K = actions.shape
     if A != wm.action_dim or jnp.shape(s0) != (wm.state_dim,):
         raise ValueError(f"score_hak_pallas: need s0 [{wm.state_dim}] and actions [H, {wm.action_dim}, K], "
@@ -228,7 +233,7 @@ def score_hak_pallas(wm, s0, actions, *, block_k: int = 64, num_warps: int = 4, 
     buf, layout = _pack(_weight_pieces(wm, s0, fused))
     spec = _Spec(layout=layout, num_k=K, block_k=bk, horizon=H, action_dim=A, dyn_hidden=tuple(wm.dyn_hidden),
                  rew_hidden=tuple(wm.rew_hidden), fused=fused, predict_delta=bool(wm.predict_delta), tanh=tanh,
-                 dtype=jnp.dtype(dtype).name, precision=precision)
+                 dtype=jnp.dtype(dtype).name, precision=precision, prefetch=bool(prefetch))
     return pl.pallas_call(
         functools.partial(_rollout_kernel, spec),
         out_shape=jax.ShapeDtypeStruct((K,), jnp.float32),

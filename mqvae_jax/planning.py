@@ -168,10 +168,16 @@ def _update_hak(config: CEMConfig, state: CEMState, cand, scores) -> CEMState:
     eta = config.smoothing
     mean = eta * state.mean + (1 - eta) * jnp.mean(elites, axis=2)
     std = eta * state.std + (1 - eta) * jnp.std(elites, axis=2)
-    better = top[0] > state.best_score
+    # The best is top[0] / elites[..., 0], but slicing element 0 out of top_k's results lets
+    # XLA fold the slice into the selection, which then no longer matches its top-k pattern
+    # and becomes a full sort of all K scores (XLA:CPU: 1.7 ms instead of 0.07 ms per
+    # iteration at K = 10,000). Reductions over the whole top-k keep it a top-k.
+    j = jnp.argmax(top)
+    best = jnp.max(top)
+    better = best > state.best_score
     return state.replace(mean=mean, std=std,
-                         best_seq=jnp.where(better, elites[:, :, 0], state.best_seq),
-                         best_score=jnp.where(better, top[0], state.best_score))
+                         best_seq=jnp.where(better, jax.lax.dynamic_index_in_dim(elites, j, 2, False), state.best_seq),
+                         best_score=jnp.where(better, best, state.best_score))
 
 
 def update(config: CEMConfig, state: CEMState, candidates, scores) -> CEMState:

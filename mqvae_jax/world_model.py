@@ -472,7 +472,7 @@ class WorldModelFn:
     tanh: str = struct.field(pytree_node=False, default="rational")  # "rational" | "xla" (score_hak)
     dtype: str = struct.field(pytree_node=False, default="float32")  # matmul operand dtype (score_hak)
 
-    layout: str = struct.field(pytree_node=False, default="kf")  # hidden states [K, F] or [F, K]
+    layout: str = struct.field(pytree_node=False, default="kf")  # [K, F] or [F, K] hidden states; "generic"
     chunk: int = struct.field(pytree_node=False, default=0)  # candidates per sequential block (0: all)
     impl: str = struct.field(pytree_node=False, default="xla")  # "xla" | "pallas" (score_hak)
     block_k: int = struct.field(pytree_node=False, default=64)  # candidates per Pallas program
@@ -484,7 +484,13 @@ class WorldModelFn:
         ``chunk > 0`` rolls the candidates out in sequential blocks of that many, so each
         block's activations stay in cache for the whole horizon. ``impl="pallas"`` runs the
         whole horizon in one kernel instead (:mod:`mqvae_jax.pallas_rollout`; interpreted on
-        the CPU backend); ``layout`` and ``chunk`` do not apply there."""
+        the CPU backend); ``layout`` and ``chunk`` do not apply there. ``layout="generic"`` is
+        the straightforward rollout: ``vmap`` of :meth:`__call__` over the candidates, scanned
+        over the horizon (what the planner does for any model)."""
+        if self.impl == "xla" and self.layout == "generic":
+            from mqvae_jax.planning import _generic_scores_hak
+
+            return _generic_scores_hak(self, s0, actions)
         if self.impl == "pallas":
             from mqvae_jax.pallas_rollout import score_hak_pallas  # imports this module
 
@@ -662,14 +668,18 @@ class WorldModelFn:
 def default_rollout_layout(wm: WorldModel, backend: str) -> tuple[str, int]:
     """``(layout, chunk)`` of the fastest measured rollout for ``wm`` on ``backend``.
 
-    From the quiet 2-core CPU runs of scripts/bench_cem.py (docs/performance.md): ``kf`` in
-    blocks of 2500 candidates for the simulation-size networks (hidden width >= 50; blocks
-    keep a block's activations in cache over the horizon), ``fk`` in one block for the
-    experiment-size ones. On accelerators one block (a block loop only adds launches)."""
+    From the quiet 2-core CPU runs of scripts/bench_cem.py (docs/performance.md): for the
+    simulation-size networks (hidden width >= 50) ``kf`` in blocks of 2500 candidates when
+    the mean head folds into the next first layer (|Z| = 50; blocks keep a block's
+    activations in cache over the horizon) and the generic ``vmap`` rollout otherwise
+    (|Z| = 8: 0.21 s against 0.25-0.29 s); ``fk`` in one block for the experiment-size ones.
+    On accelerators one ``kf`` block (a block loop only adds launches)."""
     if backend != "cpu":
         return "kf", 0
     wide = max(tuple(wm.dyn_hidden) + tuple(wm.rew_hidden)) >= 50
-    return ("kf", 2500) if wide else ("fk", 0)
+    if not wide:
+        return "fk", 0
+    return ("kf", 2500) if WorldModelFn(wm).use_fused() else ("generic", 0)
 
 
 def model_fn(wm: WorldModel, fuse: str = "auto", unroll: bool = True, tanh: str = "rational",
@@ -701,8 +711,8 @@ def model_fn(wm: WorldModel, fuse: str = "auto", unroll: bool = True, tanh: str 
         raise ValueError(f"dtype: must be 'float32' or 'bfloat16', got {dtype!r}")
     auto_layout, auto_chunk = default_rollout_layout(wm, jax.default_backend())
     layout = auto_layout if layout is None else layout
-    if layout not in ("kf", "fk"):
-        raise ValueError(f"layout: must be 'kf' or 'fk', got {layout!r}")
+    if layout not in ("kf", "fk", "generic"):
+        raise ValueError(f"layout: must be 'kf', 'fk' or 'generic', got {layout!r}")
     if chunk is None:
         chunk = auto_chunk if layout == auto_layout else 0
     if chunk < 0:

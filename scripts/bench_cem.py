@@ -48,6 +48,7 @@ A_DIM = 2
 VARIANTS = {
     "base": None,  # vmap(flax apply of dynamics / reward means) scanned over the horizon
     "default": dict(),  # world_model.model_fn defaults on this backend
+    "generic": dict(layout="generic"),  # base through model_fn (the hand-written __call__)
     "kf": dict(layout="kf", chunk=0),
     "fk": dict(layout="fk", chunk=0),
     "kf_c1000": dict(layout="kf", chunk=1000),
@@ -57,6 +58,8 @@ VARIANTS = {
     "kf_c1000_nofuse": dict(layout="kf", chunk=1000, fuse="no"),
     "kf_c1000_xlatanh": dict(layout="kf", chunk=1000, tanh="xla"),
     "kf_xlatanh": dict(layout="kf", chunk=0, tanh="xla"),
+    "kf_c2500_xlatanh": dict(layout="kf", chunk=2500, tanh="xla"),
+    "fk_c2500_xlatanh": dict(layout="fk", chunk=2500, tanh="xla"),
     "fk_xlatanh": dict(layout="fk", chunk=0, tanh="xla"),
     "kf_bf16": dict(layout="kf", chunk=0, dtype="bfloat16"),
     "fk_bf16": dict(layout="fk", chunk=0, dtype="bfloat16"),

@@ -5,9 +5,20 @@ Each part runs ``--reps`` times inside one jit (a ``fori_loop`` whose carry thre
 dependency through the part, so nothing is hoisted), and the per-call time is the loop's time
 over ``--reps``; the whole iteration and a full plan with a traced and a static iteration count
 are timed the same way, so the parts can be compared with their sum. Setting: the paper's
-highway CEM (|Z| = 50, K = 10,000, H = 10, 10 iterations, dynamics (50, 50), reward (20, 10)).
+highway CEM (|Z| = 50, K = 10,000, H = 10, 10 iterations, dynamics (50, 50), reward (20, 10));
+`--net experiment --S 30 --H 5 --iters 20` gives the stretch-reach one.
 
     python scripts/bench_cem_parts.py --out parts.json [--variants kf,pallas]
+
+Levers measured beside the parts (each in the same run, against the default):
+
+* ``--key-impls``: sampling with each PRNG implementation (``CEMConfig.key_impl``);
+* elite selection: ``lax.top_k`` alone, a full sort, and the refit by threshold (the k-th
+  largest score from a sort, then masked sums: no gather);
+* ``--pallas-configs``: the Pallas rollout at other ``block_k`` x ``num_warps``;
+* ``--plan-iters``: full plans of 0, 1, 2, ... iterations (traced count, one dispatch plus
+  the copy of the first action), fitted as ``fixed + n * per_iteration`` -- the fixed cost is
+  what a plan pays beyond its iterations (dispatch, argument handling, copies).
 """
 
 from __future__ import annotations
@@ -25,7 +36,13 @@ def main(argv=None) -> int:
     p.add_argument("--H", type=int, default=10)
     p.add_argument("--iters", type=int, default=10)
     p.add_argument("--reps", type=int, default=100)
+    p.add_argument("--net", default="simulation", choices=["simulation", "experiment"],
+                   help="Table net_world sizes: dynamics (50, 50) / reward (20, 10), or (10, 10) / (10, 10)")
     p.add_argument("--variants", default="kf,pallas")
+    p.add_argument("--key-impls", default="threefry2x32,rbg,unsafe_rbg")
+    p.add_argument("--pallas-configs", default="", help="comma list of BLOCKxWARPS, e.g. 32x2,128x8")
+    p.add_argument("--plan-iters", default="0,1,2,5,10", help="iteration counts of the plan-cost fit")
+    p.add_argument("--plan-variant", default="pallas", help="rollout variant of the plan-cost fit")
     args = p.parse_args(argv)
 
     import jax
@@ -36,11 +53,13 @@ def main(argv=None) -> int:
     from mqvae_jax import world_model as W
 
     cfg = P.CEMConfig(horizon=args.H, max_iterations=args.iters, num_candidates=args.K)
-    wm = W.init_world_model(args.S, 2, W.WorldModelConfig.simulation(), jax.random.PRNGKey(0))
+    wm = W.init_world_model(args.S, 2, getattr(W.WorldModelConfig, args.net)(), jax.random.PRNGKey(0))
     s0 = jnp.asarray(np.random.default_rng(1).normal(size=args.S).astype(np.float32))
     state = P.init_state(cfg, 0)
     cand0 = P._sample_hak(cfg, state, jax.random.PRNGKey(2))
-    scores0 = jnp.zeros((args.K,), jnp.float32)
+    # distinct scores, as a rollout gives: all-equal scores (ties everywhere) made XLA:CPU's
+    # top_k ~40x slower and are not what the planner sees
+    scores0 = jax.random.normal(jax.random.PRNGKey(3), (args.K,), jnp.float32)
     reps = args.reps
 
     def timed(fn, *xs):
@@ -67,7 +86,86 @@ def main(argv=None) -> int:
         return jax.lax.fori_loop(0, reps, body, (st, sc))
 
     out["us"]["sample"] = timed(sample_loop, state) * 1e6
+    for impl in [x for x in args.key_impls.split(",") if x]:
+        cfg_i = P.CEMConfig(horizon=args.H, max_iterations=args.iters, num_candidates=args.K, key_impl=impl)
+        st_i = P.init_state(cfg_i, 0)
+
+        def sample_impl(st, cfg_i=cfg_i):
+            def body(i, c):
+                st, acc = c
+                key, sub = jax.random.split(st.key)
+                cand = P._sample_hak(cfg_i, st, sub)
+                return st.replace(key=key, mean=st.mean + 1e-9 * cand[:, :, 0]), acc + cand[0, 0, 0]
+            return jax.lax.fori_loop(0, reps, body, (st, 0.0))
+
+        out["us"][f"sample_split_{impl}"] = timed(sample_impl, st_i) * 1e6
     out["us"]["update_topk"] = timed(update_loop, state, cand0, scores0) * 1e6
+
+    def update_slice0(st, cand, sc):  # session 2's refit: best = top[0] / elites[..., 0]
+        top, idx = jax.lax.top_k(sc, cfg.num_elites)
+        el = jnp.take(cand, idx, axis=2)
+        eta = cfg.smoothing
+        better = top[0] > st.best_score
+        return st.replace(mean=eta * st.mean + (1 - eta) * jnp.mean(el, axis=2),
+                          std=eta * st.std + (1 - eta) * jnp.std(el, axis=2),
+                          best_seq=jnp.where(better, el[:, :, 0], st.best_seq),
+                          best_score=jnp.where(better, top[0], st.best_score))
+
+    def update_slice0_loop(st, cand, sc):
+        def body(i, c):
+            st, sc = c
+            st2 = update_slice0(st, cand, sc)
+            return st2, sc + st2.mean[0, 0]
+        return jax.lax.fori_loop(0, reps, body, (st, sc))
+
+    out["us"]["update_topk_slice0"] = timed(update_slice0_loop, state, cand0, scores0) * 1e6
+    ne = cfg.num_elites
+
+    def topk_loop(sc):
+        def body(i, c):
+            sc, acc = c
+            top, idx = jax.lax.top_k(sc, ne)
+            return sc + 1e-9 * top[0], acc + idx[0]
+        return jax.lax.fori_loop(0, reps, body, (sc, 0))
+
+    def sort_loop(sc):
+        def body(i, c):
+            sc, acc = c
+            srt = jnp.sort(sc)
+            return sc + 1e-9 * srt[-1], acc + srt[-ne]
+        return jax.lax.fori_loop(0, reps, body, (sc, 0.0))
+
+    def update_threshold(st, cand, sc):
+        # k-th largest score from a sort; elites by mask (ties at the threshold all count)
+        sc = jnp.where(jnp.isfinite(sc), sc, -jnp.inf)
+        kth = jnp.sort(sc)[-ne]
+        w = (sc >= kth).astype(cand.dtype)
+        n = jnp.sum(w)
+        mean_e = jnp.sum(cand * w, axis=2) / n
+        var_e = jnp.sum(jnp.square(cand - mean_e[..., None]) * w, axis=2) / n
+        b = jnp.argmax(sc)
+        eta = cfg.smoothing
+        better = sc[b] > st.best_score
+        return st.replace(mean=eta * st.mean + (1 - eta) * mean_e,
+                          std=eta * st.std + (1 - eta) * jnp.sqrt(var_e),
+                          best_seq=jnp.where(better, cand[:, :, b], st.best_seq),
+                          best_score=jnp.where(better, sc[b], st.best_score))
+
+    def update_thr_loop(st, cand, sc):
+        def body(i, c):
+            st, sc = c
+            st2 = update_threshold(st, cand, sc)
+            return st2, sc + st2.mean[0, 0]
+        return jax.lax.fori_loop(0, reps, body, (st, sc))
+
+    sc_rand = scores0
+    out["us"]["topk_only"] = timed(topk_loop, sc_rand) * 1e6
+    out["us"]["sort_only"] = timed(sort_loop, sc_rand) * 1e6
+    out["us"]["update_threshold"] = timed(update_thr_loop, state, cand0, sc_rand) * 1e6
+    a_thr = update_threshold(state, cand0, sc_rand)
+    a_top = P._update_hak(cfg, state, cand0, sc_rand)
+    out["max_abs_diff_threshold_vs_topk_mean_std"] = float(max(
+        jnp.max(jnp.abs(a_thr.mean - a_top.mean)), jnp.max(jnp.abs(a_thr.std - a_top.std))))
     for v in [x for x in args.variants.split(",") if x]:
         kw = {"impl": "pallas"} if v.startswith("pallas") else {"layout": v, "chunk": 0}
         m = W.model_fn(wm, **kw)
@@ -94,6 +192,53 @@ def main(argv=None) -> int:
                 jax.device_get(f(m, state).best_seq[0])
                 ts.append(time.perf_counter() - t)
             out["us"][f"{name}_{v}"] = float(np.median(ts)) * 1e6
+    pv = args.plan_variant
+    if pv and [x for x in args.plan_iters.split(",") if x]:
+        kw = {"impl": "pallas"} if pv.startswith("pallas") else {"layout": pv, "chunk": 0}
+        m = W.model_fn(wm, **kw)
+        first = jax.jit(lambda st: P.solution(cfg, st)[0])
+        ns, ts_n = [], []
+        for n in [int(x) for x in args.plan_iters.split(",") if x]:
+            jax.device_get(first(P.plan(cfg, m, s0, state, n)))
+            ts = []
+            for _ in range(20):
+                t = time.perf_counter()
+                jax.device_get(first(P.plan(cfg, m, s0, state, n)))
+                ts.append(time.perf_counter() - t)
+            ns.append(n)
+            ts_n.append(float(np.median(ts)) * 1e6)
+            out["us"][f"plan_{n}_iters_{pv}"] = ts_n[-1]
+        slope, icpt = np.polyfit(ns, ts_n, 1)
+        out["plan_fit_us"] = {"variant": pv, "fixed": float(icpt), "per_iteration": float(slope)}
+        print(f"plan fit ({pv}): {icpt:.1f} us fixed + {slope:.1f} us per iteration", flush=True)
+    for pc in [x for x in args.pallas_configs.split(",") if x]:
+        bk, nw = (int(x) for x in pc.split("x"))
+        try:
+            m = W.model_fn(wm, impl="pallas", block_k=bk, num_warps=nw)
+
+            def score_loop(m, cand):
+                def body(i, c):
+                    cand, acc = c
+                    sc = m.score_hak(s0, cand)
+                    return cand + 1e-9 * sc[None, None, :], acc + sc[0]
+                return jax.lax.fori_loop(0, reps, body, (cand, 0.0))
+
+            out["us"][f"score_pallas_b{bk}_w{nw}"] = timed(score_loop, m, cand0) * 1e6
+        except Exception as e:  # noqa: BLE001  (a config Triton rejects is reported, not fatal)
+            out.setdefault("failed", {})[pc] = f"{type(e).__name__}: {str(e)[:300]}"
+            print(f"pallas {pc} FAILED: {out['failed'][pc]}", flush=True)
+    if [x for x in args.pallas_configs.split(",") if x]:  # the action prefetch, on and off
+        from mqvae_jax.pallas_rollout import score_hak_pallas
+
+        for pf in (True, False):
+            def score_pf(cand, pf=pf):
+                def body(i, c):
+                    cand, acc = c
+                    sc = score_hak_pallas(wm, s0, cand, prefetch=pf)
+                    return cand + 1e-9 * sc[None, None, :], acc + sc[0]
+                return jax.lax.fori_loop(0, reps, body, (cand, 0.0))
+
+            out["us"][f"score_pallas_prefetch_{pf}"] = timed(score_pf, cand0) * 1e6
     for k, v in out["us"].items():
         print(f"{k:32s} {v:10.1f} us", flush=True)
     if args.out:

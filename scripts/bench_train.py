@@ -12,6 +12,13 @@ batch 256. Measures training images/s (compile excluded; one warm-up epoch first
 prints the ratios, checks that sequential and vmapped seeds compute the same numbers,
 times one validation pass, and extrapolates the paper-scale sweep
 (25 seeds x 52,365 samples x 100 epochs + per-epoch validation on 971 tuples).
+
+Utilisation: the FLOPs of one training step (XLA's cost analysis of the compiled 1-seed
+``train_step`` at the benchmark's batch size, divided by the batch) turn images/s into
+TFLOP/s and its bytes accessed into GB/s, printed against a float32 matmul roofline (TF32 on
+recent NVIDIA GPUs, XLA's default precision) and a streaming-bandwidth roofline measured in
+the same run. How far one seed already is from those rooflines is what many vmapped seeds
+can at best gain over sequential seeds.
 ``--end-to-end`` additionally runs :func:`mqvae_jax.train.train_vae` itself (eval,
 JSONL, checkpoints, median model) on a synthetic dataset of ``--samples`` tuples.
 
@@ -23,6 +30,7 @@ JSONL, checkpoints, median model) on a synthetic dataset of ``--samples`` tuples
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import platform
 import sys
@@ -55,6 +63,48 @@ def _time_epochs(progs, state, seed_idx, img, vec, epochs, start=0):
     return state, m, time.perf_counter() - t0
 
 
+def step_cost_per_image(qc, a) -> tuple[float, float]:
+    """(FLOPs, bytes accessed) per training image of one guarded t-Adam step, from XLA's
+    cost analysis of the compiled 1-seed step (bytes: every fusion's operands and results,
+    i.e. the device-memory traffic if nothing stays in cache)."""
+    tc = train.TrainConfig(batch_size=a.batch_size, latent_dim=a.latent_dim, conv_impl=a.conv_impl)
+    model = train.make_model(a.latent_dim, 2, (64, 64, 3), a.conv_impl)
+    tx = train.make_optimizer(tc)
+    state = jax.eval_shape(lambda: train.init_state(model, tx, 0, (64, 64, 3), 2))
+    batch = {"img": jax.ShapeDtypeStruct((a.batch_size, 64, 64, 3), jnp.uint8),
+             "vec": jax.ShapeDtypeStruct((a.batch_size, 2), jnp.float32)}
+    step = jax.jit(functools.partial(train.train_step, model=model, qvae_config=qc, tx=tx))
+    cost = step.lower(state, batch, jax.random.key(0)).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return float(cost["flops"]) / a.batch_size, float(cost["bytes accessed"]) / a.batch_size
+
+
+def bandwidth_roofline_gbs(n_bytes: int) -> float:
+    """GB/s of a streaming elementwise op (read + write ``n_bytes`` each) on the default device."""
+    x = jnp.ones((n_bytes // 4,), jnp.float32)
+    f = jax.jit(lambda v: v * 1.5 + 1.0)
+    f(x).block_until_ready()
+    ts = []
+    for _ in range(10):
+        t = time.perf_counter()
+        f(x).block_until_ready()
+        ts.append(time.perf_counter() - t)
+    return 2 * n_bytes / min(ts) / 1e9
+
+
+def matmul_roofline_tflops(n: int) -> float:
+    """TFLOP/s of an n x n float32 matmul at the default precision on the default device."""
+    x = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+    f = jax.jit(lambda m: m @ m)
+    f(x).block_until_ready()
+    ts = []
+    for _ in range(10):
+        t = time.perf_counter()
+        f(x).block_until_ready()
+        ts.append(time.perf_counter() - t)
+    return 2 * n ** 3 / min(ts) / 1e12
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="results JSON")
@@ -71,6 +121,8 @@ def main(argv=None) -> int:
     p.add_argument("--skip-sequential", action="store_true", help="skip the S-seeds-one-after-another run")
     p.add_argument("--end-to-end", action="store_true", help="also time train_vae on a synthetic dataset")
     p.add_argument("--e2e-epochs", type=int, default=3)
+    p.add_argument("--roofline-n", type=int, default=None,
+                   help="size of the roofline matmul (default 8192 on GPU, 2048 on CPU)")
     a = p.parse_args(argv)
 
     qc = preset("highway", a.method)
@@ -157,6 +209,33 @@ def main(argv=None) -> int:
         print(f"speedup vmapped / sequential: {ipsS / ipsq:.2f}x  (max rel. diff of the seeds' losses: "
               f"{out['max_rel_diff_train_loss_sequential_vs_vmapped']:.2e})", flush=True)
     out["speedup_vmapped_vs_1seed_throughput"] = ipsS / ips1
+
+    # ---- utilisation: how much of the device one seed already uses
+    n = a.roofline_n or (2048 if jax.default_backend() == "cpu" else 8192)
+    fpi, bpi = step_cost_per_image(qc, a)
+    roof = matmul_roofline_tflops(n)
+    bw = bandwidth_roofline_gbs(256 << 20 if jax.default_backend() == "cpu" else 2 << 30)
+    util = {"flops_per_image": fpi, "bytes_per_image": bpi, "roofline_tflops_f32_matmul": roof, "roofline_n": n,
+            "roofline_gbs_stream": bw,
+            "tflops_1seed": ips1 * fpi / 1e12, "tflops_vmapped": ipsS * fpi / 1e12,
+            "gbs_1seed": ips1 * bpi / 1e9, "gbs_vmapped": ipsS * bpi / 1e9}
+    for k in ("1seed", "vmapped"):
+        util[f"fraction_of_flop_roofline_{k}"] = util[f"tflops_{k}"] / roof
+        util[f"fraction_of_bandwidth_roofline_{k}"] = util[f"gbs_{k}"] / bw
+    # images/s at the tighter roofline if every fusion's operands and results went through
+    # device memory: an estimate, not a bound (caches serve part of the traffic; on a CPU
+    # with its large caches more than all of it)
+    util["roofline_images_per_s"] = min(roof * 1e12 / fpi, bw * 1e9 / bpi)
+    util["roofline_over_1seed"] = util["roofline_images_per_s"] / ips1
+    out["utilisation"] = util
+    print(f"per image: {fpi / 1e6:.1f} MFLOP, {bpi / 1e6:.1f} MB accessed (XLA cost analysis of one step)\n"
+          f"rooflines: f32 matmul {roof:.1f} TFLOP/s (n={n}), stream {bw:.0f} GB/s\n"
+          f"1 seed:  {util['tflops_1seed']:.2f} TFLOP/s ({100 * util['fraction_of_flop_roofline_1seed']:.1f} %), "
+          f"{util['gbs_1seed']:.0f} GB/s ({100 * util['fraction_of_bandwidth_roofline_1seed']:.0f} %)\n"
+          f"vmapped: {util['tflops_vmapped']:.2f} TFLOP/s ({100 * util['fraction_of_flop_roofline_vmapped']:.1f} %), "
+          f"{util['gbs_vmapped']:.0f} GB/s ({100 * util['fraction_of_bandwidth_roofline_vmapped']:.0f} %)\n"
+          f"roofline estimate (all traffic through device memory): {util['roofline_images_per_s']:.0f} "
+          f"images/s = {util['roofline_over_1seed']:.1f}x the 1-seed throughput", flush=True)
 
     # ---- paper-scale extrapolation (throughput is per image: steps scale linearly)
     paper_imgs = PAPER["seeds"] * (PAPER["samples"] // PAPER["batch"]) * PAPER["batch"] * PAPER["epochs"]

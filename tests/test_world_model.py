@@ -85,7 +85,8 @@ def test_fused_score_equals_step_by_step_rollout(predict_delta):
         np.testing.assert_allclose(score, ref, rtol=1e-4, atol=1e-4)
     # The planner's layout ([H, A, K]) in both hidden layouts, in blocks that need padding.
     hak = jnp.transpose(acts, (1, 2, 0))
-    for kw in (dict(layout="kf", chunk=4, fuse="yes"), dict(layout="fk", chunk=0, fuse="no")):
+    for kw in (dict(layout="kf", chunk=4, fuse="yes"), dict(layout="fk", chunk=0, fuse="no"),
+               dict(layout="generic")):
         score = jax.jit(lambda m, s, a: m.score_hak(s, a))(W.model_fn(wm, **kw), s0, hak)
         np.testing.assert_allclose(score, ref, rtol=1e-4, atol=1e-4, err_msg=str(kw))
     np.testing.assert_allclose(generic, ref, rtol=1e-4, atol=1e-4)
