@@ -70,6 +70,18 @@ def test_candidates_respect_bounds_and_elite_count():
         P.CEMConfig(action_low=1.0, action_high=1.0)
 
 
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU's TopK custom call")
+def test_refit_selects_elites_with_top_k_not_a_full_sort():
+    # Slicing element 0 out of top_k's results made XLA turn the selection into a full sort
+    # of all K scores (25x slower refit on the CPU); the refit must keep the top-k.
+    cfg = P.CEMConfig(horizon=4, max_iterations=2, num_candidates=2000)
+    st = P.init_state(cfg, 0)
+    hlo = jax.jit(lambda s, c, x: P._update_hak(cfg, s, c, x)).lower(
+        st, jnp.zeros((4, 2, 2000)), jnp.zeros((2000,))).compile().as_text()
+    assert 'custom_call_target="TopK"' in hlo
+    assert not [line for line in hlo.splitlines() if " sort(" in line]
+
+
 def test_warm_start_shifts_solution_by_one_step():
     cfg = P.CEMConfig(horizon=3, max_iterations=1, num_candidates=8, elite_ratio=0.25, action_dim=1)
     st = P.init_state(cfg, 0).replace(mean=jnp.array([[0.1], [0.2], [0.3]]),
