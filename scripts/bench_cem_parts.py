@@ -69,7 +69,16 @@ def main(argv=None) -> int:
         jax.block_until_ready(f(*xs))
         return (time.perf_counter() - t) / reps
 
-    out = {"device": str(jax.devices()[0].device_kind), "jax": jax.__version__, "args": vars(args), "us": {}}
+    class _Live(dict):  # prints each part as it is measured and rewrites --out, so a run
+        # cut short by a time limit keeps what it measured
+        def __setitem__(self, k, v):
+            super().__setitem__(k, v)
+            print(f"{k:32s} {v:10.1f} us", flush=True)
+            if args.out:
+                with open(args.out, "w") as f:
+                    json.dump(out, f, indent=1)
+
+    out = {"device": str(jax.devices()[0].device_kind), "jax": jax.__version__, "args": vars(args), "us": _Live()}
 
     def sample_loop(st):
         def body(i, c):
@@ -239,8 +248,6 @@ def main(argv=None) -> int:
                 return jax.lax.fori_loop(0, reps, body, (cand, 0.0))
 
             out["us"][f"score_pallas_prefetch_{pf}"] = timed(score_pf, cand0) * 1e6
-    for k, v in out["us"].items():
-        print(f"{k:32s} {v:10.1f} us", flush=True)
     if args.out:
         with open(args.out, "w") as f:
             json.dump(out, f, indent=1)
