@@ -34,7 +34,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-from mqvae_jax.world_model import _LN_EPS, _layers, rational_tanh
+from mqvae_jax.world_model import _LN_EPS, _layers, check_pallas_options, rational_tanh
 
 
 def padded(n: int) -> int:
@@ -220,10 +220,7 @@ def score_hak_pallas(wm, s0, actions, *, block_k: int = 64, num_warps: int = 4, 
     if A != wm.action_dim or jnp.shape(s0) != (wm.state_dim,):
         raise ValueError(f"score_hak_pallas: need s0 [{wm.state_dim}] and actions [H, {wm.action_dim}, K], "
                          f"got {jnp.shape(s0)}, {actions.shape}")
-    if block_k < 16 or block_k & (block_k - 1):
-        raise ValueError(f"block_k: must be a power of two >= 16, got {block_k}")
-    if tanh not in ("rational", "xla", "approx"):
-        raise ValueError(f"tanh: must be 'rational', 'xla' or 'approx', got {tanh!r}")
+    check_pallas_options(block_k, num_warps, tanh)
     if interpret is None:
         interpret = jax.default_backend() == "cpu"
     if interpret and tanh == "approx":

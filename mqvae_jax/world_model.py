@@ -682,6 +682,17 @@ def default_rollout_layout(wm: WorldModel, backend: str) -> tuple[str, int]:
     return ("kf", 2500) if WorldModelFn(wm).use_fused() else ("generic", 0)
 
 
+def check_pallas_options(block_k: int, num_warps: int, tanh: str) -> None:
+    """The Pallas rollout's options (:func:`mqvae_jax.pallas_rollout.score_hak_pallas`): a
+    ``ValueError`` naming the option and the rule."""
+    if block_k < 16 or block_k & (block_k - 1):
+        raise ValueError(f"block_k: must be a power of two >= 16, got {block_k}")
+    if num_warps < 1 or num_warps & (num_warps - 1):
+        raise ValueError(f"num_warps: must be a power of two >= 1, got {num_warps}")
+    if tanh not in ("rational", "xla", "approx"):
+        raise ValueError(f"tanh: must be one of ('rational', 'xla', 'approx') with impl='pallas', got {tanh!r}")
+
+
 def model_fn(wm: WorldModel, fuse: str = "auto", unroll: bool = True, tanh: str = "rational",
              dtype: str = "float32", layout: str | None = None, chunk: int | None = None,
              impl: str = "xla", block_k: int = 64, num_warps: int = 4) -> WorldModelFn:
@@ -700,13 +711,10 @@ def model_fn(wm: WorldModel, fuse: str = "auto", unroll: bool = True, tanh: str 
         raise ValueError(f"fuse: must be 'auto', 'yes' or 'no', got {fuse!r}")
     if impl not in ("xla", "pallas"):
         raise ValueError(f"impl: must be 'xla' or 'pallas', got {impl!r}")
-    tanhs = ("rational", "xla", "approx") if impl == "pallas" else ("rational", "xla")
-    if tanh not in tanhs:
-        raise ValueError(f"tanh: must be one of {tanhs} with impl={impl!r}, got {tanh!r}")
-    if block_k < 16 or block_k & (block_k - 1):
-        raise ValueError(f"block_k: must be a power of two >= 16, got {block_k}")
-    if num_warps < 1 or num_warps & (num_warps - 1):
-        raise ValueError(f"num_warps: must be a power of two >= 1, got {num_warps}")
+    if impl == "pallas":
+        check_pallas_options(block_k, num_warps, tanh)
+    elif tanh not in ("rational", "xla"):
+        raise ValueError(f"tanh: must be one of ('rational', 'xla') with impl='xla', got {tanh!r}")
     if dtype not in ("float32", "bfloat16"):
         raise ValueError(f"dtype: must be 'float32' or 'bfloat16', got {dtype!r}")
     auto_layout, auto_chunk = default_rollout_layout(wm, jax.default_backend())
