@@ -18,7 +18,8 @@ Levers measured beside the parts (each in the same run, against the default):
 * ``--pallas-configs``: the Pallas rollout at other ``block_k`` x ``num_warps``;
 * ``--plan-iters``: full plans of 0, 1, 2, ... iterations (traced count, one dispatch plus
   the copy of the first action), fitted as ``fixed + n * per_iteration`` -- the fixed cost is
-  what a plan pays beyond its iterations (dispatch, argument handling, copies).
+  what a plan pays beyond its iterations (dispatch, argument handling, copies) -- beside a
+  trivial jit with the copy of its result and a 0-iteration plan without the copy.
 """
 
 from __future__ import annotations
@@ -217,6 +218,19 @@ def main(argv=None) -> int:
             ns.append(n)
             ts_n.append(float(np.median(ts)) * 1e6)
             out["us"][f"plan_{n}_iters_{pv}"] = ts_n[-1]
+        # the floor under any plan on this machine: a trivial jit and the copy of its result
+        triv = jax.jit(lambda x: x + 1)
+        it0 = jnp.asarray(0, jnp.int32)
+        mp = P._as_pytree(m)
+        for name, f in (("trivial_jit_and_device_get", lambda: jax.device_get(triv(s0))),
+                        ("plan_0_iters_no_copy", lambda: jax.block_until_ready(P._plan_jit(cfg, mp, state, s0, it0)))):
+            f()
+            ts = []
+            for _ in range(30):
+                t = time.perf_counter()
+                f()
+                ts.append(time.perf_counter() - t)
+            out["us"][f"{name}"] = float(np.median(ts)) * 1e6
         slope, icpt = np.polyfit(ns, ts_n, 1)
         out["plan_fit_us"] = {"variant": pv, "fixed": float(icpt), "per_iteration": float(slope)}
         print(f"plan fit ({pv}): {icpt:.1f} us fixed + {slope:.1f} us per iteration", flush=True)
