@@ -128,7 +128,10 @@ class AnalyzeConfig:
 @dataclasses.dataclass
 class WorldStageConfig:
     """World models (stage ``train-world``, Tables net_world / learn) on masked and unmasked
-    latents; ``horizon`` is the open-loop prediction length of Fig. exp_pred."""
+    latents; ``horizon`` is the open-loop prediction length of Fig. exp_pred. ``num_seeds``
+    world models (own initialisation and batch order) per method and masking: closed-loop
+    success varies a lot between world-model seeds, so ``evaluate`` runs every one of them
+    and reports the spread (the paper reports one model per combination)."""
 
     maskings: tuple[str, ...] = ("masked", "unmasked")
     dyn_hidden: tuple[int, ...] = (10, 10)
@@ -140,6 +143,7 @@ class WorldStageConfig:
     predict_delta: bool = False
     horizon: int = 5
     num_pred: int = 4
+    num_seeds: int = 1
 
 
 @dataclasses.dataclass
@@ -234,8 +238,10 @@ def paper_config(task: str) -> RunConfig:
             analyze=AnalyzeConfig(),
             # ~10k Adam steps (2,983 tuples: 5 batches of 512 per epoch); fewer left the reward
             # model visibly unconverged in closed loop (docs/stretch_reach.md).
+            # Three world-model seeds per combination (ours): in the full run of session 2 two
+            # world models on the same latents reached 13/30 and 28/30 targets.
             world=WorldStageConfig(maskings=("masked", "unmasked"), dyn_hidden=(10, 10), rew_hidden=(10, 10),
-                                   epochs=2000, horizon=5),
+                                   epochs=2000, horizon=5, num_seeds=3),
             evaluate=EvalConfig(combos=("beta_vae:unmasked", "qvae:masked", "beta_vae:masked", "qvae:unmasked"),
                                 budget_s=0.56, num_candidates=10000, horizon=5, max_iterations=20,
                                 elite_ratio=0.01, smoothing=0.4, target_heights=(0.2, 0.3, 0.4), trials=10,
@@ -278,6 +284,7 @@ def make_config(task: str, preset: str = "quick") -> RunConfig:
         # (labelled in the report).
         t.num_seeds, t.epochs, t.batch_size, t.learning_rate, t.checkpoint_every = 2, 12, 32, 1e-3, 4
         e.trials, e.episodes = 2, 3
+        w.num_seeds = 1
         if task == "stretch-reach":
             # The paper's 2,983 tuples (6 s to collect on the CPU) and world-model training: with
             # 600 tuples no quick policy reached a target, with these they do (docs/pipeline.md).
@@ -298,7 +305,7 @@ def make_config(task: str, preset: str = "quick") -> RunConfig:
     t.methods = ("beta_vae", "qvae")
     t.latent_dim = 8
     cfg.analyze.num_recon = 3
-    w.epochs, w.batch_size, w.num_pred = 3, 32, 2
+    w.epochs, w.batch_size, w.num_pred, w.num_seeds = 3, 32, 2, 2
     e.combos = ("beta_vae:unmasked", "qvae:masked")
     e.num_candidates, e.max_iterations, e.trials, e.episodes = 64, 2, 1, 1
     e.horizon = min(e.horizon, 3)
@@ -530,7 +537,7 @@ def validate(cfg: RunConfig) -> RunConfig:
                  f"needs >= 1 hidden layer of >= 1 unit, got {list(h)}")
     _finite_pos(w.dyn_lr, "world.dyn_lr")
     _finite_pos(w.rew_lr, "world.rew_lr")
-    for name in ("batch_size", "epochs", "horizon", "num_pred"):
+    for name in ("batch_size", "epochs", "horizon", "num_pred", "num_seeds"):
         v = getattr(w, name)
         _require(v >= 1, f"world.{name}", f"must be >= 1, got {v}")
 

@@ -492,13 +492,20 @@ def load_analysis(root, method: str) -> tuple[dict, dict]:
 # --------------------------------------------------------------------------- stage 4: train-world
 
 
-def world_model_config(cfg: RunConfig, index: int = 0):
+def world_model_config(cfg: RunConfig, index: int = 0, seed_index: int = 0):
+    """World-model config of combination ``index``, world-model seed ``seed_index``."""
     from mqvae_jax.world_model import WorldModelConfig
 
     w = cfg.world
     return WorldModelConfig(dyn_hidden=tuple(w.dyn_hidden), rew_hidden=tuple(w.rew_hidden), dyn_lr=w.dyn_lr,
                             rew_lr=w.rew_lr, batch_size=w.batch_size, epochs=w.epochs,
-                            seed=cfg.seed + 100 + index, predict_delta=w.predict_delta)
+                            seed=cfg.seed + 100 + index + 1000 * seed_index, predict_delta=w.predict_delta)
+
+
+def world_seed_dir(folder: Path, seed_index: int) -> Path:
+    """Where world-model seed ``seed_index`` of a combination lives: seed 0 in the
+    combination's folder itself (with the test-set figures' data), seed j >= 1 in ``seed{j}/``."""
+    return folder if seed_index == 0 else folder / f"seed{seed_index}"
 
 
 def _window_starts(split: Mapping, horizon: int) -> np.ndarray:
@@ -538,14 +545,24 @@ def stage_train_world(ctx: StageContext) -> dict:
             continue
         data = {s: wmod.latent_transitions(lat[f"{s}_z_mean"], lat[f"{s}_next_z_mean"], splits[s]["action"],
                                            splits[s]["reward"], mask) for s in ("train", "val", "test")}
-        wcfg = world_model_config(cfg, j)
-        wm, hist = wmod.train_world_model(data["train"], data["val"], wcfg, key=jax.random.PRNGKey(wcfg.seed),
-                                          progress=ctx.progress, mask=mask, latent_dim=lat["train_z_mean"].shape[1])
         folder = ctx.dir / world_name(m, k)
-        folder.mkdir(parents=True, exist_ok=True)
-        wmod.save_world_model(folder / "world_model.npz", wm)
-        _write_json(folder / "history.json", hist)
-        nll = {key: np.asarray(v) for key, v in wmod.nll(wm, data["test"]).items()}
+        seeds = []
+        # Seeds 1.. first: seed 0 (whose model the figures and the summary describe) stays the
+        # variable the rest of the loop body uses.
+        for si in list(range(1, w.num_seeds)) + [0]:
+            wcfg = world_model_config(cfg, j, si)
+            wm, hist = wmod.train_world_model(data["train"], data["val"], wcfg, key=jax.random.PRNGKey(wcfg.seed),
+                                              progress=ctx.progress, mask=mask,
+                                              latent_dim=lat["train_z_mean"].shape[1])
+            sdir = world_seed_dir(folder, si)
+            sdir.mkdir(parents=True, exist_ok=True)
+            wmod.save_world_model(sdir / "world_model.npz", wm)
+            _write_json(sdir / "history.json", hist)
+            nll = {key: np.asarray(v) for key, v in wmod.nll(wm, data["test"]).items()}
+            seeds.append({"seed_index": si, "seed": wcfg.seed, "dir": str(sdir.relative_to(folder)),
+                          "test_nll_dyn_mean": float(np.mean(nll["dyn"])),
+                          "test_nll_rew_mean": float(np.mean(nll["rew"]))})
+        seeds.sort(key=lambda r: r["seed_index"])
         # One-step reward prediction on the test split (Fig. exp_reward).
         r_mean, _ = wm.reward(data["test"]["s"], data["test"]["a"])
         # H-step open-loop predictions from test windows, decoded by the VAE (Fig. exp_pred).
@@ -557,7 +574,7 @@ def stage_train_world(ctx: StageContext) -> dict:
         rec = {"method": m, "masking": k, "state_dim": int(wm.state_dim), **sizes,
                "test_nll_dyn_mean": float(np.mean(nll["dyn"])), "test_nll_dyn_max": float(np.max(nll["dyn"])),
                "test_nll_rew_mean": float(np.mean(nll["rew"])), "test_nll_rew_max": float(np.max(nll["rew"])),
-               "config": wcfg.to_dict()}
+               "config": wcfg.to_dict(), "world_seeds": seeds}
         _write_json(folder / "summary.json", rec)
         out[world_name(m, k)] = {key: rec[key] for key in ("state_dim", "params", "test_nll_dyn_mean", "test_nll_rew_mean")}
         ctx.log(f"{m}/{k}: S={wm.state_dim}, params {rec['params']['total']}, test NLL dyn "
@@ -601,9 +618,17 @@ def cem_config_for(cfg: RunConfig):
                      smoothing=e.smoothing, init_std=e.init_std)
 
 
-def make_policy(cfg: RunConfig, root, method: str, masking: str):
+def world_seeds(root, method: str, masking: str) -> list[dict]:
+    """The world-model seeds that ``train-world`` wrote for ``method`` / ``masking`` (from its
+    summary; a run from before world-model seeds has seed 0 only)."""
+    folder = Path(root) / "train-world" / world_name(method, masking)
+    summ = read_json(folder / "summary.json") if (folder / "summary.json").exists() else {}
+    return summ.get("world_seeds") or [{"seed_index": 0, "dir": "."}]
+
+
+def make_policy(cfg: RunConfig, root, method: str, masking: str, world_seed: int = 0):
     """The closed-loop policy of ``method`` / ``masking``: encoder -> (mask) -> real-time CEM
-    on the learned world model."""
+    on the learned world model (world-model seed ``world_seed``)."""
     from mqvae_jax import train as train_mod
     from mqvae_jax.policy import LatentCEMPolicy
     from mqvae_jax.world_model import load_world_model
@@ -612,7 +637,8 @@ def make_policy(cfg: RunConfig, root, method: str, masking: str):
     model, params = train_mod.load_vae(root / "train-vae" / method)
     info = read_json(root / "analyze" / method / "analysis.json")
     mask = np.asarray(info["mask"], bool) if masking == "masked" else None
-    wm = load_world_model(root / "train-world" / world_name(method, masking) / "world_model.npz")
+    folder = world_seed_dir(root / "train-world" / world_name(method, masking), world_seed)
+    wm = load_world_model(folder / "world_model.npz")
     return LatentCEMPolicy(model, params, mask, wm, cem_config_for(cfg), budget_s=cfg.evaluate.budget_s,
                            cpu_constrained=cfg.evaluate.cpu_constrained)
 
@@ -674,20 +700,26 @@ def stage_evaluate(ctx: StageContext) -> dict:
             out["combos"][name] = {"skipped": "no world model"}
             continue
         ctx.log(f"{name} ({j + 1}/{len(cfg.combos())})")
-        policy = make_policy(cfg, ctx.root, m, k)
-        # One seed for every combo: all methods face the same targets / scenes.
+        # One seed for every combo and world model: all of them face the same targets / scenes.
         seed = cfg.seed + 500
-        if cfg.task == "stretch-reach":
-            records = env.evaluate(policy, target_heights=tuple(e.target_heights), trials=e.trials, seed=seed,
-                                   progress=ctx.progress, env=sim)
-        else:
-            records = env.evaluate(policy, episodes=e.episodes, seed=seed, max_steps=e.max_steps,
-                                   progress=ctx.progress)
-        records = [normalize_record(r) for r in records]
+        records, per_seed = [], []
+        for ws in world_seeds(ctx.root, m, k):
+            policy = make_policy(cfg, ctx.root, m, k, world_seed=int(ws["seed_index"]))
+            if cfg.task == "stretch-reach":
+                recs = env.evaluate(policy, target_heights=tuple(e.target_heights), trials=e.trials, seed=seed,
+                                    progress=ctx.progress, env=sim)
+            else:
+                recs = env.evaluate(policy, episodes=e.episodes, seed=seed, max_steps=e.max_steps,
+                                    progress=ctx.progress)
+            recs = [{**normalize_record(r), "world_seed": int(ws["seed_index"])} for r in recs]
+            per_seed.append({"world_seed": int(ws["seed_index"]), **episode_summary(recs)})
+            records += recs
         folder = ctx.dir / name
         folder.mkdir(parents=True, exist_ok=True)
         _write_json(folder / "episodes.json", {"method": m, "masking": k, "seed": seed, "records": records})
         summ = episode_summary(records)
+        summ["world_seeds"] = len(per_seed)
+        summ["per_world_seed"] = per_seed
         if cfg.task == "stretch-reach":
             summ["per_height"] = {
                 f"{h:.2f}": episode_summary([r for r in records if abs(float(r["target_z"]) - h) < 1e-6])

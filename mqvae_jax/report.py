@@ -526,12 +526,24 @@ def write_report(root, out_dir, cfg, progress: bool = True) -> dict:
                       f"{ev['budget_s']} s budget on this machine, so the budget did not bind and the iteration "
                       f"counts cannot show what masking saves. The paper's controller was slower; a smaller "
                       f"`--set evaluate.budget_s=...` emulates a slower one.\n")
-        rows = [[combo_label(n), s.get("episodes"), s.get("success_rate"), s.get("mean_steps"),
-                 s.get("mean_total_reward"), s.get("mean_iterations")] for n, s in ev["combos"].items() if "episodes" in s]
-        md.append(_table(["policy", "episodes", "success rate", "mean steps", "mean total reward",
-                          "mean CEM iterations"], rows) + "\n")
-        summary["control"] = {n: {k: s.get(k) for k in ("success_rate", "mean_steps", "mean_iterations",
-                                                          "mean_total_reward")}
+        def per_seed(s, key):  # "a / b / c" over world-model seeds
+            vals = [p.get(key) for p in s.get("per_world_seed") or []]
+            return " / ".join(_fmt(v) for v in vals) if len(vals) > 1 else "–"
+
+        rows = [[combo_label(n), s.get("world_seeds", 1), s.get("episodes"), s.get("success_rate"),
+                 per_seed(s, "success_rate"), s.get("mean_steps"), s.get("mean_total_reward"), s.get("mean_iterations")]
+                for n, s in ev["combos"].items() if "episodes" in s]
+        md.append(_table(["policy", "world-model seeds", "episodes", "success rate", "success rate per world-model seed",
+                          "mean steps", "mean total reward", "mean CEM iterations"], rows) + "\n")
+        if any((s.get("world_seeds") or 1) > 1 for s in ev["combos"].values()):
+            md.append("Every policy ran with each of its world-model seeds (`world.num_seeds`) on the same "
+                      "targets; the success rate pools their episodes, the column beside it shows each seed's. "
+                      "A difference between policies smaller than the spread between one policy's world-model "
+                      "seeds does not rank them.\n")
+        summary["control"] = {n: {**{k: s.get(k) for k in ("success_rate", "mean_steps", "mean_iterations",
+                                                             "mean_total_reward", "world_seeds")},
+                                  "success_rate_per_world_seed": [p.get("success_rate")
+                                                                  for p in s.get("per_world_seed") or []]}
                               for n, s in ev["combos"].items()}
         summary["control_mode"] = ev["mode"]
 

@@ -207,17 +207,28 @@ def test_tiny_pipeline_produces_every_artifact_and_figure(tiny_run):
             assert s["state_dim"] == sum(mask)
         else:
             assert s["state_dim"] == cfg.train.latent_dim
+        # Every world-model seed is its own model and runs every trial.
+        n_ws = cfg.world.num_seeds
+        assert n_ws >= 2 and [w["seed_index"] for w in s["world_seeds"]] == list(range(n_ws))
+        folder = tiny_run / "train-world" / P.world_name(m, k)
+        with np.load(folder / "world_model.npz") as f0, np.load(P.world_seed_dir(folder, 1) / "world_model.npz") as f1:
+            assert any(not np.array_equal(f0[key], f1[key]) for key in f0.files if f0[key].dtype.kind == "f")
         ep = json.loads((tiny_run / "evaluate" / P.world_name(m, k) / "episodes.json").read_text())["records"]
-        assert len(ep) == len(cfg.evaluate.target_heights) * cfg.evaluate.trials
+        assert len(ep) == len(cfg.evaluate.target_heights) * cfg.evaluate.trials * n_ws
+        assert sorted({r["world_seed"] for r in ep}) == list(range(n_ws))
         assert all(1 <= r["steps"] <= cfg.evaluate.max_steps and r["mean_iterations"] >= 1 for r in ep)
     ev = json.loads((tiny_run / "evaluate" / "summary.json").read_text())
     assert ev["mode"].startswith("native") and ev["budget_s"] == cfg.evaluate.budget_s
+    for name, c in ev["combos"].items():
+        assert c["world_seeds"] == cfg.world.num_seeds and len(c["per_world_seed"]) == c["world_seeds"]
+        assert sum(p["episodes"] for p in c["per_world_seed"]) == c["episodes"]
     figs = {p.stem for p in (tiny_run / "report" / "figures").glob("*.png")}
     assert EXPECTED_FIGURES <= figs, EXPECTED_FIGURES - figs
     md = (tiny_run / "report" / "report.md").read_text()
     for name in EXPECTED_FIGURES:
         assert f"figures/{name}.png" in md
     assert "not** at the paper's scale" in md and "This run beside the paper" in md
+    assert "success rate per world-model seed" in md
     assert "Not produced" not in md
 
 
