@@ -170,7 +170,7 @@ def _update_hak(config: CEMConfig, state: CEMState, cand, scores) -> CEMState:
     std = eta * state.std + (1 - eta) * jnp.std(elites, axis=2)
     # The best is top[0] / elites[..., 0], but slicing element 0 out of top_k's results lets
     # XLA fold the slice into the selection, which then no longer matches its top-k pattern
-    # and becomes a full sort of all K scores (XLA:CPU: 1.7 ms instead of 0.07 ms per
+    # and becomes a full sort of all K scores (XLA:CPU: 1.7 ms instead of 0.08 ms per
     # iteration at K = 10,000). Reductions over the whole top-k keep it a top-k.
     j = jnp.argmax(top)
     best = jnp.max(top)
