@@ -70,6 +70,36 @@ def main(argv=None) -> int:
         jax.block_until_ready(f(*xs))
         return (time.perf_counter() - t) / reps
 
+    def median_us(f, n=20):  # wall time of a host-level call (dispatch and copies included)
+        f()
+        ts = []
+        for _ in range(n):
+            t = time.perf_counter()
+            f()
+            ts.append(time.perf_counter() - t)
+        return float(np.median(ts)) * 1e6
+
+    def refit_loop(update):  # update(state, cand, scores) -> state, reps times in one jit
+        def loop(st, cand, sc):
+            def body(i, c):
+                st, sc = c
+                st2 = update(st, cand, sc)
+                return st2, sc + st2.mean[0, 0]
+            return jax.lax.fori_loop(0, reps, body, (st, sc))
+        return loop
+
+    def score_loop(score):  # score(model, cand) -> [K], reps times in one jit (the model traced)
+        def loop(model, cand):
+            def body(i, c):
+                cand, acc = c
+                sc = score(model, cand)
+                return cand + 1e-9 * sc[None, None, :], acc + sc[0]
+            return jax.lax.fori_loop(0, reps, body, (cand, 0.0))
+        return loop
+
+    def variant_model(v):
+        return W.model_fn(wm, **({"impl": "pallas"} if v.startswith("pallas") else {"layout": v, "chunk": 0}))
+
     class _Live(dict):  # prints each part as it is measured and rewrites --out, so a run
         # cut short by a time limit keeps what it measured
         def __setitem__(self, k, v):
@@ -88,13 +118,6 @@ def main(argv=None) -> int:
             return st.replace(mean=st.mean + 1e-9 * cand[:, :, 0]), acc + cand[0, 0, 0]
         return jax.lax.fori_loop(0, reps, body, (st, 0.0))
 
-    def update_loop(st, cand, sc):
-        def body(i, c):
-            st, sc = c
-            st2 = P._update_hak(cfg, st, cand, sc)
-            return st2, sc + st2.mean[0, 0]
-        return jax.lax.fori_loop(0, reps, body, (st, sc))
-
     out["us"]["sample"] = timed(sample_loop, state) * 1e6
     for impl in [x for x in args.key_impls.split(",") if x]:
         cfg_i = P.CEMConfig(horizon=args.H, max_iterations=args.iters, num_candidates=args.K, key_impl=impl)
@@ -109,7 +132,8 @@ def main(argv=None) -> int:
             return jax.lax.fori_loop(0, reps, body, (st, 0.0))
 
         out["us"][f"sample_split_{impl}"] = timed(sample_impl, st_i) * 1e6
-    out["us"]["update_topk"] = timed(update_loop, state, cand0, scores0) * 1e6
+    out["us"]["update_topk"] = timed(refit_loop(lambda st, c, sc: P._update_hak(cfg, st, c, sc)),
+                                     state, cand0, scores0) * 1e6
 
     def update_slice0(st, cand, sc):  # session 2's refit: best = top[0] / elites[..., 0]
         top, idx = jax.lax.top_k(sc, cfg.num_elites)
@@ -121,14 +145,7 @@ def main(argv=None) -> int:
                           best_seq=jnp.where(better, el[:, :, 0], st.best_seq),
                           best_score=jnp.where(better, top[0], st.best_score))
 
-    def update_slice0_loop(st, cand, sc):
-        def body(i, c):
-            st, sc = c
-            st2 = update_slice0(st, cand, sc)
-            return st2, sc + st2.mean[0, 0]
-        return jax.lax.fori_loop(0, reps, body, (st, sc))
-
-    out["us"]["update_topk_slice0"] = timed(update_slice0_loop, state, cand0, scores0) * 1e6
+    out["us"]["update_topk_slice0"] = timed(refit_loop(update_slice0), state, cand0, scores0) * 1e6
     ne = cfg.num_elites
 
     def topk_loop(sc):
@@ -161,62 +178,33 @@ def main(argv=None) -> int:
                           best_seq=jnp.where(better, cand[:, :, b], st.best_seq),
                           best_score=jnp.where(better, sc[b], st.best_score))
 
-    def update_thr_loop(st, cand, sc):
-        def body(i, c):
-            st, sc = c
-            st2 = update_threshold(st, cand, sc)
-            return st2, sc + st2.mean[0, 0]
-        return jax.lax.fori_loop(0, reps, body, (st, sc))
-
-    sc_rand = scores0
-    out["us"]["topk_only"] = timed(topk_loop, sc_rand) * 1e6
-    out["us"]["sort_only"] = timed(sort_loop, sc_rand) * 1e6
-    out["us"]["update_threshold"] = timed(update_thr_loop, state, cand0, sc_rand) * 1e6
-    a_thr = update_threshold(state, cand0, sc_rand)
-    a_top = P._update_hak(cfg, state, cand0, sc_rand)
+    out["us"]["topk_only"] = timed(topk_loop, scores0) * 1e6
+    out["us"]["sort_only"] = timed(sort_loop, scores0) * 1e6
+    out["us"]["update_threshold"] = timed(refit_loop(update_threshold), state, cand0, scores0) * 1e6
+    a_thr = update_threshold(state, cand0, scores0)
+    a_top = P._update_hak(cfg, state, cand0, scores0)
     out["max_abs_diff_threshold_vs_topk_mean_std"] = float(max(
         jnp.max(jnp.abs(a_thr.mean - a_top.mean)), jnp.max(jnp.abs(a_thr.std - a_top.std))))
     for v in [x for x in args.variants.split(",") if x]:
-        kw = {"impl": "pallas"} if v.startswith("pallas") else {"layout": v, "chunk": 0}
-        m = W.model_fn(wm, **kw)
-
-        def score_loop(m, cand, m_=m):
-            def body(i, c):
-                cand, acc = c
-                sc = m.score_hak(s0, cand)
-                return cand + 1e-9 * sc[None, None, :], acc + sc[0]
-            return jax.lax.fori_loop(0, reps, body, (cand, 0.0))
+        m = variant_model(v)
 
         def iterate_loop(m, st):
             return jax.lax.fori_loop(0, reps, lambda i, st: P._iterate(cfg, m, st, s0), st)
 
-        out["us"][f"score_{v}"] = timed(score_loop, m, cand0) * 1e6
+        out["us"][f"score_{v}"] = timed(score_loop(lambda m, c: m.score_hak(s0, c)), m, cand0) * 1e6
         out["us"][f"iterate_{v}"] = timed(iterate_loop, m, state) * 1e6
         plan_traced = jax.jit(lambda m, st: P._plan(cfg, m, st, s0, jnp.asarray(args.iters)))
         plan_static = jax.jit(lambda m, st: P._plan(cfg, m, st, s0, args.iters))
         for name, f in (("plan_traced_count", plan_traced), ("plan_static_count", plan_static)):
-            jax.block_until_ready(f(m, state))
-            ts = []
-            for _ in range(20):
-                t = time.perf_counter()
-                jax.device_get(f(m, state).best_seq[0])
-                ts.append(time.perf_counter() - t)
-            out["us"][f"{name}_{v}"] = float(np.median(ts)) * 1e6
+            out["us"][f"{name}_{v}"] = median_us(lambda f=f, m=m: jax.device_get(f(m, state).best_seq[0]))
     pv = args.plan_variant
     if pv and [x for x in args.plan_iters.split(",") if x]:
-        kw = {"impl": "pallas"} if pv.startswith("pallas") else {"layout": pv, "chunk": 0}
-        m = W.model_fn(wm, **kw)
+        m = variant_model(pv)
         first = jax.jit(lambda st: P.solution(cfg, st)[0])
         ns, ts_n = [], []
         for n in [int(x) for x in args.plan_iters.split(",") if x]:
-            jax.device_get(first(P.plan(cfg, m, s0, state, n)))
-            ts = []
-            for _ in range(20):
-                t = time.perf_counter()
-                jax.device_get(first(P.plan(cfg, m, s0, state, n)))
-                ts.append(time.perf_counter() - t)
             ns.append(n)
-            ts_n.append(float(np.median(ts)) * 1e6)
+            ts_n.append(median_us(lambda n=n: jax.device_get(first(P.plan(cfg, m, s0, state, n)))))
             out["us"][f"plan_{n}_iters_{pv}"] = ts_n[-1]
         # the floor under any plan on this machine: a trivial jit and the copy of its result
         triv = jax.jit(lambda x: x + 1)
@@ -224,13 +212,7 @@ def main(argv=None) -> int:
         mp = P._as_pytree(m)
         for name, f in (("trivial_jit_and_device_get", lambda: jax.device_get(triv(s0))),
                         ("plan_0_iters_no_copy", lambda: jax.block_until_ready(P._plan_jit(cfg, mp, state, s0, it0)))):
-            f()
-            ts = []
-            for _ in range(30):
-                t = time.perf_counter()
-                f()
-                ts.append(time.perf_counter() - t)
-            out["us"][f"{name}"] = float(np.median(ts)) * 1e6
+            out["us"][name] = median_us(f, 30)
         slope, icpt = np.polyfit(ns, ts_n, 1)
         out["plan_fit_us"] = {"variant": pv, "fixed": float(icpt), "per_iteration": float(slope)}
         print(f"plan fit ({pv}): {icpt:.1f} us fixed + {slope:.1f} us per iteration", flush=True)
@@ -238,15 +220,7 @@ def main(argv=None) -> int:
         bk, nw = (int(x) for x in pc.split("x"))
         try:
             m = W.model_fn(wm, impl="pallas", block_k=bk, num_warps=nw)
-
-            def score_loop(m, cand):
-                def body(i, c):
-                    cand, acc = c
-                    sc = m.score_hak(s0, cand)
-                    return cand + 1e-9 * sc[None, None, :], acc + sc[0]
-                return jax.lax.fori_loop(0, reps, body, (cand, 0.0))
-
-            out["us"][f"score_pallas_b{bk}_w{nw}"] = timed(score_loop, m, cand0) * 1e6
+            out["us"][f"score_pallas_b{bk}_w{nw}"] = timed(score_loop(lambda m, c: m.score_hak(s0, c)), m, cand0) * 1e6
         except Exception as e:  # noqa: BLE001  (a config Triton rejects is reported, not fatal)
             out.setdefault("failed", {})[pc] = f"{type(e).__name__}: {str(e)[:300]}"
             print(f"pallas {pc} FAILED: {out['failed'][pc]}", flush=True)
@@ -254,14 +228,8 @@ def main(argv=None) -> int:
         from mqvae_jax.pallas_rollout import score_hak_pallas
 
         for pf in (True, False):
-            def score_pf(cand, pf=pf):
-                def body(i, c):
-                    cand, acc = c
-                    sc = score_hak_pallas(wm, s0, cand, prefetch=pf)
-                    return cand + 1e-9 * sc[None, None, :], acc + sc[0]
-                return jax.lax.fori_loop(0, reps, body, (cand, 0.0))
-
-            out["us"][f"score_pallas_prefetch_{pf}"] = timed(score_pf, cand0) * 1e6
+            out["us"][f"score_pallas_prefetch_{pf}"] = timed(
+                score_loop(lambda w, c, pf=pf: score_hak_pallas(w, s0, c, prefetch=pf)), wm, cand0) * 1e6
     if args.out:
         with open(args.out, "w") as f:
             json.dump(out, f, indent=1)

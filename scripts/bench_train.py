@@ -42,6 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bench_cem import roofline  # scripts/ is on sys.path when this runs as a script
 from mqvae_jax import train
 from mqvae_jax.losses import preset
 from mqvae_jax.networks import CONV_IMPLS
@@ -90,19 +91,6 @@ def bandwidth_roofline_gbs(n_bytes: int) -> float:
         f(x).block_until_ready()
         ts.append(time.perf_counter() - t)
     return 2 * n_bytes / min(ts) / 1e9
-
-
-def matmul_roofline_tflops(n: int) -> float:
-    """TFLOP/s of an n x n float32 matmul at the default precision on the default device."""
-    x = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
-    f = jax.jit(lambda m: m @ m)
-    f(x).block_until_ready()
-    ts = []
-    for _ in range(10):
-        t = time.perf_counter()
-        f(x).block_until_ready()
-        ts.append(time.perf_counter() - t)
-    return 2 * n ** 3 / min(ts) / 1e12
 
 
 def main(argv=None) -> int:
@@ -213,7 +201,7 @@ def main(argv=None) -> int:
     # ---- utilisation: how much of the device one seed already uses
     n = a.roofline_n or (2048 if jax.default_backend() == "cpu" else 8192)
     fpi, bpi = step_cost_per_image(qc, a)
-    roof = matmul_roofline_tflops(n)
+    roof = roofline(jax, jnp, n)["float32"] / 1e3  # bench_cem's matmul roofline, GFLOP/s -> TFLOP/s
     bw = bandwidth_roofline_gbs(256 << 20 if jax.default_backend() == "cpu" else 2 << 30)
     util = {"flops_per_image": fpi, "bytes_per_image": bpi, "roofline_tflops_f32_matmul": roof, "roofline_n": n,
             "roofline_gbs_stream": bw,
