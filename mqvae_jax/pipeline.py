@@ -546,23 +546,23 @@ def stage_train_world(ctx: StageContext) -> dict:
         data = {s: wmod.latent_transitions(lat[f"{s}_z_mean"], lat[f"{s}_next_z_mean"], splits[s]["action"],
                                            splits[s]["reward"], mask) for s in ("train", "val", "test")}
         folder = ctx.dir / world_name(m, k)
-        seeds = []
-        # Seeds 1.. first: seed 0 (whose model the figures and the summary describe) stays the
-        # variable the rest of the loop body uses.
-        for si in list(range(1, w.num_seeds)) + [0]:
-            wcfg = world_model_config(cfg, j, si)
-            wm, hist = wmod.train_world_model(data["train"], data["val"], wcfg, key=jax.random.PRNGKey(wcfg.seed),
-                                              progress=ctx.progress, mask=mask,
-                                              latent_dim=lat["train_z_mean"].shape[1])
+        seeds, trained = [], []
+        for si in range(w.num_seeds):
+            wcfg_i = world_model_config(cfg, j, si)
+            wm_i, hist = wmod.train_world_model(data["train"], data["val"], wcfg_i,
+                                                key=jax.random.PRNGKey(wcfg_i.seed), progress=ctx.progress,
+                                                mask=mask, latent_dim=lat["train_z_mean"].shape[1])
             sdir = world_seed_dir(folder, si)
             sdir.mkdir(parents=True, exist_ok=True)
-            wmod.save_world_model(sdir / "world_model.npz", wm)
+            wmod.save_world_model(sdir / "world_model.npz", wm_i)
             _write_json(sdir / "history.json", hist)
-            nll = {key: np.asarray(v) for key, v in wmod.nll(wm, data["test"]).items()}
-            seeds.append({"seed_index": si, "seed": wcfg.seed, "dir": str(sdir.relative_to(folder)),
-                          "test_nll_dyn_mean": float(np.mean(nll["dyn"])),
-                          "test_nll_rew_mean": float(np.mean(nll["rew"]))})
-        seeds.sort(key=lambda r: r["seed_index"])
+            nll_i = {key: np.asarray(v) for key, v in wmod.nll(wm_i, data["test"]).items()}
+            seeds.append({"seed_index": si, "seed": wcfg_i.seed, "dir": str(sdir.relative_to(folder)),
+                          "test_nll_dyn_mean": float(np.mean(nll_i["dyn"])),
+                          "test_nll_rew_mean": float(np.mean(nll_i["rew"]))})
+            trained.append((wcfg_i, wm_i, nll_i))
+        # The figures' data and the summary describe seed 0.
+        wcfg, wm, nll = trained[0]
         # One-step reward prediction on the test split (Fig. exp_reward).
         r_mean, _ = wm.reward(data["test"]["s"], data["test"]["a"])
         # H-step open-loop predictions from test windows, decoded by the VAE (Fig. exp_pred).
