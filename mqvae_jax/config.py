@@ -99,7 +99,9 @@ class MethodsConfig:
 @dataclasses.dataclass
 class TrainStageConfig:
     """VAE training (stage ``train-vae``, Table learn): ``num_seeds`` models per method, the
-    median one kept. ``max_train`` > 0 subsamples the training split (CPU presets)."""
+    median one kept. ``max_train`` > 0 subsamples the training split (CPU presets).
+    ``compute_dtype``: ``"float32"`` (the paper) or ``"bfloat16"`` activations during
+    training (mixed precision, faster on a GPU; see :class:`mqvae_jax.train.TrainConfig`)."""
 
     methods: tuple[str, ...] = ("beta_vae", "qvae")
     num_seeds: int = 25
@@ -111,6 +113,7 @@ class TrainStageConfig:
     checkpoint_every: int = 10
     keep_checkpoints: int = 2
     max_train: int = 0
+    compute_dtype: str = "float32"
 
 
 @dataclasses.dataclass
@@ -499,6 +502,8 @@ def validate(cfg: RunConfig) -> RunConfig:
     _require(t.max_train >= 0, "train.max_train", f"must be >= 0 (0 = whole split), got {t.max_train}")
     _finite_pos(t.learning_rate, "train.learning_rate")
     _require(t.k_dof > 0, "train.k_dof", f"must be > 0, got {t.k_dof}")
+    _require(t.compute_dtype in ("float32", "bfloat16"), "train.compute_dtype",
+             f"must be 'float32' or 'bfloat16', got {t.compute_dtype!r}")
 
     for m in t.methods:
         mc = getattr(cfg.methods, m)

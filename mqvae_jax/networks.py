@@ -22,11 +22,17 @@ parameters either way: ``"xla"`` uses ``nn.Conv`` / ``nn.ConvTranspose``; ``"mat
 slicing and multiply them with the kernel in one ``dot_general``. Under ``jax.vmap`` over
 per-seed parameters the first become grouped convolutions (slow in cuDNN), the second a
 batched matmul with the seed as its batch dimension.
+
+``dtype`` is the compute dtype of the hidden layers (mixed precision): ``float32`` (the
+default, the paper's setting) or ``bfloat16``, which halves the activation traffic that
+bounds a training step on a GPU. Parameters stay float32 either way (flax's ``param_dtype``),
+LayerNorm statistics are computed in float32, and every output the loss reads (encoder
+mean / log-std, vector mean / log-std, image logits) is float32.
 """
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Sequence
 
 import flax.linen as nn
 import jax
@@ -34,16 +40,18 @@ import jax.numpy as jnp
 import numpy as np
 
 CONV_IMPLS = ("xla", "matmul")
+COMPUTE_DTYPES = ("float32", "bfloat16")
 
 
 class _DenseBlock(nn.Module):
     features: int
     activation: str = "swish"
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x):
-        x = nn.Dense(self.features)(x)
-        x = nn.LayerNorm()(x)
+        x = nn.Dense(self.features, dtype=self.dtype)(x)
+        x = nn.LayerNorm(dtype=self.dtype)(x)
         return nn.swish(x) if self.activation == "swish" else jnp.tanh(x)
 
 
@@ -52,9 +60,16 @@ def check_conv_impl(conv_impl: str) -> None:
         raise ValueError(f"conv_impl: must be one of {CONV_IMPLS}, got {conv_impl!r}")
 
 
-def _matmul(x, w):
-    """``x [..., K] @ w [K, N] -> [..., N]``."""
-    return jax.lax.dot_general(x, w, (((x.ndim - 1,), (0,)), ((), ())))
+def check_compute_dtype(compute_dtype: str) -> None:
+    if compute_dtype not in COMPUTE_DTYPES:
+        raise ValueError(f"compute_dtype: must be one of {COMPUTE_DTYPES}, got {compute_dtype!r}")
+
+
+def _matmul(x, w, out_dtype=None):
+    """``x [..., K] @ w [K, N] -> [..., N]`` in ``x``'s dtype (``w`` is cast to it), the
+    result in ``out_dtype`` (default ``x``'s; accumulation is float32 on the backends)."""
+    return jax.lax.dot_general(x, w.astype(x.dtype), (((x.ndim - 1,), (0,)), ((), ())),
+                               preferred_element_type=out_dtype)
 
 
 def _shifted_windows(x, k: int, stride: int, out_hw: tuple[int, int]):
@@ -82,17 +97,18 @@ def _same_pads(n: int, k: int, stride: int) -> tuple[int, int]:
     return total // 2, total - total // 2
 
 
-def conv_same(x, kernel, stride: int):
+def conv_same(x, kernel, stride: int, out_dtype=None):
     """``nn.Conv(O, (k, k), strides=stride, padding="SAME")`` without bias, as a matmul.
 
-    ``x [..., H, W, C]``, ``kernel [k, k, C, O]`` -> ``[..., ceil(H/s), ceil(W/s), O]``.
+    ``x [..., H, W, C]``, ``kernel [k, k, C, O]`` -> ``[..., ceil(H/s), ceil(W/s), O]``,
+    computed in ``x``'s dtype, the result in ``out_dtype`` (default: ``x``'s).
     """
     k, _, c, o = kernel.shape
     h, w = x.shape[-3], x.shape[-2]
     ph, pw = _same_pads(h, k, stride), _same_pads(w, k, stride)
     xp = jnp.pad(x, [(0, 0)] * (x.ndim - 3) + [ph, pw, (0, 0)])
     win = _shifted_windows(xp, k, stride, (-(-h // stride), -(-w // stride)))
-    return _matmul(win, kernel.reshape(k * k * c, o))
+    return _matmul(win, kernel.reshape(k * k * c, o), out_dtype)
 
 
 def _transpose_phase_taps(k: int, stride: int) -> tuple[np.ndarray, int]:
@@ -117,10 +133,11 @@ def _transpose_phase_taps(k: int, stride: int) -> tuple[np.ndarray, int]:
     return sel, d_min
 
 
-def conv_transpose_same(x, kernel, stride: int):
+def conv_transpose_same(x, kernel, stride: int, out_dtype=None):
     """``nn.ConvTranspose(O, (k, k), strides=stride, padding="SAME")`` without bias, as a matmul.
 
-    ``x [..., H, W, C]``, ``kernel [k, k, C, O]`` -> ``[..., s*H, s*W, O]``.
+    ``x [..., H, W, C]``, ``kernel [k, k, C, O]`` -> ``[..., s*H, s*W, O]`` (dtypes as
+    :func:`conv_same`).
 
     Sub-pixel form: instead of multiplying the zeros of the dilated input, every output
     phase ``(r_h, r_w)`` is a stride-1 correlation of the undilated input with the taps that
@@ -140,7 +157,7 @@ def conv_transpose_same(x, kernel, stride: int):
     phase_kernel = phase_kernel.reshape(n_off * n_off * c, stride**2 * o)
     pad = [(0, 0)] * (x.ndim - 3) + [(-d_min, d_min + n_off - 1)] * 2 + [(0, 0)]
     h, w = x.shape[-3], x.shape[-2]
-    y = _matmul(_shifted_windows(jnp.pad(x, pad), n_off, 1, (h, w)), phase_kernel)
+    y = _matmul(_shifted_windows(jnp.pad(x, pad), n_off, 1, (h, w)), phase_kernel, out_dtype)
     y = y.reshape(y.shape[:-1] + (stride, stride, o))  # [..., H, W, rh, rw, O]
     y = jnp.swapaxes(y, -4, -3)  # [..., H, rh, W, rw, O]
     return y.reshape(y.shape[:-5] + (h * stride, w * stride, o))
@@ -148,12 +165,15 @@ def conv_transpose_same(x, kernel, stride: int):
 
 class MatmulConv(nn.Module):
     """:func:`conv_same` (or, with ``transpose``, :func:`conv_transpose_same`) plus bias;
-    parameters (names, shapes, initialisers) as ``nn.Conv`` / ``nn.ConvTranspose``."""
+    parameters (names, shapes, initialisers) as ``nn.Conv`` / ``nn.ConvTranspose``.
+    Computed in ``dtype``, the result in ``out_dtype`` (default ``dtype``)."""
 
     features: int
     kernel_size: int
     stride: int = 2
     transpose: bool = False
+    dtype: Any = jnp.float32
+    out_dtype: Any = None
 
     @nn.compact
     def __call__(self, x):
@@ -161,7 +181,8 @@ class MatmulConv(nn.Module):
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
         op = conv_transpose_same if self.transpose else conv_same
-        return op(x, kernel, self.stride) + bias
+        out_dtype = self.dtype if self.out_dtype is None else self.out_dtype
+        return op(x.astype(self.dtype), kernel, self.stride, out_dtype) + bias.astype(out_dtype)
 
 
 class Encoder(nn.Module):
@@ -173,27 +194,29 @@ class Encoder(nn.Module):
     vec_units: Sequence[int] = (8, 32, 128)
     joint_units: Sequence[int] = (100, 80, 60)
     conv_impl: str = "xla"
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, img, vec):
         check_conv_impl(self.conv_impl)
+        dt = self.dtype
         h = img
         for i, (k, c) in enumerate(zip(self.conv_kernels, self.conv_channels)):
             if self.conv_impl == "matmul":
-                h = MatmulConv(c, k, name=f"Conv_{i}")(h)  # nn.Conv's automatic name
+                h = MatmulConv(c, k, dtype=dt, name=f"Conv_{i}")(h)  # nn.Conv's automatic name
             else:
-                h = nn.Conv(c, (k, k), strides=(2, 2), padding="SAME")(h)
-            h = nn.LayerNorm()(h)
+                h = nn.Conv(c, (k, k), strides=(2, 2), padding="SAME", dtype=dt)(h)
+            h = nn.LayerNorm(dtype=dt)(h)
             h = nn.swish(h)
         h = h.reshape(h.shape[:-3] + (-1,))
         v = vec
         for u in self.vec_units:
-            v = _DenseBlock(u)(v)
-        x = jnp.concatenate([h, v], axis=-1)
+            v = _DenseBlock(u, dtype=dt)(v)
+        x = jnp.concatenate([h, v.astype(h.dtype)], axis=-1)
         for u in self.joint_units:
-            x = _DenseBlock(u)(x)
-        mean = nn.Dense(self.latent_dim, name="mean")(x)
-        log_std = nn.Dense(self.latent_dim, name="log_std")(x)
+            x = _DenseBlock(u, dtype=dt)(x)
+        mean = nn.Dense(self.latent_dim, dtype=jnp.float32, name="mean")(x)
+        log_std = nn.Dense(self.latent_dim, dtype=jnp.float32, name="log_std")(x)
         return mean, log_std
 
 
@@ -207,53 +230,60 @@ class Decoder(nn.Module):
     deconv_kernels: Sequence[int] = (3, 3, 3, 3, 4)
     deconv_channels: Sequence[int] = (128, 64, 32, 16, 8)
     conv_impl: str = "xla"
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, z):
         check_conv_impl(self.conv_impl)
+        dt = self.dtype
         x = z
         for u in self.joint_units:
-            x = _DenseBlock(u)(x)
+            x = _DenseBlock(u, dtype=dt)(x)
         v = x
         for u in self.vec_units:
-            v = _DenseBlock(u)(v)
-        vec_mean = nn.Dense(self.vec_dim, name="vec_mean")(v)
-        vec_log_std = nn.Dense(self.vec_dim, name="vec_log_std")(v)
+            v = _DenseBlock(u, dtype=dt)(v)
+        vec_mean = nn.Dense(self.vec_dim, dtype=jnp.float32, name="vec_mean")(v)
+        vec_log_std = nn.Dense(self.vec_dim, dtype=jnp.float32, name="vec_log_std")(v)
 
         n_up = len(self.deconv_kernels)
         H, W, C = self.img_shape
         h0, w0 = H // 2**n_up, W // 2**n_up
         if h0 * 2**n_up != H or w0 * 2**n_up != W:
             raise ValueError(f"img_shape: {self.img_shape} is not divisible by 2^{n_up}")
-        h = _DenseBlock(h0 * w0 * self.deconv_channels[0])(x)
+        h = _DenseBlock(h0 * w0 * self.deconv_channels[0], dtype=dt)(x)
         h = h.reshape(h.shape[:-1] + (h0, w0, self.deconv_channels[0]))
         out_channels = tuple(self.deconv_channels[1:]) + (C,)
         for i, (k, c) in enumerate(zip(self.deconv_kernels, out_channels)):
-            if self.conv_impl == "matmul":
-                h = MatmulConv(c, k, transpose=True, name=f"ConvTranspose_{i}")(h)  # nn.ConvTranspose's name
+            last = i == n_up - 1
+            if self.conv_impl == "matmul":  # nn.ConvTranspose's automatic name
+                h = MatmulConv(c, k, transpose=True, dtype=dt, out_dtype=jnp.float32 if last else None,
+                               name=f"ConvTranspose_{i}")(h)
             else:
-                h = nn.ConvTranspose(c, (k, k), strides=(2, 2), padding="SAME")(h)
-            if i < n_up - 1:
-                h = nn.LayerNorm()(h)
+                h = nn.ConvTranspose(c, (k, k), strides=(2, 2), padding="SAME", dtype=dt)(h)
+            if not last:
+                h = nn.LayerNorm(dtype=dt)(h)
                 h = nn.swish(h)
+        h = h.astype(jnp.float32)  # the continuous-Bernoulli logits
         return {"img_logits": h, "vec_mean": vec_mean, "vec_log_std": vec_log_std}
 
 
 class VAE(nn.Module):
     """The paper's VAE (Fig. impl_vae). ``vec_dim`` 2 (highway velocity) or 4 (stretch arm).
 
-    ``conv_impl`` (``"xla"`` or ``"matmul"``, see the module docstring) does not change the
-    parameters, so a model trained with one can be applied with the other.
+    ``conv_impl`` (``"xla"`` or ``"matmul"``, see the module docstring) and ``dtype`` do not
+    change the parameters, so a model trained with one can be applied with the other.
     """
 
     latent_dim: int = 50
     vec_dim: int = 2
     img_shape: Sequence[int] = (64, 64, 3)
     conv_impl: str = "xla"
+    dtype: Any = jnp.float32
 
     def setup(self):
-        self.encoder = Encoder(latent_dim=self.latent_dim, conv_impl=self.conv_impl)
-        self.decoder = Decoder(vec_dim=self.vec_dim, img_shape=tuple(self.img_shape), conv_impl=self.conv_impl)
+        self.encoder = Encoder(latent_dim=self.latent_dim, conv_impl=self.conv_impl, dtype=self.dtype)
+        self.decoder = Decoder(vec_dim=self.vec_dim, img_shape=tuple(self.img_shape), conv_impl=self.conv_impl,
+                               dtype=self.dtype)
 
     def encode(self, img, vec):
         return self.encoder(img, vec)

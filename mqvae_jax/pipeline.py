@@ -399,7 +399,8 @@ def train_config_for(cfg: RunConfig, method_index: int = 0):
     fields = {f.name for f in dataclasses.fields(train_mod.TrainConfig)}
     kw = dict(epochs=t.epochs, batch_size=t.batch_size, learning_rate=t.learning_rate, num_seeds=t.num_seeds,
               seed=cfg.seed + 1000 * method_index, latent_dim=t.latent_dim, k_dof=t.k_dof,
-              checkpoint_every=t.checkpoint_every, keep_checkpoints=t.keep_checkpoints)
+              checkpoint_every=t.checkpoint_every, keep_checkpoints=t.keep_checkpoints,
+              compute_dtype=t.compute_dtype)
     return train_mod.TrainConfig(**{k: v for k, v in kw.items() if k in fields})
 
 

@@ -79,7 +79,7 @@ from mqvae_jax.distributions import (
 )
 from mqvae_jax.latent import ACTIVE_THRESHOLD
 from mqvae_jax.losses import QVAEConfig, mqvae_terms, preset, vae_objective
-from mqvae_jax.networks import VAE, check_conv_impl, image_to_unit
+from mqvae_jax.networks import VAE, check_compute_dtype, check_conv_impl, image_to_unit
 from mqvae_jax.optim import tadam
 
 #: Checked in this order at every step; the first non-finite one is reported as the
@@ -152,6 +152,7 @@ class TrainConfig:
     eval_batch_size: int = 512
     max_devices: int | None = None
     conv_impl: str = "matmul"
+    compute_dtype: str = "float32"
     plant_nan: tuple[int, int, int] | None = None
 
     def __post_init__(self):
@@ -179,6 +180,7 @@ class TrainConfig:
         if self.max_devices is not None and self.max_devices < 1:
             raise ValueError(f"max_devices: must be >= 1 or None, got {self.max_devices}")
         check_conv_impl(self.conv_impl)
+        check_compute_dtype(self.compute_dtype)
         if self.plant_nan is not None:
             if len(self.plant_nan) != 3:
                 raise ValueError(f"plant_nan: must be (seed_index, epoch, step), got {self.plant_nan}")
@@ -277,9 +279,11 @@ def make_optimizer(tc: TrainConfig) -> optax.GradientTransformation:
     return tadam(tc.learning_rate, b1=tc.b1, b2=tc.b2, eps=tc.eps, k_dof=tc.k_dof)
 
 
-def make_model(latent_dim: int, vec_dim: int, img_shape=(64, 64, 3), conv_impl: str = "xla") -> VAE:
+def make_model(latent_dim: int, vec_dim: int, img_shape=(64, 64, 3), conv_impl: str = "xla",
+               compute_dtype: str = "float32") -> VAE:
+    check_compute_dtype(compute_dtype)
     return VAE(latent_dim=int(latent_dim), vec_dim=int(vec_dim), img_shape=tuple(int(v) for v in img_shape),
-               conv_impl=conv_impl)
+               conv_impl=conv_impl, dtype=jnp.dtype(compute_dtype))
 
 
 _TRUNC_STD = 0.87962566103423978  # std of a standard normal truncated to [-2, 2] (flax/JAX constant)
@@ -476,10 +480,11 @@ def _numeric_key(tc: TrainConfig) -> tuple:
 @functools.lru_cache(maxsize=16)
 def _programs(qvae_config: QVAEConfig, numeric: tuple, latent_dim: int, vec_dim: int, img_shape: tuple,
               n_train: int, n_val: int, num_seeds: int, eval_bs: int, device_ids: tuple,
-              conv_impl: str) -> Programs:
+              conv_impl: str, compute_dtype: str = "float32") -> Programs:
     batch_size, lr, base_seed, k_dof, b1, b2, eps, plant_nan = numeric
     tc = TrainConfig(batch_size=batch_size, learning_rate=lr, seed=base_seed, k_dof=k_dof, b1=b1, b2=b2, eps=eps)
-    model = make_model(latent_dim, vec_dim, img_shape, conv_impl)
+    model = make_model(latent_dim, vec_dim, img_shape, conv_impl, compute_dtype)
+    eval_model = make_model(latent_dim, vec_dim, img_shape, conv_impl)  # validation in float32
     tx = make_optimizer(tc)
     by_id = {d.id: d for d in jax.devices()}
     devices = [by_id[i] for i in device_ids]
@@ -490,7 +495,7 @@ def _programs(qvae_config: QVAEConfig, numeric: tuple, latent_dim: int, vec_dim:
     s_pad = -(-num_seeds // len(devices)) * len(devices)
 
     init = jax.jit(
-        jax.vmap(lambda si, act: init_state(model, tx, base_seed + si, img_shape, vec_dim, act)),
+        jax.vmap(lambda si, act: init_state(eval_model, tx, base_seed + si, img_shape, vec_dim, act)),
         in_shardings=(seed_sh, seed_sh), out_shardings=seed_sh,
     )
     epoch_fn = functools.partial(
@@ -502,7 +507,7 @@ def _programs(qvae_config: QVAEConfig, numeric: tuple, latent_dim: int, vec_dim:
         in_shardings=(seed_sh, seed_sh, repl, repl, repl), out_shardings=(seed_sh, seed_sh),
         donate_argnums=(0,),
     )
-    eval_fn = functools.partial(_seed_eval, model=model, qvae_config=qvae_config, n_val=n_val, eval_bs=eval_bs,
+    eval_fn = functools.partial(_seed_eval, model=eval_model, qvae_config=qvae_config, n_val=n_val, eval_bs=eval_bs,
                                 base_seed=base_seed)
     evaluate = jax.jit(
         jax.vmap(eval_fn, in_axes=(0, 0, None, None)),
@@ -523,7 +528,7 @@ def build_programs(qvae_config: QVAEConfig, tc: TrainConfig, *, vec_dim: int, im
     devices = devices if devices is not None else select_devices(tc.max_devices)
     eval_bs = min(tc.eval_batch_size, n_val)
     return _programs(qvae_config, _numeric_key(tc), tc.latent_dim, vec_dim, tuple(img_shape), n_train, n_val,
-                     tc.num_seeds, eval_bs, tuple(d.id for d in devices), tc.conv_impl)
+                     tc.num_seeds, eval_bs, tuple(d.id for d in devices), tc.conv_impl, tc.compute_dtype)
 
 
 def _put(x, sharding):
@@ -564,9 +569,12 @@ def _dataset_fingerprint(split: Mapping[str, np.ndarray]) -> str:
 
 
 def _run_fingerprint(resolved: Mapping) -> str:
+    train_fields = {k: v for k, v in resolved["train"].items() if k not in _RESUMABLE_FIELDS}
+    if train_fields.get("compute_dtype") == "float32":  # the default: runs saved before the field still resume
+        del train_fields["compute_dtype"]
     keep = {
         "qvae": resolved["qvae"],
-        "train": {k: v for k, v in resolved["train"].items() if k not in _RESUMABLE_FIELDS},
+        "train": train_fields,
         "model": resolved["model"],
         "dataset": {k: resolved["dataset"][k] for k in ("n_train", "n_val", "train_fingerprint", "val_fingerprint")},
     }

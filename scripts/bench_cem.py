@@ -275,14 +275,13 @@ def main(argv=None):
         base_model = jax.tree_util.Partial(lambda m, s, a: (m.dynamics(s, a)[0], m.reward(s, a)[0]), wm)
         score = jax.jit(lambda m, c: P._scores_hak(m, s0, jnp.transpose(c, (1, 2, 0))))
         ref_scores = np.asarray(score(base_model, check))
-        first = jax.jit(lambda st: P.solution(cfg, st)[0])
         for v in variants:
             model = base_model if VARIANTS[v] is None else W.model_fn(wm, **VARIANTS[v])
             state = P.init_state(cfg, 0)
             try:  # a variant that does not compile on this backend is reported, not fatal
                 err = float(np.max(np.abs(np.asarray(score(model, check)) - ref_scores)))
                 t = time.perf_counter()
-                jax.device_get(first(P.plan(cfg, model, s0, state, iters)))
+                P.plan_and_act(cfg, model, s0, state, iters)
                 compile_s = time.perf_counter() - t
             except Exception as e:  # noqa: BLE001
                 res["jax"][v] = {"error": f"{type(e).__name__}: {str(e)[:400]}"}
@@ -291,7 +290,7 @@ def main(argv=None):
             ts = []
             for _ in range(args.repeats):
                 t = time.perf_counter()
-                jax.device_get(first(P.plan(cfg, model, s0, state, iters)))
+                P.plan_and_act(cfg, model, s0, state, iters)
                 ts.append(time.perf_counter() - t)
             med = statistics.median(ts)
             res["jax"][v] = {"median_s": med, "min_s": min(ts), "gflops": flops / med / 1e9,

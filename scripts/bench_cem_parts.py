@@ -200,11 +200,10 @@ def main(argv=None) -> int:
     pv = args.plan_variant
     if pv and [x for x in args.plan_iters.split(",") if x]:
         m = variant_model(pv)
-        first = jax.jit(lambda st: P.solution(cfg, st)[0])
         ns, ts_n = [], []
         for n in [int(x) for x in args.plan_iters.split(",") if x]:
             ns.append(n)
-            ts_n.append(median_us(lambda n=n: jax.device_get(first(P.plan(cfg, m, s0, state, n)))))
+            ts_n.append(median_us(lambda n=n: P.plan_and_act(cfg, m, s0, state, n)))
             out["us"][f"plan_{n}_iters_{pv}"] = ts_n[-1]
         # the floor under any plan on this machine: a trivial jit and the copy of its result
         triv = jax.jit(lambda x: x + 1)

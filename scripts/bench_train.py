@@ -45,7 +45,7 @@ import numpy as np
 from bench_cem import roofline  # scripts/ is on sys.path when this runs as a script
 from mqvae_jax import train
 from mqvae_jax.losses import preset
-from mqvae_jax.networks import CONV_IMPLS
+from mqvae_jax.networks import COMPUTE_DTYPES, CONV_IMPLS
 
 PAPER = {"seeds": 25, "samples": 52365, "val": 971, "epochs": 100, "batch": 256}
 
@@ -68,8 +68,9 @@ def step_cost_per_image(qc, a) -> tuple[float, float]:
     """(FLOPs, bytes accessed) per training image of one guarded t-Adam step, from XLA's
     cost analysis of the compiled 1-seed step (bytes: every fusion's operands and results,
     i.e. the device-memory traffic if nothing stays in cache)."""
-    tc = train.TrainConfig(batch_size=a.batch_size, latent_dim=a.latent_dim, conv_impl=a.conv_impl)
-    model = train.make_model(a.latent_dim, 2, (64, 64, 3), a.conv_impl)
+    tc = train.TrainConfig(batch_size=a.batch_size, latent_dim=a.latent_dim, conv_impl=a.conv_impl,
+                           compute_dtype=a.compute_dtype)
+    model = train.make_model(a.latent_dim, 2, (64, 64, 3), a.conv_impl, a.compute_dtype)
     tx = train.make_optimizer(tc)
     state = jax.eval_shape(lambda: train.init_state(model, tx, 0, (64, 64, 3), 2))
     batch = {"img": jax.ShapeDtypeStruct((a.batch_size, 64, 64, 3), jnp.uint8),
@@ -106,6 +107,8 @@ def main(argv=None) -> int:
     p.add_argument("--conv-impl", default=train.TrainConfig.conv_impl, choices=list(CONV_IMPLS),
                    help="VAE convolutions: nn.Conv (xla) or window slicing + matmul (matmul); "
                         "default: TrainConfig's")
+    p.add_argument("--compute-dtype", default="float32", choices=list(COMPUTE_DTYPES),
+                   help="VAE activations in training: float32 (paper) or bfloat16 (mixed precision)")
     p.add_argument("--skip-sequential", action="store_true", help="skip the S-seeds-one-after-another run")
     p.add_argument("--end-to-end", action="store_true", help="also time train_vae on a synthetic dataset")
     p.add_argument("--e2e-epochs", type=int, default=3)
@@ -126,11 +129,12 @@ def main(argv=None) -> int:
     }
     steps = a.samples // a.batch_size
     print(f"device: {res['device']}; {a.samples} samples, {steps} steps/epoch, batch {a.batch_size}, "
-          f"|Z|={a.latent_dim}, {a.seeds} seeds, conv_impl {a.conv_impl}", flush=True)
+          f"|Z|={a.latent_dim}, {a.seeds} seeds, conv_impl {a.conv_impl}, compute_dtype {a.compute_dtype}", flush=True)
 
     def layout(num_seeds, devices=None):
         tc = train.TrainConfig(batch_size=a.batch_size, num_seeds=num_seeds, latent_dim=a.latent_dim,
-                               eval_batch_size=512, conv_impl=a.conv_impl)
+                               eval_batch_size=512, conv_impl=a.conv_impl,
+                               compute_dtype=a.compute_dtype)
         progs = train.build_programs(qc, tc, vec_dim=2, n_train=a.samples, n_val=a.val_samples, devices=devices)
         return tc, progs
 
@@ -248,7 +252,8 @@ def main(argv=None) -> int:
             data.save_dataset(Path(tmp) / "ds", {"train": split(a.samples, 1), "val": split(a.val_samples, 2),
                                                  "test": split(8, 3)}, {"task": "bench"})
             tc = train.TrainConfig(epochs=a.e2e_epochs, batch_size=a.batch_size, num_seeds=a.seeds,
-                                   latent_dim=a.latent_dim, checkpoint_every=1, conv_impl=a.conv_impl)
+                                   latent_dim=a.latent_dim, checkpoint_every=1, conv_impl=a.conv_impl,
+                                   compute_dtype=a.compute_dtype)
             t0 = time.perf_counter()
             summ = train.train_vae(Path(tmp) / "ds", Path(tmp) / "run", qc, tc, progress=True)
             wall = time.perf_counter() - t0

@@ -101,3 +101,37 @@ def test_vmapped_seeds_match_xla_and_the_unbatched_model(results):
     _assert_trees_close(jax.tree.map(lambda x: x[0], vm), out["matmul"][0], rtol=1e-4, atol_frac=1e-5)
     # The seeds are distinct models, not one broadcast.
     assert not np.allclose(vm["img_logits"][0], vm["img_logits"][1], atol=1e-2)
+
+
+def test_bfloat16_compute_keeps_float32_params_and_outputs_and_tracks_float32():
+    """Mixed precision: same parameter tree (float32), hidden layers computed in bfloat16,
+    every output the loss reads in float32, forward and gradients close to float32's."""
+    rng = np.random.default_rng(3)
+    params = _random_params(_shapes("matmul"), rng)
+    img = jnp.asarray(rng.uniform(0, 1, (BATCH,) + IMG), jnp.float32)
+    vec = jnp.asarray(rng.normal(0, 1, (BATCH, VEC)), jnp.float32)
+    key = jax.random.key(1)
+    bf = networks.VAE(vec_dim=VEC, conv_impl="matmul", dtype=jnp.bfloat16)
+    f32 = networks.VAE(vec_dim=VEC, conv_impl="matmul")
+    shapes_bf = jax.eval_shape(bf.init, key, jnp.zeros((1,) + IMG), jnp.zeros((1, VEC)), key)
+    assert jax.tree.map(lambda s: (s.shape, s.dtype), shapes_bf) == jax.tree.map(lambda s: (s.shape, s.dtype),
+                                                                                  _shapes("matmul"))
+
+    def loss(model, p):
+        o = model.apply(p, img, vec, key)
+        return jnp.mean(jnp.square(jax.nn.sigmoid(o["img_logits"]) - img)) + jnp.mean(o["z_mean"] ** 2), o
+
+    jaxpr = str(jax.make_jaxpr(lambda p: loss(bf, p))(params))
+    assert "bf16" in jaxpr and "dot_general" in jaxpr
+    (l_bf, o_bf), g_bf = jax.jit(jax.value_and_grad(lambda p: loss(bf, p), has_aux=True))(params)
+    (l_32, o_32), g_32 = jax.jit(jax.value_and_grad(lambda p: loss(f32, p), has_aux=True))(params)
+    for name in ("img_logits", "z_mean", "z_log_std", "vec_mean", "vec_log_std", "z"):
+        assert o_bf[name].dtype == jnp.float32, name
+    assert all(g.dtype == jnp.float32 for g in jax.tree.leaves(g_bf))
+    assert abs(float(l_bf) - float(l_32)) < 0.02 * abs(float(l_32))
+    np.testing.assert_allclose(o_bf["img_logits"], o_32["img_logits"], atol=0.1 * np.abs(o_32["img_logits"]).max())
+    flat = lambda g: np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)])  # noqa: E731
+    a, b = flat(g_bf), flat(g_32)
+    assert a @ b / (np.linalg.norm(a) * np.linalg.norm(b)) > 0.99
+    with pytest.raises(ValueError, match="compute_dtype"):
+        networks.check_compute_dtype("float16")

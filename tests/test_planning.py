@@ -119,6 +119,35 @@ def test_realtime_driver_stays_within_budget_plus_one_iteration():
     assert info["iterations"] == 3 and info["compile_s"] == 0.0
 
 
+def test_pipelined_driver_and_plan_and_act_give_the_plain_iterations_numbers():
+    """Pipelining and one-program plans change when work is dispatched, not the numbers:
+    the driver's n iterations (warm-started on the second call) equal n plain ``iterate``
+    calls, and ``plan_and_act`` equals ``plan`` + ``solution``."""
+    cfg = P.CEMConfig(horizon=3, max_iterations=4, num_candidates=500)
+    rt = P.RealtimeCEM(lq_step, cfg, budget_s=60.0, key=3)
+    a1, info1 = rt.act(S0)
+    a2, info2 = rt.act(S0)
+    assert info1["iterations"] == info2["iterations"] == 4
+    st = P.init_state(cfg, 3)
+    for i in range(8):
+        if i == 4:
+            first = np.asarray(P.solution(cfg, st)[0])
+            st = P.warm_start(cfg, st)
+        st = P.iterate(cfg, lq_step, st, S0)
+    np.testing.assert_array_equal(a1, first)
+    np.testing.assert_array_equal(a2, np.asarray(P.solution(cfg, st)[0]))
+    assert info2["best_score"] == float(st.best_score)
+
+    st_p = P.plan(cfg, lq_step, S0, iterations=3, key=5)
+    st_a, act = P.plan_and_act(cfg, lq_step, S0, iterations=3, key=5)
+    np.testing.assert_array_equal(act, np.asarray(P.solution(cfg, st_p)[0]))
+    np.testing.assert_array_equal(np.asarray(st_a.mean), np.asarray(st_p.mean))
+    # the iteration count is put on the device once, not on every call
+    assert P._count(3) is P._count(3)
+    with pytest.raises(ValueError, match="iterations"):
+        P.plan_and_act(cfg, lq_step, S0, iterations=-1)
+
+
 def test_latent_policy_plans_on_masked_encoder_mean():
     from mqvae_jax import world_model as W
     from mqvae_jax.networks import VAE

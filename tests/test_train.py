@@ -261,6 +261,14 @@ def test_truncated_file_and_bad_configs_are_refused(dataset_dir, tmp_path):
         TC.replace(num_seeds=0).validate()
     with pytest.raises(ValueError, match="conv_impl"):
         TC.replace(conv_impl="cudnn").validate()
+    with pytest.raises(ValueError, match="compute_dtype"):
+        TC.replace(compute_dtype="float16").validate()
+    # float32 is the default: fingerprints of runs saved before the field existed still match
+    res = {"qvae": {}, "model": {}, "dataset": {k: 0 for k in ("n_train", "n_val", "train_fingerprint",
+                                                               "val_fingerprint")}}
+    old = {k: v for k, v in TC.to_dict().items() if k != "compute_dtype"}
+    fp = lambda t: train._run_fingerprint({**res, "train": t})  # noqa: E731
+    assert fp(TC.to_dict()) == fp(old) != fp(TC.replace(compute_dtype="bfloat16").to_dict())
     qc, tc = train.apply_overrides(QC, TC, ["beta=20", "latent_dim=30", "q_c=0.99,0.999", "conv_impl=xla"])
     assert qc.beta == 20.0 and tc.latent_dim == 30 and qc.q_c == (0.99, 0.999) and tc.conv_impl == "xla"
     with pytest.raises(ValueError, match="unknown key"):
