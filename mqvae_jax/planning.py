@@ -48,6 +48,9 @@ class CEMConfig:
     gives a quarter of the action range (mbrl-lib's default). ``return_mean`` picks the
     returned sequence: the final proposal mean instead of the best candidate seen (both are
     the paper's options). ``key_impl`` is the PRNG implementation of the state's key.
+    ``selection`` picks how elites are found: ``"top_k"`` (``lax.top_k``) or ``"pallas"``
+    (:func:`mqvae_jax.pallas_select.elite_mask`, one program and no sort, for GPUs, where
+    ``top_k`` of 10,000 is a sort); both take the same elite set.
     """
 
     horizon: int = 10
@@ -61,6 +64,7 @@ class CEMConfig:
     init_std: Any = None
     return_mean: bool = False
     key_impl: str = "threefry2x32"
+    selection: str = "top_k"
 
     def __post_init__(self):
         def vec(name, v):
@@ -108,6 +112,8 @@ class CEMConfig:
             raise ValueError(f"init_std: must be > 0, got {self.init_std}")
         if self.key_impl not in ("threefry2x32", "rbg", "unsafe_rbg"):
             raise ValueError(f"key_impl: unknown PRNG implementation {self.key_impl!r}")
+        if self.selection not in ("top_k", "pallas"):
+            raise ValueError(f"selection: must be 'top_k' or 'pallas', got {self.selection!r}")
         return self
 
     def bounds(self):
@@ -161,8 +167,27 @@ def sample(config: CEMConfig, state: CEMState, key) -> jax.Array:
     return jnp.transpose(_sample_hak(config, state, key), (2, 0, 1))
 
 
+def _update_masked(config: CEMConfig, state: CEMState, cand, scores) -> CEMState:
+    from mqvae_jax.pallas_select import elite_mask
+
+    n = config.num_elites
+    w = elite_mask(scores, n)  # [K], exactly n ones
+    mean_e = jnp.sum(cand * w, axis=2) / n
+    var_e = jnp.sum(jnp.square(cand - mean_e[..., None]) * w, axis=2) / n
+    eta = config.smoothing
+    j = jnp.argmax(scores)  # the first of the highest, as top_k's first
+    best = scores[j]
+    better = best > state.best_score
+    return state.replace(mean=eta * state.mean + (1 - eta) * mean_e,
+                         std=eta * state.std + (1 - eta) * jnp.sqrt(var_e),
+                         best_seq=jnp.where(better, jax.lax.dynamic_index_in_dim(cand, j, 2, False), state.best_seq),
+                         best_score=jnp.where(better, best, state.best_score))
+
+
 def _update_hak(config: CEMConfig, state: CEMState, cand, scores) -> CEMState:
     scores = jnp.where(jnp.isfinite(scores), scores, -jnp.inf)
+    if config.selection == "pallas":
+        return _update_masked(config, state, cand, scores)
     top, idx = jax.lax.top_k(scores, config.num_elites)  # partial selection, no full sort
     elites = jnp.take(cand, idx, axis=2)  # [H, A, n_elite]
     eta = config.smoothing
@@ -333,9 +358,11 @@ class RealtimeCEM:
 
     The prediction: an iteration dispatched now finishes one iteration time after the one
     ahead of it, and the plan then needs the final copy. Iteration time is the slowest of
-    this call so far (of the previous call before the first has finished); the copy's is
-    measured. So the budget is exceeded by at most one iteration, and only when one
-    iteration is slower than any seen before. At least one iteration always runs. The
+    this call so far (of the previous call before two have finished); the copy's is
+    measured. (Iteration time is taken from finish-to-finish intervals: the first
+    iteration's time also holds the copy of ``s0`` and the dispatch latency, which the
+    pipeline hides from the later ones.) So the budget is exceeded by at most one iteration,
+    and only when one iteration is slower than any seen before. At least one iteration always runs. The
     elapsed time counts the host-to-device transfer of ``s0``, every dispatch, the waits and
     the copy of the first action back to the host. Compilation is not counted: it happens
     in :meth:`compile` (called by the first ``act`` if needed, reported as ``compile_s``).
@@ -375,13 +402,15 @@ class RealtimeCEM:
         self._compiled = _iterate_act_jit.lower(*args, False).compile()
         self._compiled_warm = _iterate_act_jit.lower(*args, True).compile()
         self._s_shape = s0.shape
-        # One throw-away run primes allocations and gives the first per-iteration estimate.
-        t1 = time.perf_counter()
+        # Throw-away runs of both programs prime allocations; a third gives the first
+        # per-iteration estimate, and the copy of its outputs the copy's.
         out = self._compiled(self.model_fn, self.state, s0)
-        jax.block_until_ready(out)
+        out = jax.block_until_ready(self._compiled_warm(self.model_fn, out[0], s0))
+        t1 = time.perf_counter()
+        out = jax.block_until_ready(self._compiled(self.model_fn, out[0], s0))
         self._iter_est = time.perf_counter() - t1
         t1 = time.perf_counter()
-        jax.device_get(self._compiled_warm(self.model_fn, out[0], s0)[1:])
+        jax.device_get(out[1:])
         self._copy_est = time.perf_counter() - t1
         return time.perf_counter() - t
 
@@ -405,7 +434,8 @@ class RealtimeCEM:
                 now = time.perf_counter()
                 times.append(now - done)
                 done = now
-                est = max(times)
+                if len(times) > 1:  # the first interval also holds the s0 copy and dispatches
+                    est = max(times[1:])
             if n >= self.config.max_iterations:
                 break
             # The head finishes about one iteration after the last finish (or after now,
@@ -421,7 +451,7 @@ class RealtimeCEM:
         action, best = jax.device_get(head[1:])
         end = time.perf_counter()
         self._copy_est = max(end - tw, 0.5 * self._copy_est)
-        self._iter_est = max(times)
+        self._iter_est = max(times[1:]) if len(times) > 1 else times[0]
         self.state, self._fresh = head[0], False
         return np.asarray(action), {"iterations": n, "elapsed_s": end - t0, "best_score": float(best),
                                     "iteration_s": times, "copy_s": end - tw, "compile_s": compile_s}

@@ -238,6 +238,8 @@ def main(argv=None):
     ap.add_argument("--torch-python", default=str(Path(__file__).resolve().parents[1] / ".bench_venv/bin/python"))
     ap.add_argument("--roofline-n", type=int, default=0, help="matmul size (0: 2048 on CPU, 8192 otherwise)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--selection", default="top_k", choices=["top_k", "pallas"],
+                    help="CEM elite selection (CEMConfig.selection) of the JAX planner")
     ap.add_argument("--torch-worker", nargs=2, metavar=("NPZ", "CFG_JSON"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.torch_worker:
@@ -266,7 +268,8 @@ def main(argv=None):
     for name in [s for s in args.settings.split(",") if s]:
         st_cfg = SETTINGS[name]
         S, H, iters = st_cfg["S"], st_cfg["H"], st_cfg["iters"]
-        cfg = P.CEMConfig(horizon=H, max_iterations=iters, num_candidates=args.K, elite_ratio=0.01, smoothing=0.4)
+        cfg = P.CEMConfig(horizon=H, max_iterations=iters, num_candidates=args.K, elite_ratio=0.01, smoothing=0.4,
+                          selection=args.selection)
         wm = perturbed_world_model(W, jax, np, S, st_cfg["dyn"], st_cfg["rew"], args.seed)
         s0 = jnp.asarray(np.random.default_rng(args.seed + 1).normal(size=S).astype(np.float32))
         check = jax.random.uniform(jax.random.PRNGKey(7), (256, H, A_DIM), minval=-1, maxval=1)
@@ -302,7 +305,8 @@ def main(argv=None):
         model = base_model if VARIANTS[best] is None else W.model_fn(wm, **VARIANTS[best])
         res["realtime_iterations"] = {}
         for budget in (0.1, 0.56):
-            rt = P.RealtimeCEM(model, P.CEMConfig(horizon=H, max_iterations=10_000, num_candidates=args.K), budget)
+            rt = P.RealtimeCEM(model, P.CEMConfig(horizon=H, max_iterations=10_000, num_candidates=args.K,
+                                                    selection=args.selection), budget)
             counts, elapsed = [], []
             for _ in range(5):
                 _, info = rt.act(s0)

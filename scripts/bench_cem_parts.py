@@ -25,6 +25,9 @@ Levers measured beside the parts (each in the same run, against the default):
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
+import os
 import json
 import time
 
@@ -185,14 +188,42 @@ def main(argv=None) -> int:
     a_top = P._update_hak(cfg, state, cand0, scores0)
     out["max_abs_diff_threshold_vs_topk_mean_std"] = float(max(
         jnp.max(jnp.abs(a_thr.mean - a_top.mean)), jnp.max(jnp.abs(a_thr.std - a_top.std))))
+    # the sort-free Pallas elite selection (GPU only: the interpreter is slow on a CPU)
+    cfg_p = dataclasses.replace(cfg, selection="pallas")
+    gpu = jax.default_backend() != "cpu" or os.environ.get("BENCH_CEM_SELECT") == "1"
+
+    def attempt(name, f):  # a kernel Triton rejects is reported, not fatal
+        try:
+            out["us"][name] = f()
+        except Exception as e:  # noqa: BLE001
+            out.setdefault("failed", {})[name] = f"{type(e).__name__}: {str(e)[:300]}"
+            print(f"{name} FAILED: {out['failed'][name]}", flush=True)
+
+    if gpu:
+        from mqvae_jax.pallas_select import elite_mask
+
+        def select_loop(sc):
+            def body(i, c):
+                sc, acc = c
+                w = elite_mask(sc, ne)
+                return sc + 1e-9 * w, acc + w[0]
+            return jax.lax.fori_loop(0, reps, body, (sc, 0.0))
+
+        attempt("select_pallas_only", lambda: timed(select_loop, scores0) * 1e6)
+        attempt("update_pallas_select",
+                lambda: timed(refit_loop(lambda st, c, sc: P._update_hak(cfg_p, st, c, sc)), state, cand0,
+                              scores0) * 1e6)
     for v in [x for x in args.variants.split(",") if x]:
         m = variant_model(v)
 
-        def iterate_loop(m, st):
+        def iterate_loop(m, st, cfg=cfg):
             return jax.lax.fori_loop(0, reps, lambda i, st: P._iterate(cfg, m, st, s0), st)
 
         out["us"][f"score_{v}"] = timed(score_loop(lambda m, c: m.score_hak(s0, c)), m, cand0) * 1e6
         out["us"][f"iterate_{v}"] = timed(iterate_loop, m, state) * 1e6
+        if gpu:
+            attempt(f"iterate_{v}_pallas_select",
+                    lambda m=m: timed(functools.partial(iterate_loop, cfg=cfg_p), m, state) * 1e6)
         plan_traced = jax.jit(lambda m, st: P._plan(cfg, m, st, s0, jnp.asarray(args.iters)))
         plan_static = jax.jit(lambda m, st: P._plan(cfg, m, st, s0, args.iters))
         for name, f in (("plan_traced_count", plan_traced), ("plan_static_count", plan_static)):
@@ -215,6 +246,18 @@ def main(argv=None) -> int:
         slope, icpt = np.polyfit(ns, ts_n, 1)
         out["plan_fit_us"] = {"variant": pv, "fixed": float(icpt), "per_iteration": float(slope)}
         print(f"plan fit ({pv}): {icpt:.1f} us fixed + {slope:.1f} us per iteration", flush=True)
+        if gpu:
+            try:
+                ts_p = []
+                for n in ns:
+                    ts_p.append(median_us(lambda n=n: P.plan_and_act(cfg_p, m, s0, state, n)))
+                    out["us"][f"plan_{n}_iters_{pv}_pallas_select"] = ts_p[-1]
+                slope, icpt = np.polyfit(ns, ts_p, 1)
+                out["plan_fit_us_pallas_select"] = {"variant": pv, "fixed": float(icpt), "per_iteration": float(slope)}
+                print(f"plan fit ({pv}, pallas select): {icpt:.1f} us fixed + {slope:.1f} us per iteration",
+                      flush=True)
+            except Exception as e:  # noqa: BLE001
+                out.setdefault("failed", {})["plan_pallas_select"] = f"{type(e).__name__}: {str(e)[:300]}"
     for pc in [x for x in args.pallas_configs.split(",") if x]:
         bk, nw = (int(x) for x in pc.split("x"))
         try:

@@ -173,3 +173,32 @@ def test_latent_policy_plans_on_masked_encoder_mean():
     assert a.shape == (2,) and info["iterations"] == 2 and "encode_s" in info
     with pytest.raises(ValueError, match="mask"):
         LatentCEMPolicy(vae, params, None, wm, cfg, budget_s=1.0)
+
+
+def test_pallas_selection_takes_top_ks_elite_set_and_refit():
+    """The sort-free elite mask (interpreted on CPU) is top_k's set, ties and NaN included,
+    and the refit built on it matches the top_k refit."""
+    from mqvae_jax.pallas_select import elite_mask
+
+    rng = np.random.default_rng(4)
+    for K, n in ((1000, 10), (37, 5), (64, 64), (300, 1)):
+        s = rng.normal(size=K).astype(np.float32)
+        s[: K // 3] = np.round(s[: K // 3], 1)  # many ties
+        s[rng.integers(0, K, 3)] = np.nan
+        s[-1] = np.inf
+        clean = jnp.where(jnp.isfinite(s), s, -jnp.inf)
+        ref = np.zeros(K)
+        ref[np.asarray(jax.lax.top_k(clean, n)[1])] = 1.0
+        np.testing.assert_array_equal(np.asarray(elite_mask(jnp.asarray(s), n)), ref, err_msg=f"K={K} n={n}")
+    with pytest.raises(ValueError, match="num_elites"):
+        elite_mask(jnp.zeros(4), 5)
+    cfg = P.CEMConfig(horizon=3, num_candidates=1000, elite_ratio=0.01)
+    cfg_p = P.CEMConfig(horizon=3, num_candidates=1000, elite_ratio=0.01, selection="pallas")
+    st = P.init_state(cfg, 0)
+    cand = P._sample_hak(cfg, st, jax.random.key(1))
+    sc = jnp.asarray(rng.normal(size=1000).astype(np.float32))
+    a, b = P._update_hak(cfg, st, cand, sc), P._update_hak(cfg_p, st, cand, sc)
+    for f in ("mean", "std", "best_seq", "best_score"):
+        np.testing.assert_allclose(np.asarray(getattr(b, f)), np.asarray(getattr(a, f)), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="selection"):
+        P.CEMConfig(selection="sort")
