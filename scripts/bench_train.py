@@ -180,6 +180,12 @@ def main(argv=None) -> int:
         vm = ps.evaluate(sts.params, sis, vimg, vvec)
     jax.block_until_ready(vm)
     out["val_pass_s_vmapped"] = (time.perf_counter() - t0) / 3
+    # where the seeds stand after the warm-up + timed epochs (float32 validation): compares
+    # compute dtypes on the same data, seeds and steps
+    vmh = jax.device_get(vm)
+    out["val_after_training_mean_over_seeds"] = {
+        k: float(np.mean(np.asarray(vmh[k])[: a.seeds])) for k in ("loss", "img_mse", "vec_mse", "kl") if k in vmh}
+    out["train_loss_mean_over_seeds"] = float(np.mean(np.asarray(ms["train_loss"])[: a.seeds]))
 
     # ---- the same S seeds one after another (1-seed program reused)
     if not a.skip_sequential:
