@@ -57,7 +57,7 @@ def _select_kernel(num_elites: int, s_ref, o_ref):
     o_ref[...] = (above | (tie & (idx <= m))).astype(jnp.float32)
 
 
-def elite_mask(scores: jax.Array, num_elites: int, *, num_warps: int = 8,
+def elite_mask(scores: jax.Array, num_elites: int, *, num_warps: int = 16,
                interpret: bool | None = None) -> jax.Array:
     """``scores [K]`` -> ``[K]`` float32 mask of the ``num_elites`` highest scores (ties to
     the lower index, NaN / inf as ``-inf``): the set of ``lax.top_k(scores, num_elites)``.
