@@ -238,6 +238,8 @@ def main(argv=None):
     ap.add_argument("--torch-python", default=str(Path(__file__).resolve().parents[1] / ".bench_venv/bin/python"))
     ap.add_argument("--roofline-n", type=int, default=0, help="matmul size (0: 2048 on CPU, 8192 otherwise)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--devices", type=int, default=1,
+                    help="also plan with the K candidates split over this many devices (issue: multi-GPU)")
     ap.add_argument("--selection", default="top_k", choices=["top_k", "pallas"],
                     help="CEM elite selection (CEMConfig.selection) of the JAX planner")
     ap.add_argument("--torch-worker", nargs=2, metavar=("NPZ", "CFG_JSON"), help=argparse.SUPPRESS)
@@ -278,29 +280,38 @@ def main(argv=None):
         base_model = jax.tree_util.Partial(lambda m, s, a: (m.dynamics(s, a)[0], m.reward(s, a)[0]), wm)
         score = jax.jit(lambda m, c: P._scores_hak(m, s0, jnp.transpose(c, (1, 2, 0))))
         ref_scores = np.asarray(score(base_model, check))
-        for v in variants:
+        devs = jax.devices()[: args.devices] if args.devices > 1 else None
+        if devs is not None and len(devs) < args.devices:
+            raise SystemExit(f"--devices {args.devices}: only {len(devs)} devices present")
+        for v, placement in [(v, p) for v in variants for p in ([None] + ([devs] if devs else []))]:
             model = base_model if VARIANTS[v] is None else W.model_fn(wm, **VARIANTS[v])
             state = P.init_state(cfg, 0)
+            label = v if placement is None else f"{v}@{len(placement)}dev"
             try:  # a variant that does not compile on this backend is reported, not fatal
                 err = float(np.max(np.abs(np.asarray(score(model, check)) - ref_scores)))
                 t = time.perf_counter()
-                P.plan_and_act(cfg, model, s0, state, iters)
+                P.plan_and_act(cfg, model, s0, state, iters, devices=placement)
                 compile_s = time.perf_counter() - t
             except Exception as e:  # noqa: BLE001
-                res["jax"][v] = {"error": f"{type(e).__name__}: {str(e)[:400]}"}
-                print(f"  {name:6s} {v:11s} FAILED: {res['jax'][v]['error']}", flush=True)
+                res["jax"][label] = {"error": f"{type(e).__name__}: {str(e)[:400]}"}
+                print(f"  {name:6s} {label:11s} FAILED: {res['jax'][label]['error']}", flush=True)
                 continue
             ts = []
             for _ in range(args.repeats):
                 t = time.perf_counter()
-                P.plan_and_act(cfg, model, s0, state, iters)
+                P.plan_and_act(cfg, model, s0, state, iters, devices=placement)
                 ts.append(time.perf_counter() - t)
             med = statistics.median(ts)
-            res["jax"][v] = {"median_s": med, "min_s": min(ts), "gflops": flops / med / 1e9,
-                             "max_abs_score_err_vs_base": err, "first_call_s": compile_s}
-            print(f"  {name:6s} {v:11s} plan {med * 1e3:8.2f} ms (min {min(ts) * 1e3:.2f})  "
-                  f"{flops / med / 1e9:7.1f} GFLOP/s  score err {err:.1e}", flush=True)
-        best = min((v for v in res["jax"] if "median_s" in res["jax"][v]), key=lambda v: res["jax"][v]["median_s"])
+            res["jax"][label] = {"median_s": med, "min_s": min(ts), "gflops": flops / med / 1e9,
+                                 "max_abs_score_err_vs_base": err, "first_call_s": compile_s}
+            extra = ""
+            if placement is not None and "median_s" in res["jax"].get(v, {}):
+                res["jax"][label]["speedup_vs_1_device"] = res["jax"][v]["median_s"] / med
+                extra = f"  {res['jax'][v]['median_s'] / med:.2f}x one device"
+            print(f"  {name:6s} {label:11s} plan {med * 1e3:8.2f} ms (min {min(ts) * 1e3:.2f})  "
+                  f"{flops / med / 1e9:7.1f} GFLOP/s  score err {err:.1e}{extra}", flush=True)
+        best = min((v for v in res["jax"] if "median_s" in res["jax"][v] and "@" not in v),
+                   key=lambda v: res["jax"][v]["median_s"])
         res["best_variant"] = best
         model = base_model if VARIANTS[best] is None else W.model_fn(wm, **VARIANTS[best])
         res["realtime_iterations"] = {}

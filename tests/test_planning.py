@@ -202,3 +202,49 @@ def test_pallas_selection_takes_top_ks_elite_set_and_refit():
         np.testing.assert_allclose(np.asarray(getattr(b, f)), np.asarray(getattr(a, f)), rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="selection"):
         P.CEMConfig(selection="sort")
+
+
+SHARDED = """
+import json, jax, jax.numpy as jnp, numpy as np
+from mqvae_jax import planning as P, world_model as W
+wm = W.init_world_model(6, 2, W.WorldModelConfig.experiment(), jax.random.PRNGKey(0))
+m = W.model_fn(wm)
+cfg = P.CEMConfig(horizon=5, max_iterations=3, num_candidates=4000)
+s0 = np.random.default_rng(0).normal(size=6).astype(np.float32)
+a = P.plan(cfg, m, s0, key=2)
+b = P.plan(cfg, m, s0, key=2, devices=jax.devices())
+_, act = P.plan_and_act(cfg, m, s0, key=2, devices=jax.devices())
+hlo = P._plan_jit.lower(cfg, P._as_pytree(m), P.init_state(cfg, 2), jnp.asarray(s0), P._count(3),
+                        P.population_sharding(cfg, jax.devices())).compile().as_text()
+gathers = [l.split("=")[1].split()[0] for l in hlo.splitlines() if " all-gather(" in l]
+errs = {}
+for name, kw in (("odd", dict(num_candidates=4001)), ("pallas", dict(selection="pallas"))):
+    try:
+        P.plan(P.CEMConfig(horizon=5, max_iterations=1, **kw), m, s0, devices=jax.devices())
+    except ValueError as e:
+        errs[name] = str(e)
+print(json.dumps({"n": jax.device_count(), "diff": {f: float(jnp.max(jnp.abs(getattr(a, f) - getattr(b, f))))
+                  for f in ("mean", "std", "best_seq", "best_score")},
+                  "act": np.asarray(act).tolist(), "sol": np.asarray(P.solution(cfg, a)[0]).tolist(),
+                  "local": "f32[5,2,1000]" in hlo, "gathers": gathers, "errs": errs}))
+"""
+
+
+def test_population_split_over_four_devices_matches_one_device_and_gathers_only_scores():
+    """Issue 8's code path on CPU: the K candidates sharded over 4 (virtual) devices give the
+    one-device plan; each device holds K/4 candidates and only the K scores are gathered."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", SHARDED], env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert r["n"] == 4 and r["local"]
+    assert max(r["diff"].values()) < 1e-5, r["diff"]
+    np.testing.assert_allclose(r["act"], r["sol"], atol=1e-6)
+    # scores [4000] and per-device scalars, never the [5, 2, 4000] candidates
+    assert r["gathers"] and all("5,2" not in g for g in r["gathers"]), r["gathers"]
+    assert "multiple of the 4 devices" in r["errs"]["odd"] and "selection" in r["errs"]["pallas"]
