@@ -591,6 +591,9 @@ def stage_config(cfg: RunConfig, stage: str) -> dict:
     out = {"task": d["task"], "seed": d["seed"]}
     for sec in STAGE_SECTIONS[stage]:
         out[sec] = d[sec]
+    if isinstance(out.get("train"), dict) and out["train"].get("compute_dtype") == "float32":
+        # the default: stages run before the field existed keep their hash
+        out["train"] = {k: v for k, v in out["train"].items() if k != "compute_dtype"}
     if stage == "train-vae":
         # Only the trained methods' hyperparameters matter.
         out["methods"] = {m: d["methods"][m] for m in cfg.train.methods}
