@@ -217,6 +217,9 @@ _, act = P.plan_and_act(cfg, m, s0, key=2, devices=jax.devices())
 hlo = P._plan_jit.lower(cfg, P._as_pytree(m), P.init_state(cfg, 2), jnp.asarray(s0), P._count(3),
                         P.population_sharding(cfg, jax.devices())).compile().as_text()
 gathers = [l.split("=")[1].split()[0] for l in hlo.splitlines() if " all-gather(" in l]
+mp = W.model_fn(wm, impl="pallas")  # the Pallas rollout per device (interpreted on CPU)
+cfg_p = P.CEMConfig(horizon=5, max_iterations=2, num_candidates=512)
+pa, pb = P.plan(cfg_p, mp, s0, key=2), P.plan(cfg_p, mp, s0, key=2, devices=jax.devices())
 errs = {}
 for name, kw in (("odd", dict(num_candidates=4001)), ("pallas", dict(selection="pallas"))):
     try:
@@ -225,6 +228,8 @@ for name, kw in (("odd", dict(num_candidates=4001)), ("pallas", dict(selection="
         errs[name] = str(e)
 print(json.dumps({"n": jax.device_count(), "diff": {f: float(jnp.max(jnp.abs(getattr(a, f) - getattr(b, f))))
                   for f in ("mean", "std", "best_seq", "best_score")},
+                  "pallas_diff": max(float(jnp.max(jnp.abs(getattr(pa, f) - getattr(pb, f))))
+                                     for f in ("mean", "std", "best_seq", "best_score")),
                   "act": np.asarray(act).tolist(), "sol": np.asarray(P.solution(cfg, a)[0]).tolist(),
                   "local": "f32[5,2,1000]" in hlo, "gathers": gathers, "errs": errs}))
 """
@@ -232,7 +237,8 @@ print(json.dumps({"n": jax.device_count(), "diff": {f: float(jnp.max(jnp.abs(get
 
 def test_population_split_over_four_devices_matches_one_device_and_gathers_only_scores():
     """Issue 8's code path on CPU: the K candidates sharded over 4 (virtual) devices give the
-    one-device plan; each device holds K/4 candidates and only the K scores are gathered."""
+    one-device plan (XLA and Pallas rollouts); each device holds K/4 candidates and only the
+    K scores are gathered."""
     import json
     import os
     import subprocess
@@ -244,6 +250,7 @@ def test_population_split_over_four_devices_matches_one_device_and_gathers_only_
     r = json.loads(proc.stdout.strip().splitlines()[-1])
     assert r["n"] == 4 and r["local"]
     assert max(r["diff"].values()) < 1e-5, r["diff"]
+    assert r["pallas_diff"] < 1e-5
     np.testing.assert_allclose(r["act"], r["sol"], atol=1e-6)
     # scores [4000] and per-device scalars, never the [5, 2, 4000] candidates
     assert r["gathers"] and all("5,2" not in g for g in r["gathers"]), r["gathers"]
