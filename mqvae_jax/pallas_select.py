@@ -24,11 +24,9 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
+from mqvae_jax.pallas_rollout import padded
+
 _INT_MIN = -(2**31)
-
-
-def _padded(n: int) -> int:
-    return max(16, 1 << (int(n) - 1).bit_length())
 
 
 def _select_kernel(num_elites: int, s_ref, o_ref):
@@ -67,7 +65,7 @@ def elite_mask(scores: jax.Array, num_elites: int, *, num_warps: int = 16,
         raise ValueError(f"num_elites: must be in [1, K={K}], got {num_elites}")
     if interpret is None:
         interpret = jax.default_backend() == "cpu"
-    n_pad = _padded(K)
+    n_pad = padded(K)
     # padded lanes hold -inf at the highest indices: they lose every tie to a real candidate
     s = jnp.pad(scores.astype(jnp.float32), (0, n_pad - K), constant_values=-jnp.inf)
     out = pl.pallas_call(

@@ -188,20 +188,24 @@ def _inline_cem_optimizer(torch, np):
 # ----------------------------------------------------------------------------- JAX side
 
 
+def best_time_s(f, x, n=10):
+    """Fastest of ``n`` timed calls of the jitted ``f(x)`` after one warm-up call."""
+    f(x).block_until_ready()
+    ts = []
+    for _ in range(n):
+        t = time.perf_counter()
+        f(x).block_until_ready()
+        ts.append(time.perf_counter() - t)
+    return min(ts)
+
+
 def roofline(jax, jnp, n):
     """GFLOP/s of an n x n float32 (and bfloat16 off-CPU) matmul on the default device."""
     out = {}
     dtypes = ["float32"] + (["bfloat16"] if jax.default_backend() != "cpu" else [])
     for dt in dtypes:
         a = jax.random.normal(jax.random.PRNGKey(0), (n, n)).astype(dt)
-        f = jax.jit(lambda x: x @ x)
-        f(a).block_until_ready()
-        ts = []
-        for _ in range(10):
-            t = time.perf_counter()
-            f(a).block_until_ready()
-            ts.append(time.perf_counter() - t)
-        out[dt] = 2 * n ** 3 / min(ts) / 1e9
+        out[dt] = 2 * n ** 3 / best_time_s(jax.jit(lambda x: x @ x), a) / 1e9
     return out
 
 

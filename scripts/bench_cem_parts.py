@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import os
 import json
 import time
 
@@ -46,6 +45,8 @@ def main(argv=None) -> int:
     p.add_argument("--key-impls", default="threefry2x32,rbg,unsafe_rbg")
     p.add_argument("--pallas-configs", default="", help="comma list of BLOCKxWARPS, e.g. 32x2,128x8")
     p.add_argument("--plan-iters", default="0,1,2,5,10", help="iteration counts of the plan-cost fit")
+    p.add_argument("--pallas-select", default="auto", choices=["auto", "on"],
+                   help="time the Pallas elite selection: auto = off the CPU only (its interpreter is slow)")
     p.add_argument("--plan-variant", default="pallas", help="rollout variant of the plan-cost fit")
     args = p.parse_args(argv)
 
@@ -190,7 +191,7 @@ def main(argv=None) -> int:
         jnp.max(jnp.abs(a_thr.mean - a_top.mean)), jnp.max(jnp.abs(a_thr.std - a_top.std))))
     # the sort-free Pallas elite selection (GPU only: the interpreter is slow on a CPU)
     cfg_p = dataclasses.replace(cfg, selection="pallas")
-    gpu = jax.default_backend() != "cpu" or os.environ.get("BENCH_CEM_SELECT") == "1"
+    gpu = jax.default_backend() != "cpu" or args.pallas_select == "on"
 
     def attempt(name, f):  # a kernel Triton rejects is reported, not fatal
         try:
@@ -260,12 +261,9 @@ def main(argv=None) -> int:
                 out.setdefault("failed", {})["plan_pallas_select"] = f"{type(e).__name__}: {str(e)[:300]}"
     for pc in [x for x in args.pallas_configs.split(",") if x]:
         bk, nw = (int(x) for x in pc.split("x"))
-        try:
-            m = W.model_fn(wm, impl="pallas", block_k=bk, num_warps=nw)
-            out["us"][f"score_pallas_b{bk}_w{nw}"] = timed(score_loop(lambda m, c: m.score_hak(s0, c)), m, cand0) * 1e6
-        except Exception as e:  # noqa: BLE001  (a config Triton rejects is reported, not fatal)
-            out.setdefault("failed", {})[pc] = f"{type(e).__name__}: {str(e)[:300]}"
-            print(f"pallas {pc} FAILED: {out['failed'][pc]}", flush=True)
+        attempt(f"score_pallas_b{bk}_w{nw}",
+                lambda bk=bk, nw=nw: timed(score_loop(lambda m, c: m.score_hak(s0, c)),
+                                           W.model_fn(wm, impl="pallas", block_k=bk, num_warps=nw), cand0) * 1e6)
     if [x for x in args.pallas_configs.split(",") if x]:  # the action prefetch, on and off
         from mqvae_jax.pallas_rollout import score_hak_pallas
 

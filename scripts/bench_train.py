@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bench_cem import roofline  # scripts/ is on sys.path when this runs as a script
+from bench_cem import best_time_s, roofline  # scripts/ is on sys.path when this runs as a script
 from mqvae_jax import train
 from mqvae_jax.losses import preset
 from mqvae_jax.networks import COMPUTE_DTYPES, CONV_IMPLS
@@ -84,14 +84,7 @@ def step_cost_per_image(qc, a) -> tuple[float, float]:
 def bandwidth_roofline_gbs(n_bytes: int) -> float:
     """GB/s of a streaming elementwise op (read + write ``n_bytes`` each) on the default device."""
     x = jnp.ones((n_bytes // 4,), jnp.float32)
-    f = jax.jit(lambda v: v * 1.5 + 1.0)
-    f(x).block_until_ready()
-    ts = []
-    for _ in range(10):
-        t = time.perf_counter()
-        f(x).block_until_ready()
-        ts.append(time.perf_counter() - t)
-    return 2 * n_bytes / min(ts) / 1e9
+    return 2 * n_bytes / best_time_s(jax.jit(lambda v: v * 1.5 + 1.0), x) / 1e9
 
 
 def main(argv=None) -> int:
