@@ -44,7 +44,7 @@ SETTINGS = {
     "exp6": dict(S=6, dyn=(10, 10), rew=(10, 10), H=5, iters=20, budget=0.56),
 }
 A_DIM = 2
-# name -> kwargs of mqvae_jax.world_model.model_fn (None: the straightforward version)
+# name -> kwargs of mqvae_jax.world.model_fn (None: the straightforward version)
 VARIANTS = {
     "base": None,  # vmap(flax apply of dynamics / reward means) scanned over the horizon
     "default": dict(),  # world_model.model_fn defaults on this backend
@@ -220,7 +220,7 @@ def perturbed_world_model(W, jax, np, S, dyn, rew, seed):
 def export_weights(W, np, wm, path, s0, check):
     arrays = {"s0": np.asarray(s0), "check": np.asarray(check)}
     for prefix, params, n in (("dyn", wm.dyn_params, len(wm.dyn_hidden)), ("rew", wm.rew_params, len(wm.rew_hidden))):
-        hidden, (wm_, bm) = W._layers(params, n)
+        hidden, (wm_, bm) = W.mlp_layers(params, n)
         for i, (w, b, g, be) in enumerate(hidden):
             arrays.update({f"{prefix}{i}_w": w, f"{prefix}{i}_b": b, f"{prefix}{i}_g": g, f"{prefix}{i}_be": be})
         arrays.update({f"{prefix}m_w": wm_, f"{prefix}m_b": bm})
@@ -255,8 +255,10 @@ def main(argv=None):
     import jax.numpy as jnp
     import numpy as np
 
-    from mqvae_jax import planning as P
-    from mqvae_jax import world_model as W
+    from mqvae_jax.plan import cem as P
+
+    from mqvae_jax.plan.realtime import RealtimeCEM
+    from mqvae_jax import world as W
 
     if args.variants is None:
         args.variants = DEFAULT_VARIANTS if jax.default_backend() == "cpu" else GPU_VARIANTS
@@ -282,7 +284,7 @@ def main(argv=None):
         flops = nominal_flops(S, st_cfg["dyn"], st_cfg["rew"], args.K, H, iters)
         res = {"config": {**st_cfg, "K": args.K}, "nominal_gflop": flops / 1e9, "jax": {}}
         base_model = jax.tree_util.Partial(lambda m, s, a: (m.dynamics(s, a)[0], m.reward(s, a)[0]), wm)
-        score = jax.jit(lambda m, c: P._scores_hak(m, s0, jnp.transpose(c, (1, 2, 0))))
+        score = jax.jit(lambda m, c: P.scores_hak(m, s0, jnp.transpose(c, (1, 2, 0))))
         ref_scores = np.asarray(score(base_model, check))
         devs = jax.devices()[: args.devices] if args.devices > 1 else None
         if devs is not None and len(devs) < args.devices:
@@ -320,7 +322,7 @@ def main(argv=None):
         model = base_model if VARIANTS[best] is None else W.model_fn(wm, **VARIANTS[best])
         res["realtime_iterations"] = {}
         for budget in (0.1, 0.56):
-            rt = P.RealtimeCEM(model, P.CEMConfig(horizon=H, max_iterations=10_000, num_candidates=args.K,
+            rt = RealtimeCEM(model, P.CEMConfig(horizon=H, max_iterations=10_000, num_candidates=args.K,
                                                     selection=args.selection), budget)
             counts, elapsed = [], []
             for _ in range(5):

@@ -54,8 +54,8 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from mqvae_jax import planning as P
-    from mqvae_jax import world_model as W
+    from mqvae_jax.plan import cem as P
+    from mqvae_jax import world as W
 
     cfg = P.CEMConfig(horizon=args.H, max_iterations=args.iters, num_candidates=args.K)
     wm = W.init_world_model(args.S, 2, getattr(W.WorldModelConfig, args.net)(), jax.random.PRNGKey(0))
@@ -201,7 +201,7 @@ def main(argv=None) -> int:
             print(f"{name} FAILED: {out['failed'][name]}", flush=True)
 
     if gpu:
-        from mqvae_jax.pallas_select import elite_mask
+        from mqvae_jax.plan.pallas_select import elite_mask
 
         def select_loop(sc):
             def body(i, c):
@@ -218,7 +218,7 @@ def main(argv=None) -> int:
         m = variant_model(v)
 
         def iterate_loop(m, st, cfg=cfg):
-            return jax.lax.fori_loop(0, reps, lambda i, st: P._iterate(cfg, m, st, s0), st)
+            return jax.lax.fori_loop(0, reps, lambda i, st: P.iteration(cfg, m, st, s0), st)
 
         out["us"][f"score_{v}"] = timed(score_loop(lambda m, c: m.score_hak(s0, c)), m, cand0) * 1e6
         out["us"][f"iterate_{v}"] = timed(iterate_loop, m, state) * 1e6
@@ -240,7 +240,7 @@ def main(argv=None) -> int:
         # the floor under any plan on this machine: a trivial jit and the copy of its result
         triv = jax.jit(lambda x: x + 1)
         it0 = jnp.asarray(0, jnp.int32)
-        mp = P._as_pytree(m)
+        mp = P.as_pytree(m)
         for name, f in (("trivial_jit_and_device_get", lambda: jax.device_get(triv(s0))),
                         ("plan_0_iters_no_copy", lambda: jax.block_until_ready(P._plan_jit(cfg, mp, state, s0, it0)))):
             out["us"][name] = median_us(f, 30)
@@ -265,7 +265,7 @@ def main(argv=None) -> int:
                 lambda bk=bk, nw=nw: timed(score_loop(lambda m, c: m.score_hak(s0, c)),
                                            W.model_fn(wm, impl="pallas", block_k=bk, num_warps=nw), cand0) * 1e6)
     if [x for x in args.pallas_configs.split(",") if x]:  # the action prefetch, on and off
-        from mqvae_jax.pallas_rollout import score_hak_pallas
+        from mqvae_jax.world.pallas_rollout import score_hak_pallas
 
         for pf in (True, False):
             out["us"][f"score_pallas_prefetch_{pf}"] = timed(

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Training throughput of the VAE engine (mqvae_jax.train): vmapped seeds vs sequential seeds.
+"""Training throughput of the VAE engine (mqvae_jax.vae.train): vmapped seeds vs sequential seeds.
 
 Highway configuration: 64x64x3 image + 2-D velocity, |Z| = 50, q-VAE preset, t-Adam,
 batch 256. Measures training images/s (compile excluded; one warm-up epoch first) for
@@ -19,7 +19,7 @@ TFLOP/s and its bytes accessed into GB/s, printed against a float32 matmul roofl
 recent NVIDIA GPUs, XLA's default precision) and a streaming-bandwidth roofline measured in
 the same run. How far one seed already is from those rooflines is what many vmapped seeds
 can at best gain over sequential seeds.
-``--end-to-end`` additionally runs :func:`mqvae_jax.train.train_vae` itself (eval,
+``--end-to-end`` additionally runs :func:`mqvae_jax.vae.train.train_vae` itself (eval,
 JSONL, checkpoints, median model) on a synthetic dataset of ``--samples`` tuples.
 
     python scripts/bench_train.py --out results.json                     # defaults: GPU scale
@@ -43,9 +43,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from bench_cem import best_time_s, roofline  # scripts/ is on sys.path when this runs as a script
-from mqvae_jax import train
-from mqvae_jax.losses import preset
-from mqvae_jax.networks import COMPUTE_DTYPES, CONV_IMPLS
+from mqvae_jax.vae import train
+from mqvae_jax.core.losses import preset
+from mqvae_jax.core.networks import COMPUTE_DTYPES, CONV_IMPLS
 
 PAPER = {"seeds": 25, "samples": 52365, "val": 971, "epochs": 100, "batch": 256}
 
@@ -238,7 +238,7 @@ def main(argv=None) -> int:
     print(f"paper-scale sweep (25 seeds x 52,365 x 100 epochs), extrapolated: {sweep / 60:.1f} min", flush=True)
 
     if a.end_to_end:
-        from mqvae_jax import data
+        from mqvae_jax.core import data
 
         with tempfile.TemporaryDirectory() as tmp:
             def split(n, seed):

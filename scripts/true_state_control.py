@@ -52,8 +52,9 @@ def main(argv=None) -> int:
 
     from envs.stretch_reach.collect import COLLECT_ENV_OPTIONS, NOISE_STD, make_rollout
     from envs.stretch_reach.env import StretchReach
-    from mqvae_jax.planning import CEMConfig, RealtimeCEM
-    from mqvae_jax.world_model import WorldModelConfig, model_fn, train_world_model
+    from mqvae_jax.plan.cem import CEMConfig
+    from mqvae_jax.plan.realtime import RealtimeCEM
+    from mqvae_jax.world import WorldModelConfig, model_fn, train_world_model
 
     rollout = make_rollout(StretchReach(**COLLECT_ENV_OPTIONS), NOISE_STD, args.explore_prob)
     train = gather(rollout, 2 * args.seed, args.tuples)

@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from mqvae_jax import config as C
-from mqvae_jax.losses import PRESETS
+from mqvae_jax.experiment import config as C
+from mqvae_jax.core.losses import PRESETS
 
 
 @pytest.mark.parametrize("task", C.TASKS)

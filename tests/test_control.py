@@ -13,7 +13,8 @@ import pytest
 pytest.importorskip("mujoco")
 
 from envs.stretch_reach.env import SUCCESS_REWARD, VELOCITY_WEIGHT, Y_RANGE, Z_RANGE, StretchReach  # noqa: E402
-from mqvae_jax.planning import CEMConfig, RealtimeCEM  # noqa: E402
+from mqvae_jax.plan.cem import CEMConfig  # noqa: E402
+from mqvae_jax.plan.realtime import RealtimeCEM  # noqa: E402
 
 
 @pytest.fixture(scope="module")

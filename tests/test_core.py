@@ -11,7 +11,7 @@ import numpy as np
 import optax
 import pytest
 
-from mqvae_jax import data, distributions as D, latent, losses, networks, optim, tsallis as T
+from mqvae_jax.core import data, distributions as D, latent, losses, networks, optim, tsallis as T
 
 jax.config.update("jax_enable_x64", False)
 

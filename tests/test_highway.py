@@ -12,7 +12,7 @@ from envs.highway import (  # noqa: E402
     ExpertPolicy, RandomPolicy, collect, episode_seed, evaluate, make_env, resize_frame, summarize,
 )
 from envs.highway import kinematics as K  # noqa: E402
-from mqvae_jax.data import DatasetError, load_dataset  # noqa: E402
+from mqvae_jax.core.data import DatasetError, load_dataset  # noqa: E402
 
 # Tolerances documented in docs/highway.md (measured errors are ~3e-5 m, float32 rounding)
 EGO_TOL_M = 1e-3              # ego, 1 and 10 steps

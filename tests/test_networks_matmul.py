@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mqvae_jax import networks
+from mqvae_jax.core import networks
 
 IMG, VEC, BATCH, SEEDS = (64, 64, 3), 2, 2, 3
 

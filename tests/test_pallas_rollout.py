@@ -5,9 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mqvae_jax import planning as P
-from mqvae_jax import world_model as W
-from mqvae_jax.pallas_rollout import padded, score_hak_pallas
+from mqvae_jax.plan import cem as P
+from mqvae_jax import world as W
+from mqvae_jax.world.pallas_rollout import padded, score_hak_pallas
 
 K = 300  # not a multiple of any block size: the last block is partial
 
@@ -47,7 +47,7 @@ def test_pallas_scores_equal_xla_and_step_by_step(S, dyn, rew, H, predict_delta,
     wm = _world_model(S, dyn, rew, predict_delta)
     s0, cand = _inputs(S, H)
     xla = _score(W.model_fn(wm), s0, cand)
-    step = jax.jit(P._generic_scores_hak)(W.model_fn(wm), s0, cand)
+    step = jax.jit(W.generic_scores_hak)(W.model_fn(wm), s0, cand)
     pallas = _score(W.model_fn(wm, impl="pallas", fuse=fuse), s0, cand)
     assert pallas.shape == (K,)
     _close(xla, step)

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mqvae_jax import config as C
-from mqvae_jax import pipeline as P
+from mqvae_jax.experiment import config as C
+from mqvae_jax.experiment import pipeline as P
 
 
 # --------------------------------------------------------------------------- stub stages
@@ -188,7 +188,7 @@ def test_tiny_pipeline_produces_every_artifact_and_figure(tiny_run):
     cfg = C.make_config("stretch-reach", "tiny")
     for s in C.STAGES:
         assert P.stage_status(tiny_run, cfg, s)[0] == "done", s
-    from mqvae_jax.data import load_dataset
+    from mqvae_jax.core.data import load_dataset
 
     splits, meta = load_dataset(tiny_run / "collect" / "dataset")
     assert splits["train"]["vec"].shape[1] == 4

@@ -7,7 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mqvae_jax import planning as P
+from mqvae_jax.plan import cem as P
+
+from mqvae_jax.plan.realtime import RealtimeCEM
 
 A_LQ = np.array([[1.0, 0.1], [0.0, 1.0]])
 B_LQ = np.array([[0.0, 0.5], [0.5, 0.0]])
@@ -96,14 +98,14 @@ def test_warm_start_shifts_solution_by_one_step():
 
 def test_realtime_driver_stays_within_budget_plus_one_iteration():
     cfg = P.CEMConfig(horizon=4, max_iterations=30, num_candidates=20_000, elite_ratio=0.01)
-    rt = P.RealtimeCEM(lq_step, cfg, budget_s=1e-6)
+    rt = RealtimeCEM(lq_step, cfg, budget_s=1e-6)
     a, info = rt.act(S0)
     assert a.shape == (2,) and np.all(np.abs(a) <= 1.0)
     assert info["iterations"] == 1 == len(info["iteration_s"])  # always at least one iteration
     assert info["compile_s"] > 0
     per_iter = float(np.median(info["iteration_s"]))
     for budget in (3.5 * per_iter, 8.0 * per_iter):
-        rt = P.RealtimeCEM(lq_step, cfg, budget_s=budget)
+        rt = RealtimeCEM(lq_step, cfg, budget_s=budget)
         for _ in range(3):
             a, info = rt.act(S0)
             n = info["iterations"]
@@ -112,7 +114,7 @@ def test_realtime_driver_stays_within_budget_plus_one_iteration():
             assert info["elapsed_s"] <= budget + max(info["iteration_s"]) + info["copy_s"] + 2e-3
             if n < cfg.max_iterations:  # it stopped early only because the next one would not fit
                 assert info["elapsed_s"] + 0.5 * min(info["iteration_s"]) > 0.5 * budget
-    rt = P.RealtimeCEM(lq_step, cfg.__class__(**{**cfg.__dict__, "max_iterations": 3}), budget_s=60.0)
+    rt = RealtimeCEM(lq_step, cfg.__class__(**{**cfg.__dict__, "max_iterations": 3}), budget_s=60.0)
     _, info = rt.act(S0)
     assert info["iterations"] == 3 and info["compile_s"] > 0
     _, info = rt.act(S0)
@@ -124,7 +126,7 @@ def test_pipelined_driver_and_plan_and_act_give_the_plain_iterations_numbers():
     the driver's n iterations (warm-started on the second call) equal n plain ``iterate``
     calls, and ``plan_and_act`` equals ``plan`` + ``solution``."""
     cfg = P.CEMConfig(horizon=3, max_iterations=4, num_candidates=500)
-    rt = P.RealtimeCEM(lq_step, cfg, budget_s=60.0, key=3)
+    rt = RealtimeCEM(lq_step, cfg, budget_s=60.0, key=3)
     a1, info1 = rt.act(S0)
     a2, info2 = rt.act(S0)
     assert info1["iterations"] == info2["iterations"] == 4
@@ -149,9 +151,9 @@ def test_pipelined_driver_and_plan_and_act_give_the_plain_iterations_numbers():
 
 
 def test_latent_policy_plans_on_masked_encoder_mean():
-    from mqvae_jax import world_model as W
-    from mqvae_jax.networks import VAE
-    from mqvae_jax.policy import LatentCEMPolicy
+    from mqvae_jax import world as W
+    from mqvae_jax.core.networks import VAE
+    from mqvae_jax.plan.policy import LatentCEMPolicy
 
     vae = VAE(latent_dim=6, vec_dim=2)
     img = np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)
@@ -178,7 +180,7 @@ def test_latent_policy_plans_on_masked_encoder_mean():
 def test_pallas_selection_takes_top_ks_elite_set_and_refit():
     """The sort-free elite mask (interpreted on CPU) is top_k's set, ties and NaN included,
     and the refit built on it matches the top_k refit."""
-    from mqvae_jax.pallas_select import elite_mask
+    from mqvae_jax.plan.pallas_select import elite_mask
 
     rng = np.random.default_rng(4)
     for K, n in ((1000, 10), (37, 5), (64, 64), (300, 1)):
@@ -206,7 +208,9 @@ def test_pallas_selection_takes_top_ks_elite_set_and_refit():
 
 SHARDED = """
 import json, jax, jax.numpy as jnp, numpy as np
-from mqvae_jax import planning as P, world_model as W
+from mqvae_jax import world as W
+from mqvae_jax.plan import cem as P
+from mqvae_jax.plan.realtime import RealtimeCEM
 wm = W.init_world_model(6, 2, W.WorldModelConfig.experiment(), jax.random.PRNGKey(0))
 m = W.model_fn(wm)
 cfg = P.CEMConfig(horizon=5, max_iterations=3, num_candidates=4000)
@@ -214,7 +218,7 @@ s0 = np.random.default_rng(0).normal(size=6).astype(np.float32)
 a = P.plan(cfg, m, s0, key=2)
 b = P.plan(cfg, m, s0, key=2, devices=jax.devices())
 _, act = P.plan_and_act(cfg, m, s0, key=2, devices=jax.devices())
-hlo = P._plan_jit.lower(cfg, P._as_pytree(m), P.init_state(cfg, 2), jnp.asarray(s0), P._count(3),
+hlo = P._plan_jit.lower(cfg, P.as_pytree(m), P.init_state(cfg, 2), jnp.asarray(s0), P._count(3),
                         P.population_sharding(cfg, jax.devices())).compile().as_text()
 gathers = [l.split("=")[1].split()[0] for l in hlo.splitlines() if " all-gather(" in l]
 mp = W.model_fn(wm, impl="pallas")  # the Pallas rollout per device (interpreted on CPU)

@@ -231,7 +231,7 @@ def test_evaluate_records_each_episode(env):
 
 
 def test_collect_writes_a_valid_deterministic_dataset(tmp_path):
-    from mqvae_jax.data import load_dataset
+    from mqvae_jax.core.data import load_dataset
 
     sizes = {"train": 40, "val": 6, "test": 6}
     # the paper's collector (no exploration), so the reward trend below is the controller's

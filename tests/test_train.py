@@ -1,4 +1,4 @@
-"""Properties of the training engine (mqvae_jax.train).
+"""Properties of the training engine (mqvae_jax.vae.train).
 
 One tiny layout (4 seeds, |Z| = 4, 32 train tuples, batch 8 -> 4 steps per epoch, 3
 epochs, a NaN planted in seed index 1 at epoch 2, step 1) is compiled once in this process
@@ -18,8 +18,9 @@ import jax
 import numpy as np
 import pytest
 
-from mqvae_jax import data, train
-from mqvae_jax.losses import preset
+from mqvae_jax.core import data
+from mqvae_jax.vae import train
+from mqvae_jax.core.losses import preset
 
 QC = preset("highway", "qvae")
 TC = train.TrainConfig(epochs=3, batch_size=8, num_seeds=4, seed=7, latent_dim=4, checkpoint_every=1,
@@ -32,8 +33,8 @@ NAN_SEED = TC.seed + 1
 SUBPROCESS = textwrap.dedent("""
     import json, os, signal, sys
     import jax
-    from mqvae_jax import train
-    from mqvae_jax.losses import preset
+    from mqvae_jax.vae import train
+    from mqvae_jax.core.losses import preset
     ds, out_a, out_b, tc = sys.argv[1], sys.argv[2], sys.argv[3], json.loads(sys.argv[4])
     tc = train.TrainConfig.from_dict(tc)
     print(json.dumps({"device_count": jax.device_count()}), flush=True)
@@ -141,7 +142,7 @@ def test_median_model_reloads_and_matches_the_engines_validation_numbers(referen
     assert 0.0 <= img.min() and img.max() <= 1.0
     # the standalone API reproduces the in-program validation metrics of the median seed
     final = summary["final_val"][str(summary["median_seed"])]
-    from mqvae_jax import latent
+    from mqvae_jax.core import latent
 
     np.testing.assert_allclose(float(latent.hoyer_sparsity(z_mean)), final["hoyer"], rtol=1e-4)
     assert int(latent.active_mask(z_mean).sum()) == final["active_dims"]

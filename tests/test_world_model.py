@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mqvae_jax import planning
-from mqvae_jax import world_model as W
+from mqvae_jax.plan import cem as planning
+from mqvae_jax import world as W
 
 
 def _linear_system(n, s_dim=4, a_dim=2, seed=0, noise=0.05):

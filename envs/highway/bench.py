@@ -75,7 +75,7 @@ def _state(vehicles: int):
 
 def bench_plan(candidates=(500,), iterations: int = 5, horizon: int = 10, vehicles: int = 10, reps: int = 10) -> list:
     from envs.highway import kinematics as K
-    from mqvae_jax import planning as P
+    from mqvae_jax.plan import cem as P
 
     s0, cfg = _state(vehicles)
     model = K.make_model_fn(cfg)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mqvae_jax.data import SPLITS, DatasetError, concat_splits, load_split, save_dataset, save_split
+from mqvae_jax.core.data import SPLITS, DatasetError, concat_splits, load_split, save_dataset, save_split
 
 PRESETS: dict[str, dict] = {
     # a few minutes on a 2-core CPU
@@ -102,7 +102,7 @@ def _check_config(chunk_dir: Path, config: dict) -> None:
 def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True, **overrides) -> dict:
     """Collect (or finish collecting) the highway dataset into ``out_dir``; returns its meta.
 
-    The dataset is written by :func:`mqvae_jax.data.save_dataset` (``train/val/test.npz`` +
+    The dataset is written by :func:`mqvae_jax.core.data.save_dataset` (``train/val/test.npz`` +
     ``meta.json`` with ``task="highway"``, ``preset``, ``seed``, ``env_version``, ``options``
     and collection statistics). ``overrides`` change options of the preset (e.g.
     ``sizes={"train": 50, "val": 10, "test": 10}``, ``noise_std=0.5``).

@@ -2,7 +2,7 @@
 
 Paper appendix: "CEM under the true world model with the true state (i.e. position and
 velocity of each car) is utilized ... noise eps ~ N(0, I) is injected to the action from CEM
-for generating various data." The expert plans with :func:`mqvae_jax.planning.plan` over
+for generating various data." The expert plans with :func:`mqvae_jax.plan.cem.plan` over
 :func:`envs.highway.kinematics.make_model_fn` from the simulator's true state, then adds
 ``noise_std * N(0, I)`` to the normalised action and clips to ``[-1, 1]``.
 
@@ -32,7 +32,7 @@ class ExpertPolicy:
     def __init__(self, adapter, num_candidates: int = 500, horizon: int = 10, iterations: int = 5,
                  elite_ratio: float | None = None, smoothing: float = 0.4, init_std: float = 0.5,
                  noise_std: float = 0.0, seed: int = 0):
-        from mqvae_jax import planning
+        from mqvae_jax.plan import cem as planning
 
         if iterations < 1:
             raise ValueError(f"iterations: must be >= 1, got {iterations}")

@@ -432,7 +432,7 @@ def from_vector(vec) -> TrueState:
 class KinematicsModel:
     """The model as the CEM planner's ``model_fn``: a pytree (no array leaves; the config is
     static) callable as ``(state [S], action [2]) -> (next_state [S], reward [])`` on flat
-    states (:mod:`mqvae_jax.planning` takes array states), with a fused ``score`` that
+    states (:mod:`mqvae_jax.plan.cem` takes array states), with a fused ``score`` that
     unpacks the state once instead of at every step of the horizon."""
 
     cfg: ModelConfig = struct.field(pytree_node=False)

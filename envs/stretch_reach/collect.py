@@ -3,7 +3,7 @@
 A feedback controller toward the explicit target point, plus N(0, 0.025^2) action noise (the
 paper's collector), drives many episodes at once (``vmap`` over episodes, ``lax.scan`` over the 20 steps, all in one ``jit``).
 Tuples ``(x_img, x_arm, a, x'_img, x'_arm, r, done)`` are kept up to each episode's end and written
-with :func:`mqvae_jax.data.save_dataset`. Splits use disjoint episodes (different key streams);
+with :func:`mqvae_jax.core.data.save_dataset`. Splits use disjoint episodes (different key streams);
 a split's last episode is cut where the split's tuple count is reached.
 
 Exploration (our addition, ``explore_prob``): at each step, with this probability, the action is
@@ -125,7 +125,7 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
       env_options: extra :class:`StretchReach` options (default: half the episodes start at random).
       explore_prob: per-step probability of a uniform random action (0: the paper's collector).
     """
-    from mqvae_jax.data import save_dataset
+    from mqvae_jax.core.data import save_dataset
 
     if preset not in PRESETS:
         raise ValueError(f"preset: must be one of {sorted(PRESETS)}, got {preset!r}")

@@ -8,10 +8,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mqvae_jax.latent import mask_indices
-from mqvae_jax.networks import image_to_unit
-from mqvae_jax.planning import CEMConfig, RealtimeCEM
-from mqvae_jax.world_model import WorldModel, default_rollout_layout, model_fn
+from mqvae_jax.core.latent import mask_indices
+from mqvae_jax.core.networks import image_to_unit
+from mqvae_jax.plan.cem import CEMConfig
+from mqvae_jax.plan.realtime import RealtimeCEM
+from mqvae_jax.world import WorldModel, default_rollout_layout, model_fn
 
 
 class LatentCEMPolicy:
@@ -19,7 +20,7 @@ class LatentCEMPolicy:
 
     The state is the encoder mean ``E_{p(z|x)}[z]`` restricted to ``mask`` (or all ``|Z|``
     dims with ``mask=None``), as the world model was trained. Planning is
-    :class:`~mqvae_jax.planning.RealtimeCEM` within ``budget_s``; encoding is not part of that
+    :class:`~mqvae_jax.plan.realtime.RealtimeCEM` within ``budget_s``; encoding is not part of that
     budget (the paper's 0.56 s for stretch-reach is what is left after encoding), and is
     reported as ``info["encode_s"]``.
 

@@ -2,7 +2,7 @@
 
 The paper trains 25 seeds per method with t-Adam (lr 1e-4, batch 256, Table ``learn``)
 and keeps the median model (appendix). Here one call of :func:`train_vae` trains all
-seeds of one :class:`~mqvae_jax.losses.QVAEConfig` at once:
+seeds of one :class:`~mqvae_jax.core.losses.QVAEConfig` at once:
 
 * The whole epoch is one ``jax.jit`` program: a ``lax.scan`` over optimisation steps,
   ``jax.vmap``-ed over seeds. Every seed has its own initialisation and its own data
@@ -69,18 +69,18 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mqvae_jax import data as data_lib
-from mqvae_jax.data import atomic_write_text
-from mqvae_jax.distributions import (
+from mqvae_jax.core import data as data_lib
+from mqvae_jax.core.data import atomic_write_text
+from mqvae_jax.core.distributions import (
     continuous_bernoulli_log_prob,
     continuous_bernoulli_mean,
     gaussian_log_prob,
     standard_normal_log_prob,
 )
-from mqvae_jax.latent import ACTIVE_THRESHOLD
-from mqvae_jax.losses import QVAEConfig, mqvae_terms, preset, vae_objective
-from mqvae_jax.networks import VAE, check_compute_dtype, check_conv_impl, image_to_unit
-from mqvae_jax.optim import tadam
+from mqvae_jax.core.latent import ACTIVE_THRESHOLD
+from mqvae_jax.core.losses import QVAEConfig, mqvae_terms, preset, vae_objective
+from mqvae_jax.core.networks import VAE, check_compute_dtype, check_conv_impl, image_to_unit
+from mqvae_jax.core.optim import tadam
 
 #: Checked in this order at every step; the first non-finite one is reported as the
 #: term that blew up ("z_mean" = encoder output, "grad" = any gradient leaf,
@@ -127,7 +127,7 @@ class TrainConfig:
       eval_batch_size: validation batch size (memory only; results do not depend on it
         beyond float summation order).
       max_devices: use at most this many devices for seed sharding (``None``: all).
-      conv_impl: how the VAE computes its convolutions (:data:`mqvae_jax.networks.CONV_IMPLS`):
+      conv_impl: how the VAE computes its convolutions (:data:`mqvae_jax.core.networks.CONV_IMPLS`):
         ``"xla"`` (``nn.Conv``) or ``"matmul"`` (window slicing + one matmul, which stays
         a batched matmul when the seeds are vmapped instead of becoming a grouped
         convolution; on CPU it is also several times faster for one seed). Same
@@ -678,7 +678,7 @@ def train_vae(dataset_dir, out_dir, qvae_config: QVAEConfig, train_config: Train
     """Train ``train_config.num_seeds`` seeds of one config at once; keep the median model.
 
     Args:
-      dataset_dir: dataset folder (:mod:`mqvae_jax.data`); its train and val splits are used.
+      dataset_dir: dataset folder (:mod:`mqvae_jax.core.data`); its train and val splits are used.
       out_dir: run folder (created). An existing run there is resumed when ``resume`` and
         its config matches (only ``epochs``, ``checkpoint_every``, ``keep_checkpoints``,
         ``eval_batch_size`` and ``max_devices`` may change); with ``resume=False`` its

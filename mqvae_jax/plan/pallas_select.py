@@ -6,7 +6,7 @@ candidates are elites, not their order, so here one program holds all ``K`` scor
 and finds the elite threshold by bisection on the scores' bits:
 
 * every float maps to an int32 key of the same order (negative floats have their 31 low
-  bits flipped); NaN and -inf count as the worst score, as in :func:`mqvae_jax.planning.update`;
+  bits flipped); NaN and -inf count as the worst score, as in :func:`mqvae_jax.plan.cem.update`;
 * the threshold ``t`` (the ``n``-th largest key) is built bit by bit from the top: keep a bit
   when at least ``n`` keys are ``>= t`` with it set -- 32 counting passes over the block;
 * ties at ``t`` are broken towards the lower index, as ``lax.top_k`` does, by the same
@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-from mqvae_jax.pallas_rollout import padded
+from mqvae_jax.world.pallas_rollout import padded
 
 _INT_MIN = -(2**31)
 

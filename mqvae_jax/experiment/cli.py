@@ -6,7 +6,7 @@ Modules are imported lazily so ``mqvae --help`` stays fast.
 
 The six pipeline stages (``collect`` .. ``report``) share one interface:
 ``mqvae STAGE [TASK] [--preset P] --out DIR [--set key=value] [--force]``; ``mqvae run``
-chains them (see :mod:`mqvae_jax.pipeline` and docs/pipeline.md).
+chains them (see :mod:`mqvae_jax.experiment.pipeline` and docs/pipeline.md).
 """
 
 from __future__ import annotations
@@ -16,16 +16,16 @@ import sys
 
 # subcommand -> (module, function, one-line help)
 COMMANDS: dict[str, tuple[str, str, str]] = {
-    "run": ("mqvae_jax.pipeline", "run_main", "whole pipeline: collect -> train-vae -> analyze -> train-world -> evaluate -> report"),
-    "collect": ("mqvae_jax.pipeline", "collect_main", "collect a task's dataset (stretch-reach | highway)"),
-    "train-vae": ("mqvae_jax.pipeline", "train_vae_main", "train VAE / beta-VAE / q-VAE over many seeds; keep the median model"),
-    "analyze": ("mqvae_jax.pipeline", "analyze_main", "sparsity, per-dimension std, mask, reconstructions"),
-    "train-world": ("mqvae_jax.pipeline", "train_world_main", "world models on masked and unmasked latents"),
-    "evaluate": ("mqvae_jax.pipeline", "evaluate_main", "closed-loop control with the real-time CEM"),
-    "report": ("mqvae_jax.pipeline", "report_main", "report.md and figures"),
+    "run": ("mqvae_jax.experiment.pipeline", "run_main", "whole pipeline: collect -> train-vae -> analyze -> train-world -> evaluate -> report"),
+    "collect": ("mqvae_jax.experiment.pipeline", "collect_main", "collect a task's dataset (stretch-reach | highway)"),
+    "train-vae": ("mqvae_jax.experiment.pipeline", "train_vae_main", "train VAE / beta-VAE / q-VAE over many seeds; keep the median model"),
+    "analyze": ("mqvae_jax.experiment.pipeline", "analyze_main", "sparsity, per-dimension std, mask, reconstructions"),
+    "train-world": ("mqvae_jax.experiment.pipeline", "train_world_main", "world models on masked and unmasked latents"),
+    "evaluate": ("mqvae_jax.experiment.pipeline", "evaluate_main", "closed-loop control with the real-time CEM"),
+    "report": ("mqvae_jax.experiment.pipeline", "report_main", "report.md and figures"),
     # Low-level tools outside the pipeline's run folder.
-    "train": ("mqvae_jax.train", "cli_main", "train one method on a dataset folder (no pipeline bookkeeping)"),
-    "plot": ("mqvae_jax.train", "plot_main", "learning-curve PNGs from a training run's metrics.jsonl"),
+    "train": ("mqvae_jax.vae.train", "cli_main", "train one method on a dataset folder (no pipeline bookkeeping)"),
+    "plot": ("mqvae_jax.vae.train", "plot_main", "learning-curve PNGs from a training run's metrics.jsonl"),
 }
 
 

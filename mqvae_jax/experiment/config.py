@@ -73,7 +73,7 @@ class CollectConfig:
 
 @dataclasses.dataclass
 class MethodConfig:
-    """q-VAE hyperparameters of one method (eq. ``mqvae``); see :class:`mqvae_jax.losses.QVAEConfig`."""
+    """q-VAE hyperparameters of one method (eq. ``mqvae``); see :class:`mqvae_jax.core.losses.QVAEConfig`."""
 
     q: float = 1.0
     q_c: tuple[float, ...] = (1.0, 1.0)
@@ -82,7 +82,7 @@ class MethodConfig:
     gamma: float = 1.0
 
     def to_qvae(self):
-        from mqvae_jax.losses import QVAEConfig
+        from mqvae_jax.core.losses import QVAEConfig
 
         return QVAEConfig(q=self.q, q_c=tuple(self.q_c), zeta=tuple(self.zeta), beta=self.beta, gamma=self.gamma)
 
@@ -101,7 +101,7 @@ class TrainStageConfig:
     """VAE training (stage ``train-vae``, Table learn): ``num_seeds`` models per method, the
     median one kept. ``max_train`` > 0 subsamples the training split (CPU presets).
     ``compute_dtype``: ``"float32"`` (the paper) or ``"bfloat16"`` activations during
-    training (mixed precision, faster on a GPU; see :class:`mqvae_jax.train.TrainConfig`)."""
+    training (mixed precision, faster on a GPU; see :class:`mqvae_jax.vae.train.TrainConfig`)."""
 
     methods: tuple[str, ...] = ("beta_vae", "qvae")
     num_seeds: int = 25
@@ -204,7 +204,7 @@ class RunConfig:
         return to_dict(self)
 
     def qvae_config(self, method: str):
-        """Validated :class:`mqvae_jax.losses.QVAEConfig` of ``method``."""
+        """Validated :class:`mqvae_jax.core.losses.QVAEConfig` of ``method``."""
         return getattr(self.methods, method).to_qvae().validate()
 
     def combos(self) -> list[tuple[str, str]]:
@@ -216,7 +216,7 @@ class RunConfig:
 
 
 def _methods_from_paper(task: str) -> MethodsConfig:
-    from mqvae_jax.losses import PRESETS
+    from mqvae_jax.core.losses import PRESETS
 
     def conv(c):
         return MethodConfig(q=c.q, q_c=tuple(c.q_c), zeta=tuple(c.zeta), beta=c.beta, gamma=c.gamma)
@@ -418,7 +418,7 @@ def load_config(path) -> RunConfig:
 
 def save_config(cfg: RunConfig, path, **extra) -> None:
     """Write the resolved config as JSON (with ``extra`` top-level fields such as overrides)."""
-    from mqvae_jax.data import atomic_write_text
+    from mqvae_jax.core.data import atomic_write_text
 
     payload = {**extra, "config": to_dict(cfg), "stage_hashes": {s: stage_hash(cfg, s) for s in STAGES}}
     atomic_write_text(path, json.dumps(payload, indent=2, sort_keys=True))
@@ -473,7 +473,7 @@ def _require(cond: bool, key: str, message: str):
 
 def validate(cfg: RunConfig) -> RunConfig:
     """Check every rule; raise :class:`ConfigError` naming the first bad key. Returns ``cfg``."""
-    from mqvae_jax.losses import SparsityConditionError
+    from mqvae_jax.core.losses import SparsityConditionError
 
     _require(cfg.task in TASKS, "task", f"unknown task {cfg.task!r}; expected one of {list(TASKS)}")
     _require(cfg.preset in PRESET_NAMES, "preset", f"unknown preset {cfg.preset!r}; expected one of {list(PRESET_NAMES)}")

@@ -1,6 +1,6 @@
 """World model on the (masked) latent space: dynamics ``p(s'|s,a)`` and reward ``p(r|s,a)``.
 
-Both are diagonal Gaussians given by :class:`mqvae_jax.networks.GaussianMLP` (Table net_world:
+Both are diagonal Gaussians given by :class:`mqvae_jax.core.networks.GaussianMLP` (Table net_world:
 ``Dense -> LayerNorm -> Tanh`` hidden layers, linear mean / log-std heads), trained by negative
 log-likelihood with Adam (Table learn: lr 1e-3 dynamics, 3e-4 reward, batch 512). The state
 ``s`` is the encoder mean ``E_{p(z|x)}[z]`` of the VAE, restricted to the kept latent
@@ -35,12 +35,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mqvae_jax.data import atomic_write
-from mqvae_jax.distributions import gaussian_log_prob
-from mqvae_jax.latent import mask_indices
-from mqvae_jax.networks import GaussianMLP, count_params
+from mqvae_jax.core.data import atomic_write
+from mqvae_jax.core.distributions import gaussian_log_prob
+from mqvae_jax.core.latent import mask_indices
+from mqvae_jax.core.networks import GaussianMLP, count_params
 
-_LN_EPS = 1e-6  # flax.linen.LayerNorm default; the hand-written forward below must match it.
 FORMAT_VERSION = 1
 
 
@@ -213,28 +212,6 @@ def latent_transitions(z_mean, next_z_mean, action, reward, mask=None) -> dict:
     return {"s": z, "a": a, "s_next": zn, "r": r}
 
 
-def encode_means(vae_model, vae_params, img_uint8, vec, batch_size: int = 1024) -> np.ndarray:
-    """``[N, |Z|]`` encoder means of a VAE (``vae_model.encode`` under ``apply``), batched."""
-    from mqvae_jax.networks import image_to_unit
-
-    @jax.jit
-    def enc(params, img, v):
-        mean, _ = vae_model.apply(params, image_to_unit(img), v, method=vae_model.encode)
-        return mean
-
-    out = [np.asarray(enc(vae_params, img_uint8[i:i + batch_size], vec[i:i + batch_size]))
-           for i in range(0, len(img_uint8), batch_size)]
-    return np.concatenate(out, axis=0)
-
-
-def encode_transitions(vae_model, vae_params, split: Mapping[str, np.ndarray], mask=None,
-                       batch_size: int = 1024) -> dict:
-    """World-model tuples from a dataset split (:mod:`mqvae_jax.data` keys) and a trained VAE."""
-    z = encode_means(vae_model, vae_params, split["img"], split["vec"], batch_size)
-    zn = encode_means(vae_model, vae_params, split["next_img"], split["next_vec"], batch_size)
-    return latent_transitions(z, zn, split["action"], split["reward"], mask)
-
-
 def _check_data(data, name: str) -> tuple[int, int]:
     for k in ("s", "a", "s_next", "r"):
         if k not in data:
@@ -343,32 +320,6 @@ def train_world_model(train: Mapping, val: Mapping | None, cfg: WorldModelConfig
 # --------------------------------------------------------------------------- prediction
 
 
-def open_loop(wm: WorldModel, s0, actions):
-    """H-step open-loop prediction with predicted means (Fig. exp_pred).
-
-    ``s0 [S]``, ``actions [H, A]`` -> ``(states [H+1, S]`` (``states[0] = s0``),
-    ``rewards [H]``), ``rewards[h]`` the predicted mean of ``r(s_h, a_h)``.
-    """
-    s0 = jnp.asarray(s0, jnp.float32)
-    actions = jnp.asarray(actions, jnp.float32)
-    if s0.shape != (wm.state_dim,) or actions.ndim != 2 or actions.shape[1] != wm.action_dim:
-        raise ValueError(f"open_loop: need s0 [{wm.state_dim}] and actions [H, {wm.action_dim}], "
-                         f"got {s0.shape}, {actions.shape}")
-    return _open_loop(wm, s0, actions)
-
-
-@jax.jit
-def _open_loop(wm, s0, actions):
-    step = WorldModelFn(wm)
-
-    def body(s, a):
-        s_next, r = step(s, a)
-        return s_next, (s_next, r)
-
-    _, (states, rewards) = jax.lax.scan(body, s0, actions)
-    return jnp.concatenate([s0[None], states], axis=0), rewards
-
-
 def unmask_latent(s, mask, fill=None):
     """Map masked states ``[..., S]`` back to full latents ``[..., |Z|]`` for the VAE decoder.
 
@@ -389,344 +340,11 @@ def unmask_latent(s, mask, fill=None):
 def decode_states(vae_model, vae_params, wm: WorldModel, states, fill=None) -> dict:
     """Decode predicted states ``[T, S]`` to observations: ``img`` ``[T,64,64,3]`` in [0, 1]
     (continuous-Bernoulli mean) and ``vec`` ``[T, Dv]`` (Gaussian mean)."""
-    from mqvae_jax.distributions import continuous_bernoulli_mean
+    from mqvae_jax.core.distributions import continuous_bernoulli_mean
 
     z = unmask_latent(states, wm.mask, fill)
     out = vae_model.apply(vae_params, z, method=vae_model.decode)
     return {"img": continuous_bernoulli_mean(out["img_logits"]), "vec": out["vec_mean"]}
-
-
-# --------------------------------------------------------------------------- planning interface
-
-
-def _dense(p):
-    return p["kernel"], p["bias"]
-
-
-def _layers(variables, n_hidden):
-    """``[(W, b, gamma, beta)] * n_hidden, (W_mean, b_mean)`` of a GaussianMLP variable dict."""
-    p = variables["params"]
-    hidden = []
-    for i in range(n_hidden):
-        blk = p[f"_DenseBlock_{i}"]
-        w, b = _dense(blk["Dense_0"])
-        hidden.append((w, b, blk["LayerNorm_0"]["scale"], blk["LayerNorm_0"]["bias"]))
-    return hidden, _dense(p["mean"])
-
-
-def _ln(x, g, b):
-    mu = jnp.mean(x, axis=-1, keepdims=True)
-    var = jnp.maximum(jnp.mean(x * x, axis=-1, keepdims=True) - mu * mu, 0.0)
-    return (x - mu) * jax.lax.rsqrt(var + _LN_EPS) * g + b
-
-
-def _ln_tanh(x, g, b):
-    return jnp.tanh(_ln(x, g, b))
-
-
-# Eigen's float32 rational approximation of tanh (13/6 odd/even polynomials, |error| < 1e-6).
-# Written in jnp it fuses into the surrounding loop as plain FMAs and one division; XLA:CPU's
-# own tanh measured ~2.4x slower per element here, and tanh is a large share of the rollout.
-_TANH_CLAMP = 7.90531110763549805
-_TANH_NUM = (4.89352455891786e-03, 6.37261928875436e-04, 1.48572235717979e-05, 5.12229709037114e-08,
-             -8.60467152213735e-11, 2.00018790482477e-13, -2.76076847742355e-16)
-_TANH_DEN = (4.89352518554385e-03, 2.26843463243900e-03, 1.18534705686654e-04, 1.19825839466702e-06)
-
-
-def rational_tanh(x):
-    """float32 tanh as Eigen computes it (max abs error ~3e-7 against float64 tanh)."""
-    x = jnp.clip(x, -_TANH_CLAMP, _TANH_CLAMP)
-    x2 = x * x
-    p = jnp.asarray(_TANH_NUM[-1], x.dtype)
-    for c in _TANH_NUM[-2::-1]:
-        p = p * x2 + c
-    q = jnp.asarray(_TANH_DEN[-1], x.dtype)
-    for c in _TANH_DEN[-2::-1]:
-        q = q * x2 + c
-    return x * p / q
-
-
-def _ln_tanh_fk(x, g, b, tanh):
-    """LayerNorm over the feature axis 0 of ``x [F, K]`` (candidates minor), then tanh."""
-    mu = jnp.mean(x, axis=0, keepdims=True)
-    var = jnp.maximum(jnp.mean(x * x, axis=0, keepdims=True) - mu * mu, 0.0)
-    return tanh((x - mu) * jax.lax.rsqrt(var + _LN_EPS) * g[:, None] + b[:, None])
-
-
-@struct.dataclass
-class WorldModelFn:
-    """``(state [S], action [A]) -> (next_state [S], reward [])`` with predicted means.
-
-    A pytree (the weights are leaves), so ``jit(planner)(model_fn, ...)`` traces the weights and
-    a new world model of the same shape reuses the compiled planner. ``score`` is the batched
-    rollout the planner uses when present: the dynamics' mean head is folded into the next
-    step's (shared) first layer when that is cheaper (``fuse``), the first layers of dynamics
-    and reward share one matmul, the action part of the first layers is computed for the
-    whole horizon at once, and the dynamics of the last step (not needed for the score) is
-    skipped.
-    """
-
-    wm: WorldModel
-    fuse: str = struct.field(pytree_node=False, default="auto")  # "auto" | "yes" | "no"
-    unroll: bool = struct.field(pytree_node=False, default=True)
-    tanh: str = struct.field(pytree_node=False, default="rational")  # "rational" | "xla" (score_hak)
-    dtype: str = struct.field(pytree_node=False, default="float32")  # matmul operand dtype (score_hak)
-
-    layout: str = struct.field(pytree_node=False, default="kf")  # [K, F] or [F, K] hidden states; "generic"
-    chunk: int = struct.field(pytree_node=False, default=0)  # candidates per sequential block (0: all)
-    impl: str = struct.field(pytree_node=False, default="xla")  # "xla" | "pallas" (score_hak)
-    block_k: int = struct.field(pytree_node=False, default=64)  # candidates per Pallas program
-    num_warps: int = struct.field(pytree_node=False, default=4)  # Triton warps per Pallas program
-
-    def score_hak(self, s0, actions):
-        """Same as :meth:`score` with ``actions [H, A, K]`` (candidates minor, the planner's
-        internal layout). Hidden states are ``[K, F]`` (``layout="kf"``) or ``[F, K]``;
-        ``chunk > 0`` rolls the candidates out in sequential blocks of that many, so each
-        block's activations stay in cache for the whole horizon. ``impl="pallas"`` runs the
-        whole horizon in one kernel instead (:mod:`mqvae_jax.pallas_rollout`; interpreted on
-        the CPU backend); ``layout`` and ``chunk`` do not apply there. ``layout="generic"`` is
-        the straightforward rollout: ``vmap`` of :meth:`__call__` over the candidates, scanned
-        over the horizon (what the planner does for any model)."""
-        if self.impl == "xla" and self.layout == "generic":
-            from mqvae_jax.planning import _generic_scores_hak
-
-            return _generic_scores_hak(self, s0, actions)
-        if self.impl == "pallas":
-            from mqvae_jax.pallas_rollout import score_hak_pallas  # imports this module
-
-            fuse = {"auto": None, "yes": True, "no": False}[self.fuse]
-            return score_hak_pallas(self.wm, s0, actions, block_k=self.block_k, num_warps=self.num_warps,
-                                    fuse=fuse, tanh=self.tanh, dtype=self.dtype)
-        H, A, K = actions.shape
-        if self.chunk and K > self.chunk:
-            nc = -(-K // self.chunk)
-            pad = nc * self.chunk - K
-            a = jnp.pad(actions, ((0, 0), (0, 0), (0, pad)), mode="edge")
-            a = jnp.moveaxis(a.reshape(H, A, nc, self.chunk), 2, 0)
-            inner = self.replace(chunk=0)
-            return jax.lax.map(lambda blk: inner.score_hak(s0, blk), a).reshape(-1)[:K]
-        wm = self.wm
-        S = wm.state_dim
-        tanh = rational_tanh if self.tanh == "rational" else jnp.tanh
-        cdt = jnp.dtype(self.dtype)
-        fk = self.layout == "fk"
-        dh, (wmean, bmean) = _layers(wm.dyn_params, len(wm.dyn_hidden))
-        rh, (wr, br) = _layers(wm.rew_params, len(wm.rew_hidden))
-        d1 = wm.dyn_hidden[0]
-        w1 = jnp.concatenate([dh[0][0], rh[0][0]], axis=1)  # shared first layer [S+A, F]
-        b1 = jnp.concatenate([dh[0][1], rh[0][1]])
-        w1s, w1a = w1[:S], w1[S:]
-
-        # Everything below is written for one layout through these four helpers.
-        def lin(x, w, b=None):  # x @ w (+ b), f32 accumulation
-            if fk:
-                y = jnp.matmul(w.T.astype(cdt), x.astype(cdt), preferred_element_type=jnp.float32)
-                return y if b is None else y + b[:, None]
-            y = jnp.matmul(x.astype(cdt), w.astype(cdt), preferred_element_type=jnp.float32)
-            return y if b is None else y + b
-
-        def ln(x, g, b):
-            return _ln_tanh_fk(x, g, b, tanh) if fk else tanh(_ln(x, g, b))
-
-        def feat(x, lo, hi):
-            return x[lo:hi] if fk else x[:, lo:hi]
-
-        def action_part(a):  # a [A, K] -> first-layer contribution; A is tiny: broadcast FMAs
-            if fk:
-                out = b1[:, None] + w1a[0][:, None] * a[0][None, :]
-                for j in range(1, A):
-                    out = out + w1a[j][:, None] * a[j][None, :]
-            else:
-                out = b1[None, :] + a[0][:, None] * w1a[0][None, :]
-                for j in range(1, A):
-                    out = out + a[j][:, None] * w1a[j][None, :]
-            return out
-
-        def vec(v):  # [n] -> broadcastable state row/column
-            return v[:, None] if fk else v[None, :]
-
-        F = w1.shape[1]
-
-        def rest(pre, with_dyn=True):
-            hr = ln(feat(pre, d1, F), rh[0][2], rh[0][3])
-            for w, b, g, be in rh[1:]:
-                hr = ln(lin(hr, w, b), g, be)
-            r = lin(hr, wr, br)
-            r = r[0] if fk else r[:, 0]
-            if not with_dyn:
-                return None, r
-            hd = ln(feat(pre, 0, d1), dh[0][2], dh[0][3])
-            for w, b, g, be in dh[1:]:
-                hd = ln(lin(hd, w, b), g, be)
-            return hd, r
-
-        zero = jnp.zeros((K,), jnp.float32)
-        if self.use_fused():
-            m = wmean @ w1s  # [hL, F]: the mean head folded into the next first layer
-            c = bmean @ w1s
-            u0 = jnp.broadcast_to(vec(jnp.asarray(s0) @ w1s), (F, K) if fk else (K, F))
-
-            def body(carry, a):
-                u, total = carry
-                hd, r = rest(u + action_part(a))
-                u = lin(hd, m, c) + (u if wm.predict_delta else 0.0)
-                return (u, total + r), None
-
-            (u, total), _ = jax.lax.scan(body, (u0, zero), actions[:-1], unroll=self.unroll)
-            return total + rest(u + action_part(actions[-1]), with_dyn=False)[1]
-
-        s_init = jnp.broadcast_to(vec(jnp.asarray(s0)), (S, K) if fk else (K, S))
-
-        def body(carry, a):
-            s, total = carry
-            hd, r = rest(lin(s, w1s) + action_part(a))
-            s = lin(hd, wmean, bmean) + (s if wm.predict_delta else 0.0)
-            return (s, total + r), None
-
-        (s, total), _ = jax.lax.scan(body, (s_init, zero), actions[:-1], unroll=self.unroll)
-        return total + rest(lin(s, w1s) + action_part(actions[-1]), with_dyn=False)[1]
-
-    def __call__(self, s, a):
-        x = jnp.concatenate([s, a], axis=-1)
-        dh, (wm_, bm) = _layers(self.wm.dyn_params, len(self.wm.dyn_hidden))
-        rh, (wr, br) = _layers(self.wm.rew_params, len(self.wm.rew_hidden))
-        h = x
-        for w, b, g, be in dh:
-            h = _ln_tanh(h @ w + b, g, be)
-        s_next = h @ wm_ + bm + (s if self.wm.predict_delta else 0.0)
-        h = x
-        for w, b, g, be in rh:
-            h = _ln_tanh(h @ w + b, g, be)
-        return s_next, (h @ wr + br)[..., 0]
-
-    def use_fused(self) -> bool:
-        if self.fuse != "auto":
-            return self.fuse == "yes"
-        S, hL = self.wm.state_dim, self.wm.dyn_hidden[-1]
-        F = self.wm.dyn_hidden[0] + self.wm.rew_hidden[0]
-        return hL * F <= hL * S + S * F
-
-    def score(self, s0, actions):
-        """``s0 [S]``, ``actions [K, H, A]`` -> ``[K]`` sums of predicted rewards over the horizon."""
-        wm = self.wm
-        S = wm.state_dim
-        dh, (wmean, bmean) = _layers(wm.dyn_params, len(wm.dyn_hidden))
-        rh, (wr, br) = _layers(wm.rew_params, len(wm.rew_hidden))
-        d1 = wm.dyn_hidden[0]
-        # Shared first layer: one [S+A, d1+r1] matmul feeds both networks.
-        w1 = jnp.concatenate([dh[0][0], rh[0][0]], axis=1)
-        b1 = jnp.concatenate([dh[0][1], rh[0][1]])
-        w1s, w1a = w1[:S], w1[S:]
-        pre_a = jnp.einsum("kha,af->hkf", actions, w1a) + b1  # [H, K, F]
-        fused = self.use_fused()
-
-        def heads(pre):
-            hd = _ln_tanh(pre[:, :d1], dh[0][2], dh[0][3])
-            for w, b, g, be in dh[1:]:
-                hd = _ln_tanh(hd @ w + b, g, be)
-            hr = _ln_tanh(pre[:, d1:], rh[0][2], rh[0][3])
-            for w, b, g, be in rh[1:]:
-                hr = _ln_tanh(hr @ w + b, g, be)
-            return hd, (hr @ wr + br)[:, 0]
-
-        def reward_only(pre):
-            hr = _ln_tanh(pre[:, d1:], rh[0][2], rh[0][3])
-            for w, b, g, be in rh[1:]:
-                hr = _ln_tanh(hr @ w + b, g, be)
-            return (hr @ wr + br)[:, 0]
-
-        K = actions.shape[0]
-        if fused:
-            # Carry u = s @ W1s (the state's contribution to the first layers) instead of s:
-            # u' = hL @ (W_mean W1s) + b_mean W1s (+ u when predicting deltas).
-            m_fused = wmean @ w1s
-            c_fused = bmean @ w1s
-            u0 = jnp.broadcast_to(jnp.asarray(s0) @ w1s, (K, w1s.shape[1]))
-
-            def body(carry, pa):
-                u, total = carry
-                hd, r = heads(u + pa)
-                u = hd @ m_fused + c_fused + (u if wm.predict_delta else 0.0)
-                return (u, total + r), None
-
-            (u, total), _ = jax.lax.scan(body, (u0, jnp.zeros((K,), w1.dtype)), pre_a[:-1],
-                                         unroll=self.unroll)
-            return total + reward_only(u + pre_a[-1])
-
-        s_init = jnp.broadcast_to(jnp.asarray(s0), (K, S))
-
-        def body(carry, pa):
-            s, total = carry
-            hd, r = heads(s @ w1s + pa)
-            s = hd @ wmean + bmean + (s if wm.predict_delta else 0.0)
-            return (s, total + r), None
-
-        (s, total), _ = jax.lax.scan(body, (s_init, jnp.zeros((K,), w1.dtype)), pre_a[:-1], unroll=self.unroll)
-        return total + reward_only(s @ w1s + pre_a[-1])
-
-
-def default_rollout_layout(wm: WorldModel, backend: str) -> tuple[str, int]:
-    """``(layout, chunk)`` of the fastest measured rollout for ``wm`` on ``backend``.
-
-    From the quiet 2-core CPU runs of scripts/bench_cem.py (docs/performance.md): for the
-    simulation-size networks (hidden width >= 50) ``kf`` in blocks of 2500 candidates when
-    the mean head folds into the next first layer (|Z| = 50; blocks keep a block's
-    activations in cache over the horizon) and the generic ``vmap`` rollout otherwise
-    (|Z| = 8: 0.21 s against 0.25-0.29 s); ``fk`` in one block for the experiment-size ones.
-    On accelerators one ``kf`` block (a block loop only adds launches)."""
-    if backend != "cpu":
-        return "kf", 0
-    wide = max(tuple(wm.dyn_hidden) + tuple(wm.rew_hidden)) >= 50
-    if not wide:
-        return "fk", 0
-    return ("kf", 2500) if WorldModelFn(wm).use_fused() else ("generic", 0)
-
-
-def check_pallas_options(block_k: int, num_warps: int, tanh: str) -> None:
-    """The Pallas rollout's options (:func:`mqvae_jax.pallas_rollout.score_hak_pallas`): a
-    ``ValueError`` naming the option and the rule."""
-    if block_k < 16 or block_k & (block_k - 1):
-        raise ValueError(f"block_k: must be a power of two >= 16, got {block_k}")
-    if num_warps < 1 or num_warps & (num_warps - 1):
-        raise ValueError(f"num_warps: must be a power of two >= 1, got {num_warps}")
-    if tanh not in ("rational", "xla", "approx"):
-        raise ValueError(f"tanh: must be one of ('rational', 'xla', 'approx') with impl='pallas', got {tanh!r}")
-
-
-def model_fn(wm: WorldModel, fuse: str = "auto", unroll: bool = True, tanh: str = "rational",
-             dtype: str = "float32", layout: str | None = None, chunk: int | None = None,
-             impl: str = "xla", block_k: int = 64, num_warps: int = 4) -> WorldModelFn:
-    """Pure ``(state [S], action [A]) -> (next_state [S], reward [])`` on predicted means, as a
-    pytree-callable with batched ``score`` / ``score_hak`` rollouts for :mod:`mqvae_jax.planning`.
-    ``tanh`` / ``dtype`` select the tanh implementation and matmul operand dtype of
-    ``score_hak`` (``"bfloat16"`` halves operand traffic on GPUs; accumulation stays float32),
-    ``layout`` the hidden-state layout and ``chunk`` the candidate block size (``None`` for
-    either: chosen from the quiet 2-core CPU measurements in docs/performance.md -- on the
-    CPU ``kf`` in blocks of 2500 for the simulation-size networks (hidden width >= 50) and
-    ``fk`` in one block for the experiment-size ones; elsewhere ``kf`` in one block).
-    ``impl="pallas"`` rolls each block of ``block_k`` candidates out over the whole horizon in
-    one Pallas kernel (``num_warps`` Triton warps a block; ``tanh="approx"``, the GPU's
-    ``tanh.approx.f32``, only there; ``fuse="auto"`` then decides at padded widths)."""
-    if fuse not in ("auto", "yes", "no"):
-        raise ValueError(f"fuse: must be 'auto', 'yes' or 'no', got {fuse!r}")
-    if impl not in ("xla", "pallas"):
-        raise ValueError(f"impl: must be 'xla' or 'pallas', got {impl!r}")
-    if impl == "pallas":
-        check_pallas_options(block_k, num_warps, tanh)
-    elif tanh not in ("rational", "xla"):
-        raise ValueError(f"tanh: must be one of ('rational', 'xla') with impl='xla', got {tanh!r}")
-    if dtype not in ("float32", "bfloat16"):
-        raise ValueError(f"dtype: must be 'float32' or 'bfloat16', got {dtype!r}")
-    auto_layout, auto_chunk = default_rollout_layout(wm, jax.default_backend())
-    layout = auto_layout if layout is None else layout
-    if layout not in ("kf", "fk", "generic"):
-        raise ValueError(f"layout: must be 'kf', 'fk' or 'generic', got {layout!r}")
-    if chunk is None:
-        chunk = auto_chunk if layout == auto_layout else 0
-    if chunk < 0:
-        raise ValueError(f"chunk: must be >= 0, got {chunk}")
-    return WorldModelFn(wm, fuse=fuse, unroll=unroll, tanh=tanh, dtype=dtype, layout=layout, chunk=int(chunk),
-                        impl=impl, block_k=int(block_k), num_warps=int(num_warps))
 
 
 # --------------------------------------------------------------------------- size (Table size)

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-from mqvae_jax.world_model import _LN_EPS, _layers, check_pallas_options, rational_tanh
+from mqvae_jax.world.layers import LN_EPS, check_pallas_options, mlp_layers, rational_tanh
 
 
 def padded(n: int) -> int:
@@ -93,8 +93,8 @@ def _weight_pieces(wm, s0, fused: bool):
     Hidden layers ``i >= 1``: ``w{i}_*``, ``b{i}_*``, ``g{i}_*``, ``be{i}_*``. Reward head: ``wr``
     (as a row), ``br``."""
     S = wm.state_dim
-    dh, (wmean, bmean) = _layers(wm.dyn_params, len(wm.dyn_hidden))
-    rh, (wr, br) = _layers(wm.rew_params, len(wm.rew_hidden))
+    dh, (wmean, bmean) = mlp_layers(wm.dyn_params, len(wm.dyn_hidden))
+    rh, (wr, br) = mlp_layers(wm.rew_params, len(wm.rew_hidden))
     row = lambda v: jnp.reshape(v, (1, -1))  # noqa: E731
     s0 = jnp.asarray(s0, jnp.float32)
     pieces = []
@@ -144,7 +144,7 @@ def _rollout_kernel(spec: _Spec, a_ref, p_ref, o_ref):
     def ln_tanh(x, n, g, be):  # padded lanes of x are 0, so plain sums give the true moments
         mu = jnp.sum(x, axis=1, keepdims=True) * (1.0 / n)
         var = jnp.maximum(jnp.sum(x * x, axis=1, keepdims=True) * (1.0 / n) - mu * mu, 0.0)
-        return tanh((x - mu) * jax.lax.rsqrt(var + _LN_EPS) * g + be)
+        return tanh((x - mu) * jax.lax.rsqrt(var + LN_EPS) * g + be)
 
     def net(tag, hidden):
         first = [get(f"a{j}_{tag}") for j in range(A)], get(f"g0_{tag}"), get(f"be0_{tag}")

@@ -154,9 +154,9 @@ def plot_recon_vectors(vec, recons: Mapping[str, np.ndarray], path, dpi: int = 1
 
 
 def plot_learning(run_dirs: Mapping[str, Path], path, dpi: int = 110):
-    """Fig. sim_learn via :func:`mqvae_jax.train.plot_learning_curves` (median and 25-75 %
+    """Fig. sim_learn via :func:`mqvae_jax.vae.train.plot_learning_curves` (median and 25-75 %
     band over seeds of the validation reconstruction errors)."""
-    from mqvae_jax.train import plot_learning_curves
+    from mqvae_jax.vae.train import plot_learning_curves
 
     return plot_learning_curves([run_dirs[m] for m in run_dirs], path, metrics=("img_mse", "vec_mse"),
                                 labels=[METHOD_LABEL.get(m, m) for m in run_dirs])
@@ -313,8 +313,8 @@ def write_report(root, out_dir, cfg, progress: bool = True) -> dict:
 
     Returns ``{"figures": [...], "missing": [...], "summary": {...}}``.
     """
-    from mqvae_jax.config import diff_from, make_config
-    from mqvae_jax.pipeline import read_stage, world_name
+    from mqvae_jax.experiment.config import diff_from, make_config
+    from mqvae_jax.experiment.layout import read_stage, world_name
 
     root, out_dir = Path(root), Path(out_dir)
     fig_dir = out_dir / "figures"

@@ -8,7 +8,7 @@ Per sample, with ``z ~ p(z|x)`` reparameterised and classes ordered ``c = 1..C``
 with ``p(x_<c|z)^(1-q_<c) = prod_{j<c} p(x_j|z)^(1-q_j)``. Every factor is computed from
 log-densities: ``p(z)^(1-q) = exp((1-q) log p(z))`` and
 ``prod_j p(x_j|z)^(1-q_j) = exp(sum_j (1-q_j) log p(x_j|z))``; the q-logs use
-:func:`mqvae_jax.tsallis.log_q_from_log`. With ``q = q_c = 1`` the expression is the
+:func:`mqvae_jax.core.tsallis.log_q_from_log`. With ``q = q_c = 1`` the expression is the
 beta-VAE objective ``sum_c zeta_c ln p(x_c|z) + beta ln p(z) - gamma ln p(z|x)`` exactly.
 """
 
@@ -22,7 +22,7 @@ from typing import Mapping, Sequence
 import jax
 import jax.numpy as jnp
 
-from mqvae_jax.tsallis import log_q_from_log
+from mqvae_jax.core.tsallis import log_q_from_log
 
 
 class SparsityConditionError(ValueError):
@@ -233,7 +233,7 @@ def beta_vae_loss(log_px, log_pz, log_pz_x, zeta, beta, gamma) -> jax.Array:
 def vae_objective(params, batch: Mapping[str, jax.Array], key: jax.Array, *, model, config: QVAEConfig):
     """Mean modified q-VAE loss over a batch, and per-term metrics.
 
-    Pure function of ``(params, batch, key)``; bind ``model`` (a :class:`mqvae_jax.networks.VAE`)
+    Pure function of ``(params, batch, key)``; bind ``model`` (a :class:`mqvae_jax.core.networks.VAE`)
     and ``config`` with ``functools.partial``.
 
     Args:
@@ -244,12 +244,12 @@ def vae_objective(params, batch: Mapping[str, jax.Array], key: jax.Array, *, mod
       ``(loss, metrics)``; ``metrics`` holds batch means of the loss terms, the per-class
       negative log-likelihoods (``nll_vec``, ``nll_img``), and ``z_mean`` ``[B,|Z|]``.
     """
-    from mqvae_jax.distributions import (
+    from mqvae_jax.core.distributions import (
         continuous_bernoulli_log_prob,
         gaussian_log_prob,
         standard_normal_log_prob,
     )
-    from mqvae_jax.networks import image_to_unit
+    from mqvae_jax.core.networks import image_to_unit
 
     img = image_to_unit(batch["img"])
     vec = jnp.asarray(batch["vec"], jnp.float32)

@@ -4,7 +4,7 @@
 subcommand, each reading and writing its own folder ``DIR/<stage>/`` (layout:
 docs/pipeline.md):
 
-1. ``collect``      the task's dataset (:mod:`mqvae_jax.data` format)
+1. ``collect``      the task's dataset (:mod:`mqvae_jax.core.data` format)
 2. ``train-vae``    VAE / beta-VAE / q-VAE over ``train.num_seeds`` seeds, median model kept
 3. ``analyze``      Hoyer sparsity, per-dimension std, the 0.15 mask, reconstructions
 4. ``train-world``  world models on masked and unmasked latents; test NLL; H-step predictions
@@ -12,7 +12,7 @@ docs/pipeline.md):
 6. ``report``       ``report.md`` and PNG figures
 
 A stage that completes writes ``DIR/<stage>/stage.json`` holding the hash of the config
-sections it reads (:func:`mqvae_jax.config.stage_hash`), the fingerprints of its inputs (the
+sections it reads (:func:`mqvae_jax.experiment.config.stage_hash`), the fingerprints of its inputs (the
 upstream stages' ``stage.json``), and a manifest (size + sha256) of its output files. On a
 rerun a stage is skipped when its config hash and input fingerprints are unchanged and its
 outputs are still there; ``--force`` (all stages) or ``--force STAGE`` reruns. A stage whose
@@ -39,8 +39,11 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from mqvae_jax.data import atomic_write_text
-from mqvae_jax.config import (
+from mqvae_jax.core.data import atomic_write_text
+from mqvae_jax.experiment.layout import (
+    STAGE_FILE, dataset_dir, method_dirs, read_json, read_stage, world_name, world_seed_dir,
+)
+from mqvae_jax.experiment.config import (
     PRESET_NAMES,
     STAGES,
     TASKS,
@@ -55,7 +58,6 @@ from mqvae_jax.config import (
     validate,
 )
 
-STAGE_FILE = "stage.json"
 ATTEMPT_FILE = "attempt.json"
 CONFIG_FILE = "config.json"
 
@@ -179,21 +181,6 @@ def _json_default(o):
     if hasattr(o, "tolist"):
         return o.tolist()
     raise TypeError(f"not JSON serialisable: {type(o)}")
-
-
-def read_json(path) -> dict:
-    return json.loads(Path(path).read_text())
-
-
-def read_stage(root, stage: str) -> dict | None:
-    """The completed ``stage.json`` of ``stage`` under ``root``, or ``None``."""
-    p = Path(root) / stage / STAGE_FILE
-    if not p.exists():
-        return None
-    try:
-        return read_json(p)
-    except json.JSONDecodeError:
-        return None
 
 
 def _outputs_present(folder: Path, manifest: Mapping) -> bool:
@@ -336,18 +323,6 @@ def task_module(task: str):
     return importlib.import_module(name)
 
 
-def dataset_dir(root) -> Path:
-    return Path(root) / "collect" / "dataset"
-
-
-def method_dirs(root, cfg: RunConfig) -> dict[str, Path]:
-    return {m: Path(root) / "train-vae" / m for m in cfg.train.methods}
-
-
-def world_name(method: str, masking: str) -> str:
-    return f"{method}_{masking}"
-
-
 # --------------------------------------------------------------------------- stage 1: collect
 
 
@@ -359,7 +334,7 @@ def stage_collect(ctx: StageContext) -> dict:
     if ctx.cfg.task == "stretch-reach":
         kw["explore_prob"] = float(c.explore_prob)
     env.collect(out, preset=c.preset, seed=c.seed, progress=ctx.progress, **kw)
-    from mqvae_jax.data import load_meta
+    from mqvae_jax.core.data import load_meta
 
     meta = load_meta(out)
     return {"sizes": meta.get("sizes"), "env_version": meta.get("env_version"), "preset": meta.get("preset")}
@@ -371,7 +346,7 @@ def stage_collect(ctx: StageContext) -> dict:
 def _train_dataset(ctx: StageContext) -> Path:
     """The dataset the VAEs train on: the collected one, or a seeded subsample of its
     training split when ``train.max_train`` is set (CPU presets)."""
-    from mqvae_jax.data import load_dataset, save_dataset
+    from mqvae_jax.core.data import load_dataset, save_dataset
 
     src = dataset_dir(ctx.root)
     n_max = ctx.cfg.train.max_train
@@ -392,8 +367,8 @@ def _train_dataset(ctx: StageContext) -> Path:
 
 
 def train_config_for(cfg: RunConfig, method_index: int = 0):
-    """The :class:`mqvae_jax.train.TrainConfig` of the run (one per method, seeds offset)."""
-    from mqvae_jax import train as train_mod
+    """The :class:`mqvae_jax.vae.train.TrainConfig` of the run (one per method, seeds offset)."""
+    from mqvae_jax.vae import train as train_mod
 
     t = cfg.train
     fields = {f.name for f in dataclasses.fields(train_mod.TrainConfig)}
@@ -405,7 +380,7 @@ def train_config_for(cfg: RunConfig, method_index: int = 0):
 
 
 def stage_train_vae(ctx: StageContext) -> dict:
-    from mqvae_jax import train as train_mod
+    from mqvae_jax.vae import train as train_mod
 
     data = _train_dataset(ctx)
     out = {}
@@ -423,7 +398,7 @@ def stage_train_vae(ctx: StageContext) -> dict:
 
 
 def _encode_split(model, params, split: Mapping, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
-    from mqvae_jax import train as train_mod
+    from mqvae_jax.vae import train as train_mod
 
     z, _ = train_mod.encode_dataset(model, params, split["img"], split["vec"], batch_size=batch_size)
     zn, _ = train_mod.encode_dataset(model, params, split["next_img"], split["next_vec"], batch_size=batch_size)
@@ -431,9 +406,9 @@ def _encode_split(model, params, split: Mapping, batch_size: int) -> tuple[np.nd
 
 
 def stage_analyze(ctx: StageContext) -> dict:
-    from mqvae_jax import latent
-    from mqvae_jax import train as train_mod
-    from mqvae_jax.data import SPLITS, load_dataset
+    from mqvae_jax.core import latent
+    from mqvae_jax.vae import train as train_mod
+    from mqvae_jax.core.data import SPLITS, load_dataset
 
     a = ctx.cfg.analyze
     splits, _ = load_dataset(dataset_dir(ctx.root))
@@ -495,18 +470,12 @@ def load_analysis(root, method: str) -> tuple[dict, dict]:
 
 def world_model_config(cfg: RunConfig, index: int = 0, seed_index: int = 0):
     """World-model config of combination ``index``, world-model seed ``seed_index``."""
-    from mqvae_jax.world_model import WorldModelConfig
+    from mqvae_jax.world import WorldModelConfig
 
     w = cfg.world
     return WorldModelConfig(dyn_hidden=tuple(w.dyn_hidden), rew_hidden=tuple(w.rew_hidden), dyn_lr=w.dyn_lr,
                             rew_lr=w.rew_lr, batch_size=w.batch_size, epochs=w.epochs,
                             seed=cfg.seed + 100 + index + 1000 * seed_index, predict_delta=w.predict_delta)
-
-
-def world_seed_dir(folder: Path, seed_index: int) -> Path:
-    """Where world-model seed ``seed_index`` of a combination lives: seed 0 in the
-    combination's folder itself (with the test-set figures' data), seed j >= 1 in ``seed{j}/``."""
-    return folder if seed_index == 0 else folder / f"seed{seed_index}"
 
 
 def _window_starts(split: Mapping, horizon: int) -> np.ndarray:
@@ -524,9 +493,9 @@ def _window_starts(split: Mapping, horizon: int) -> np.ndarray:
 def stage_train_world(ctx: StageContext) -> dict:
     import jax
 
-    from mqvae_jax import train as train_mod
-    from mqvae_jax import world_model as wmod
-    from mqvae_jax.data import load_dataset
+    from mqvae_jax.vae import train as train_mod
+    from mqvae_jax import world as wmod
+    from mqvae_jax.core.data import load_dataset
 
     cfg, w = ctx.cfg, ctx.cfg.world
     splits, _ = load_dataset(dataset_dir(ctx.root))
@@ -611,7 +580,7 @@ def _open_loop_predictions(wmod, wm, model, params, test, lat, mask, starts, hor
 
 
 def cem_config_for(cfg: RunConfig):
-    from mqvae_jax.planning import CEMConfig
+    from mqvae_jax.plan.cem import CEMConfig
 
     e = cfg.evaluate
     return CEMConfig(horizon=e.horizon, max_iterations=e.max_iterations, action_dim=2, action_low=-1.0,
@@ -630,9 +599,9 @@ def world_seeds(root, method: str, masking: str) -> list[dict]:
 def make_policy(cfg: RunConfig, root, method: str, masking: str, world_seed: int = 0):
     """The closed-loop policy of ``method`` / ``masking``: encoder -> (mask) -> real-time CEM
     on the learned world model (world-model seed ``world_seed``)."""
-    from mqvae_jax import train as train_mod
-    from mqvae_jax.policy import LatentCEMPolicy
-    from mqvae_jax.world_model import load_world_model
+    from mqvae_jax.vae import train as train_mod
+    from mqvae_jax.plan.policy import LatentCEMPolicy
+    from mqvae_jax.world import load_world_model
 
     root = Path(root)
     model, params = train_mod.load_vae(root / "train-vae" / method)
@@ -735,7 +704,7 @@ def stage_evaluate(ctx: StageContext) -> dict:
 
 
 def stage_report(ctx: StageContext) -> dict:
-    from mqvae_jax import report
+    from mqvae_jax.experiment import report
 
     return report.write_report(ctx.root, ctx.dir, ctx.cfg, progress=ctx.progress)
 

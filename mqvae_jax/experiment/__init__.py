@@ -1,0 +1,1 @@
+"""Experiments: the run configuration, the pipeline's stages and run folder, the report, the CLI."""

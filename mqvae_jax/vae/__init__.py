@@ -1,0 +1,1 @@
+"""Training the VAE family: many seeds in one jitted, vmapped program, checkpoints, loading."""

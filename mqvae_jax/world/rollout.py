@@ -1,0 +1,347 @@
+"""Rollouts of a world model over CEM candidates: the planner's model interface.
+
+:func:`model_fn` turns a :class:`~mqvae_jax.world.model.WorldModel` into a pytree-callable
+``(s [S], a [A]) -> (s' [S], r [])`` whose weights are leaves (a jitted planner does not
+recompile when the weights change), with batched ``score`` / ``score_hak`` rollouts in several
+layouts (``kf``, ``fk``, ``generic``) and the Pallas kernel. :func:`scores_hak` /
+:func:`rollout_scores` score candidates with any such callable, learned or not, and
+:func:`open_loop` predicts H steps (Fig. exp_pred). Layout choices and their measurements:
+docs/performance.md.
+"""
+
+from __future__ import annotations
+
+import flax.struct as struct
+import jax
+import jax.numpy as jnp
+
+from mqvae_jax.world.layers import check_pallas_options, layer_norm, ln_tanh, ln_tanh_fk, mlp_layers, rational_tanh
+from mqvae_jax.world.model import WorldModel
+
+def rollout_scores(model_fn, s0, candidates) -> jax.Array:
+    """``[K]`` sums of rewards ``sum_h r(s_h, a_h)`` of ``candidates [K, H, A]`` from ``s0``:
+    the model's own ``score`` if it has one, else the generic ``scan`` over the horizon of
+    ``vmap(model_fn)`` over the ``K`` candidates."""
+    if hasattr(model_fn, "score"):
+        return model_fn.score(s0, candidates)
+    return generic_scores_hak(model_fn, s0, jnp.transpose(candidates, (1, 2, 0)))
+
+
+def generic_scores_hak(model_fn, s0, cand):
+    """``[K]`` returns of candidates ``cand [H, A, K]`` from ``s0`` by a ``scan`` over the horizon
+    of ``vmap(model_fn)`` over the candidates: the rollout any ``(s, a) -> (s', r)`` gets."""
+    K = cand.shape[2]
+    s = jnp.broadcast_to(jnp.asarray(s0), (K,) + jnp.shape(s0))
+    step = jax.vmap(model_fn)
+
+    def body(carry, a):  # a [A, K]
+        s, total = carry
+        s_next, r = step(s, a.T)
+        return (s_next, total + r), None
+
+    (_, total), _ = jax.lax.scan(body, (s, jnp.zeros((K,), jnp.float32)), cand)
+    return total
+
+
+def scores_hak(model_fn, s0, cand):
+    """``[K]`` returns of ``cand [H, A, K]``: the model's own ``score_hak`` / ``score`` rollout
+    if it has one, else :func:`generic_scores_hak`. What the planner calls each iteration."""
+    if hasattr(model_fn, "score_hak"):
+        return model_fn.score_hak(s0, cand)
+    if hasattr(model_fn, "score"):
+        return model_fn.score(s0, jnp.transpose(cand, (2, 0, 1)))
+    return generic_scores_hak(model_fn, s0, cand)
+
+
+
+@struct.dataclass
+class WorldModelFn:
+    """``(state [S], action [A]) -> (next_state [S], reward [])`` with predicted means.
+
+    A pytree (the weights are leaves), so ``jit(planner)(model_fn, ...)`` traces the weights and
+    a new world model of the same shape reuses the compiled planner. ``score`` is the batched
+    rollout the planner uses when present: the dynamics' mean head is folded into the next
+    step's (shared) first layer when that is cheaper (``fuse``), the first layers of dynamics
+    and reward share one matmul, the action part of the first layers is computed for the
+    whole horizon at once, and the dynamics of the last step (not needed for the score) is
+    skipped.
+    """
+
+    wm: WorldModel
+    fuse: str = struct.field(pytree_node=False, default="auto")  # "auto" | "yes" | "no"
+    unroll: bool = struct.field(pytree_node=False, default=True)
+    tanh: str = struct.field(pytree_node=False, default="rational")  # "rational" | "xla" (score_hak)
+    dtype: str = struct.field(pytree_node=False, default="float32")  # matmul operand dtype (score_hak)
+
+    layout: str = struct.field(pytree_node=False, default="kf")  # [K, F] or [F, K] hidden states; "generic"
+    chunk: int = struct.field(pytree_node=False, default=0)  # candidates per sequential block (0: all)
+    impl: str = struct.field(pytree_node=False, default="xla")  # "xla" | "pallas" (score_hak)
+    block_k: int = struct.field(pytree_node=False, default=64)  # candidates per Pallas program
+    num_warps: int = struct.field(pytree_node=False, default=4)  # Triton warps per Pallas program
+
+    def score_hak(self, s0, actions):
+        """Same as :meth:`score` with ``actions [H, A, K]`` (candidates minor, the planner's
+        internal layout). Hidden states are ``[K, F]`` (``layout="kf"``) or ``[F, K]``;
+        ``chunk > 0`` rolls the candidates out in sequential blocks of that many, so each
+        block's activations stay in cache for the whole horizon. ``impl="pallas"`` runs the
+        whole horizon in one kernel instead (:mod:`mqvae_jax.world.pallas_rollout`; interpreted on
+        the CPU backend); ``layout`` and ``chunk`` do not apply there. ``layout="generic"`` is
+        the straightforward rollout: ``vmap`` of :meth:`__call__` over the candidates, scanned
+        over the horizon (what the planner does for any model)."""
+        if self.impl == "xla" and self.layout == "generic":
+
+            return generic_scores_hak(self, s0, actions)
+        if self.impl == "pallas":
+            from mqvae_jax.world.pallas_rollout import score_hak_pallas
+
+            fuse = {"auto": None, "yes": True, "no": False}[self.fuse]
+            return score_hak_pallas(self.wm, s0, actions, block_k=self.block_k, num_warps=self.num_warps,
+                                    fuse=fuse, tanh=self.tanh, dtype=self.dtype)
+        H, A, K = actions.shape
+        if self.chunk and K > self.chunk:
+            nc = -(-K // self.chunk)
+            pad = nc * self.chunk - K
+            a = jnp.pad(actions, ((0, 0), (0, 0), (0, pad)), mode="edge")
+            a = jnp.moveaxis(a.reshape(H, A, nc, self.chunk), 2, 0)
+            inner = self.replace(chunk=0)
+            return jax.lax.map(lambda blk: inner.score_hak(s0, blk), a).reshape(-1)[:K]
+        wm = self.wm
+        S = wm.state_dim
+        tanh = rational_tanh if self.tanh == "rational" else jnp.tanh
+        cdt = jnp.dtype(self.dtype)
+        fk = self.layout == "fk"
+        dh, (wmean, bmean) = mlp_layers(wm.dyn_params, len(wm.dyn_hidden))
+        rh, (wr, br) = mlp_layers(wm.rew_params, len(wm.rew_hidden))
+        d1 = wm.dyn_hidden[0]
+        w1 = jnp.concatenate([dh[0][0], rh[0][0]], axis=1)  # shared first layer [S+A, F]
+        b1 = jnp.concatenate([dh[0][1], rh[0][1]])
+        w1s, w1a = w1[:S], w1[S:]
+
+        # Everything below is written for one layout through these four helpers.
+        def lin(x, w, b=None):  # x @ w (+ b), f32 accumulation
+            if fk:
+                y = jnp.matmul(w.T.astype(cdt), x.astype(cdt), preferred_element_type=jnp.float32)
+                return y if b is None else y + b[:, None]
+            y = jnp.matmul(x.astype(cdt), w.astype(cdt), preferred_element_type=jnp.float32)
+            return y if b is None else y + b
+
+        def ln(x, g, b):
+            return ln_tanh_fk(x, g, b, tanh) if fk else tanh(layer_norm(x, g, b))
+
+        def feat(x, lo, hi):
+            return x[lo:hi] if fk else x[:, lo:hi]
+
+        def action_part(a):  # a [A, K] -> first-layer contribution; A is tiny: broadcast FMAs
+            if fk:
+                out = b1[:, None] + w1a[0][:, None] * a[0][None, :]
+                for j in range(1, A):
+                    out = out + w1a[j][:, None] * a[j][None, :]
+            else:
+                out = b1[None, :] + a[0][:, None] * w1a[0][None, :]
+                for j in range(1, A):
+                    out = out + a[j][:, None] * w1a[j][None, :]
+            return out
+
+        def vec(v):  # [n] -> broadcastable state row/column
+            return v[:, None] if fk else v[None, :]
+
+        F = w1.shape[1]
+
+        def rest(pre, with_dyn=True):
+            hr = ln(feat(pre, d1, F), rh[0][2], rh[0][3])
+            for w, b, g, be in rh[1:]:
+                hr = ln(lin(hr, w, b), g, be)
+            r = lin(hr, wr, br)
+            r = r[0] if fk else r[:, 0]
+            if not with_dyn:
+                return None, r
+            hd = ln(feat(pre, 0, d1), dh[0][2], dh[0][3])
+            for w, b, g, be in dh[1:]:
+                hd = ln(lin(hd, w, b), g, be)
+            return hd, r
+
+        zero = jnp.zeros((K,), jnp.float32)
+        if self.use_fused():
+            m = wmean @ w1s  # [hL, F]: the mean head folded into the next first layer
+            c = bmean @ w1s
+            u0 = jnp.broadcast_to(vec(jnp.asarray(s0) @ w1s), (F, K) if fk else (K, F))
+
+            def body(carry, a):
+                u, total = carry
+                hd, r = rest(u + action_part(a))
+                u = lin(hd, m, c) + (u if wm.predict_delta else 0.0)
+                return (u, total + r), None
+
+            (u, total), _ = jax.lax.scan(body, (u0, zero), actions[:-1], unroll=self.unroll)
+            return total + rest(u + action_part(actions[-1]), with_dyn=False)[1]
+
+        s_init = jnp.broadcast_to(vec(jnp.asarray(s0)), (S, K) if fk else (K, S))
+
+        def body(carry, a):
+            s, total = carry
+            hd, r = rest(lin(s, w1s) + action_part(a))
+            s = lin(hd, wmean, bmean) + (s if wm.predict_delta else 0.0)
+            return (s, total + r), None
+
+        (s, total), _ = jax.lax.scan(body, (s_init, zero), actions[:-1], unroll=self.unroll)
+        return total + rest(lin(s, w1s) + action_part(actions[-1]), with_dyn=False)[1]
+
+    def __call__(self, s, a):
+        x = jnp.concatenate([s, a], axis=-1)
+        dh, (wm_, bm) = mlp_layers(self.wm.dyn_params, len(self.wm.dyn_hidden))
+        rh, (wr, br) = mlp_layers(self.wm.rew_params, len(self.wm.rew_hidden))
+        h = x
+        for w, b, g, be in dh:
+            h = ln_tanh(h @ w + b, g, be)
+        s_next = h @ wm_ + bm + (s if self.wm.predict_delta else 0.0)
+        h = x
+        for w, b, g, be in rh:
+            h = ln_tanh(h @ w + b, g, be)
+        return s_next, (h @ wr + br)[..., 0]
+
+    def use_fused(self) -> bool:
+        if self.fuse != "auto":
+            return self.fuse == "yes"
+        S, hL = self.wm.state_dim, self.wm.dyn_hidden[-1]
+        F = self.wm.dyn_hidden[0] + self.wm.rew_hidden[0]
+        return hL * F <= hL * S + S * F
+
+    def score(self, s0, actions):
+        """``s0 [S]``, ``actions [K, H, A]`` -> ``[K]`` sums of predicted rewards over the horizon."""
+        wm = self.wm
+        S = wm.state_dim
+        dh, (wmean, bmean) = mlp_layers(wm.dyn_params, len(wm.dyn_hidden))
+        rh, (wr, br) = mlp_layers(wm.rew_params, len(wm.rew_hidden))
+        d1 = wm.dyn_hidden[0]
+        # Shared first layer: one [S+A, d1+r1] matmul feeds both networks.
+        w1 = jnp.concatenate([dh[0][0], rh[0][0]], axis=1)
+        b1 = jnp.concatenate([dh[0][1], rh[0][1]])
+        w1s, w1a = w1[:S], w1[S:]
+        pre_a = jnp.einsum("kha,af->hkf", actions, w1a) + b1  # [H, K, F]
+        fused = self.use_fused()
+
+        def heads(pre):
+            hd = ln_tanh(pre[:, :d1], dh[0][2], dh[0][3])
+            for w, b, g, be in dh[1:]:
+                hd = ln_tanh(hd @ w + b, g, be)
+            hr = ln_tanh(pre[:, d1:], rh[0][2], rh[0][3])
+            for w, b, g, be in rh[1:]:
+                hr = ln_tanh(hr @ w + b, g, be)
+            return hd, (hr @ wr + br)[:, 0]
+
+        def reward_only(pre):
+            hr = ln_tanh(pre[:, d1:], rh[0][2], rh[0][3])
+            for w, b, g, be in rh[1:]:
+                hr = ln_tanh(hr @ w + b, g, be)
+            return (hr @ wr + br)[:, 0]
+
+        K = actions.shape[0]
+        if fused:
+            # Carry u = s @ W1s (the state's contribution to the first layers) instead of s:
+            # u' = hL @ (W_mean W1s) + b_mean W1s (+ u when predicting deltas).
+            m_fused = wmean @ w1s
+            c_fused = bmean @ w1s
+            u0 = jnp.broadcast_to(jnp.asarray(s0) @ w1s, (K, w1s.shape[1]))
+
+            def body(carry, pa):
+                u, total = carry
+                hd, r = heads(u + pa)
+                u = hd @ m_fused + c_fused + (u if wm.predict_delta else 0.0)
+                return (u, total + r), None
+
+            (u, total), _ = jax.lax.scan(body, (u0, jnp.zeros((K,), w1.dtype)), pre_a[:-1],
+                                         unroll=self.unroll)
+            return total + reward_only(u + pre_a[-1])
+
+        s_init = jnp.broadcast_to(jnp.asarray(s0), (K, S))
+
+        def body(carry, pa):
+            s, total = carry
+            hd, r = heads(s @ w1s + pa)
+            s = hd @ wmean + bmean + (s if wm.predict_delta else 0.0)
+            return (s, total + r), None
+
+        (s, total), _ = jax.lax.scan(body, (s_init, jnp.zeros((K,), w1.dtype)), pre_a[:-1], unroll=self.unroll)
+        return total + reward_only(s @ w1s + pre_a[-1])
+
+
+def default_rollout_layout(wm: WorldModel, backend: str) -> tuple[str, int]:
+    """``(layout, chunk)`` of the fastest measured rollout for ``wm`` on ``backend``.
+
+    From the quiet 2-core CPU runs of scripts/bench_cem.py (docs/performance.md): for the
+    simulation-size networks (hidden width >= 50) ``kf`` in blocks of 2500 candidates when
+    the mean head folds into the next first layer (|Z| = 50; blocks keep a block's
+    activations in cache over the horizon) and the generic ``vmap`` rollout otherwise
+    (|Z| = 8: 0.21 s against 0.25-0.29 s); ``fk`` in one block for the experiment-size ones.
+    On accelerators one ``kf`` block (a block loop only adds launches)."""
+    if backend != "cpu":
+        return "kf", 0
+    wide = max(tuple(wm.dyn_hidden) + tuple(wm.rew_hidden)) >= 50
+    if not wide:
+        return "fk", 0
+    return ("kf", 2500) if WorldModelFn(wm).use_fused() else ("generic", 0)
+
+
+def model_fn(wm: WorldModel, fuse: str = "auto", unroll: bool = True, tanh: str = "rational",
+             dtype: str = "float32", layout: str | None = None, chunk: int | None = None,
+             impl: str = "xla", block_k: int = 64, num_warps: int = 4) -> WorldModelFn:
+    """Pure ``(state [S], action [A]) -> (next_state [S], reward [])`` on predicted means, as a
+    pytree-callable with batched ``score`` / ``score_hak`` rollouts for :mod:`mqvae_jax.plan.cem`.
+    ``tanh`` / ``dtype`` select the tanh implementation and matmul operand dtype of
+    ``score_hak`` (``"bfloat16"`` halves operand traffic on GPUs; accumulation stays float32),
+    ``layout`` the hidden-state layout and ``chunk`` the candidate block size (``None`` for
+    either: chosen from the quiet 2-core CPU measurements in docs/performance.md -- on the
+    CPU ``kf`` in blocks of 2500 for the simulation-size networks (hidden width >= 50) and
+    ``fk`` in one block for the experiment-size ones; elsewhere ``kf`` in one block).
+    ``impl="pallas"`` rolls each block of ``block_k`` candidates out over the whole horizon in
+    one Pallas kernel (``num_warps`` Triton warps a block; ``tanh="approx"``, the GPU's
+    ``tanh.approx.f32``, only there; ``fuse="auto"`` then decides at padded widths)."""
+    if fuse not in ("auto", "yes", "no"):
+        raise ValueError(f"fuse: must be 'auto', 'yes' or 'no', got {fuse!r}")
+    if impl not in ("xla", "pallas"):
+        raise ValueError(f"impl: must be 'xla' or 'pallas', got {impl!r}")
+    if impl == "pallas":
+        check_pallas_options(block_k, num_warps, tanh)
+    elif tanh not in ("rational", "xla"):
+        raise ValueError(f"tanh: must be one of ('rational', 'xla') with impl='xla', got {tanh!r}")
+    if dtype not in ("float32", "bfloat16"):
+        raise ValueError(f"dtype: must be 'float32' or 'bfloat16', got {dtype!r}")
+    auto_layout, auto_chunk = default_rollout_layout(wm, jax.default_backend())
+    layout = auto_layout if layout is None else layout
+    if layout not in ("kf", "fk", "generic"):
+        raise ValueError(f"layout: must be 'kf', 'fk' or 'generic', got {layout!r}")
+    if chunk is None:
+        chunk = auto_chunk if layout == auto_layout else 0
+    if chunk < 0:
+        raise ValueError(f"chunk: must be >= 0, got {chunk}")
+    return WorldModelFn(wm, fuse=fuse, unroll=unroll, tanh=tanh, dtype=dtype, layout=layout, chunk=int(chunk),
+                        impl=impl, block_k=int(block_k), num_warps=int(num_warps))
+
+
+# --------------------------------------------------------------------------- prediction
+
+
+def open_loop(wm: WorldModel, s0, actions):
+    """H-step open-loop prediction with predicted means (Fig. exp_pred).
+
+    ``s0 [S]``, ``actions [H, A]`` -> ``(states [H+1, S]`` (``states[0] = s0``),
+    ``rewards [H]``), ``rewards[h]`` the predicted mean of ``r(s_h, a_h)``.
+    """
+    s0 = jnp.asarray(s0, jnp.float32)
+    actions = jnp.asarray(actions, jnp.float32)
+    if s0.shape != (wm.state_dim,) or actions.ndim != 2 or actions.shape[1] != wm.action_dim:
+        raise ValueError(f"open_loop: need s0 [{wm.state_dim}] and actions [H, {wm.action_dim}], "
+                         f"got {s0.shape}, {actions.shape}")
+    return _open_loop(wm, s0, actions)
+
+
+@jax.jit
+def _open_loop(wm, s0, actions):
+    step = WorldModelFn(wm)
+
+    def body(s, a):
+        s_next, r = step(s, a)
+        return s_next, (s_next, r)
+
+    _, (states, rewards) = jax.lax.scan(body, s0, actions)
+    return jnp.concatenate([s0[None], states], axis=0), rewards
