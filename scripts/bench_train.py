@@ -43,8 +43,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from bench_cem import best_time_s, roofline  # scripts/ is on sys.path when this runs as a script
-from mqvae_jax.vae import train
-from mqvae_jax.core.losses import preset
+from mqvae_jax import vae as train
+from mqvae_jax.experiment.presets import qvae_preset as preset
 from mqvae_jax.core.networks import COMPUTE_DTYPES, CONV_IMPLS
 
 PAPER = {"seeds": 25, "samples": 52365, "val": 971, "epochs": 100, "batch": 256}

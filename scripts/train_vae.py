@@ -7,7 +7,7 @@
 
 import sys
 
-from mqvae_jax.vae.train import cli_main
+from mqvae_jax.experiment.train_cli import cli_main
 
 if __name__ == "__main__":
     sys.exit(cli_main())

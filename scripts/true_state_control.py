@@ -52,9 +52,9 @@ def main(argv=None) -> int:
 
     from envs.stretch_reach.collect import COLLECT_ENV_OPTIONS, NOISE_STD, make_rollout
     from envs.stretch_reach.env import StretchReach
-    from mqvae_jax.plan.cem import CEMConfig
+    from mqvae_jax.experiment.presets import cem_config, world_config
     from mqvae_jax.plan.realtime import RealtimeCEM
-    from mqvae_jax.world import WorldModelConfig, model_fn, train_world_model
+    from mqvae_jax.world import model_fn, train_world_model
 
     rollout = make_rollout(StretchReach(**COLLECT_ENV_OPTIONS), NOISE_STD, args.explore_prob)
     train = gather(rollout, 2 * args.seed, args.tuples)
@@ -69,10 +69,10 @@ def main(argv=None) -> int:
                 "r": d["reward"].reshape(-1)}
 
     t0 = time.time()
-    cfg = WorldModelConfig.experiment(epochs=args.epochs, batch_size=args.batch, seed=args.seed)
+    cfg = world_config("stretch-reach", epochs=args.epochs, batch_size=args.batch, seed=args.seed)
     wm, hist = train_world_model(split(train), split(val), cfg, progress=False)
     train_s = time.time() - t0
-    planner = RealtimeCEM(model_fn(wm), CEMConfig.stretch_reach(init_std=0.5), budget_s=args.budget, key=args.seed)
+    planner = RealtimeCEM(model_fn(wm), cem_config("stretch-reach", init_std=0.5), budget_s=args.budget, key=args.seed)
     env = StretchReach()
     records = []
     for tz in (0.2, 0.3, 0.4):

@@ -5,19 +5,20 @@ import json
 import pytest
 
 from mqvae_jax.experiment import config as C
-from mqvae_jax.core.losses import PRESETS
+from mqvae_jax.experiment import presets as PR
+from mqvae_jax.experiment.presets import QVAE_TABLES as PRESETS
 
 
 @pytest.mark.parametrize("task", C.TASKS)
 @pytest.mark.parametrize("preset", C.PRESET_NAMES)
 def test_every_preset_of_every_task_validates(task, preset):
-    cfg = C.validate(C.make_config(task, preset))
+    cfg = C.validate(PR.make_config(task, preset))
     assert cfg.task == task and cfg.preset == preset
     assert cfg.label, "every preset says what it is in the report"
 
 
 def test_paper_preset_carries_the_paper_settings():
-    s = C.make_config("stretch-reach", "paper")
+    s = PR.make_config("stretch-reach", "paper")
     assert s.train.latent_dim == 30 and s.train.num_seeds == 25
     assert (s.train.batch_size, s.train.learning_rate) == (256, 1e-4)
     assert (s.world.dyn_hidden, s.world.rew_hidden) == ((10, 10), (10, 10))
@@ -27,7 +28,7 @@ def test_paper_preset_carries_the_paper_settings():
         (10000, 5, 20, 0.01, 0.4, 0.56)
     assert e.target_heights == (0.2, 0.3, 0.4) and e.trials >= 5 and e.max_steps == 20
     assert s.qvae_config("qvae") == PRESETS["stretch-reach"]["qvae"]
-    h = C.make_config("highway", "paper")
+    h = PR.make_config("highway", "paper")
     assert h.train.latent_dim == 50 and set(h.train.methods) == {"vae", "beta_vae", "qvae"}
     assert (h.world.dyn_hidden, h.world.rew_hidden) == ((50, 50), (20, 10))
     assert (h.evaluate.horizon, h.evaluate.max_iterations, h.evaluate.budget_s, h.evaluate.max_steps) == (10, 10, 0.1, 200)
@@ -36,7 +37,7 @@ def test_paper_preset_carries_the_paper_settings():
 
 
 def test_quick_preset_is_smaller_than_paper_and_labelled():
-    q, p = C.make_config("stretch-reach", "quick"), C.make_config("stretch-reach", "paper")
+    q, p = PR.make_config("stretch-reach", "quick"), PR.make_config("stretch-reach", "paper")
     assert q.train.num_seeds < p.train.num_seeds and q.train.epochs < p.train.epochs
     assert q.evaluate.trials < p.evaluate.trials
     assert "NOT" in q.label
@@ -47,7 +48,7 @@ def test_quick_preset_is_smaller_than_paper_and_labelled():
 
 
 def test_overrides_are_typed():
-    cfg = C.apply_overrides(C.make_config("stretch-reach", "tiny"), [
+    cfg = C.apply_overrides(PR.make_config("stretch-reach", "tiny"), [
         "train.epochs=5", "train.learning_rate=3e-4", "evaluate.target_heights=0.2,0.3",
         "evaluate.cpu_constrained=true", "world.dyn_hidden=[4, 4]", "collect.preset=quick",
         "methods.qvae.zeta=50,1"])
@@ -61,9 +62,9 @@ def test_overrides_are_typed():
 
 
 def test_overrides_do_not_change_the_input_config():
-    base = C.make_config("stretch-reach", "tiny")
+    base = PR.make_config("stretch-reach", "tiny")
     C.apply_overrides(base, ["train.epochs=9"])
-    assert base.train.epochs == C.make_config("stretch-reach", "tiny").train.epochs
+    assert base.train.epochs == PR.make_config("stretch-reach", "tiny").train.epochs
 
 
 @pytest.mark.parametrize("item, key", [
@@ -78,7 +79,7 @@ def test_overrides_do_not_change_the_input_config():
 ])
 def test_bad_override_names_the_key(item, key):
     with pytest.raises(C.ConfigError) as e:
-        C.apply_overrides(C.make_config("stretch-reach", "tiny"), [item])
+        C.apply_overrides(PR.make_config("stretch-reach", "tiny"), [item])
     assert e.value.key == key
     assert str(e.value).startswith(key)
 
@@ -101,7 +102,7 @@ def test_bad_override_names_the_key(item, key):
     ("task=cartpole", "task"),
 ])
 def test_invalid_value_fails_validation_naming_the_key(item, key):
-    cfg = C.apply_overrides(C.make_config("stretch-reach", "tiny"), [item])
+    cfg = C.apply_overrides(PR.make_config("stretch-reach", "tiny"), [item])
     with pytest.raises(C.ConfigError) as e:
         C.validate(cfg)
     assert e.value.key == key, str(e.value)
@@ -109,22 +110,22 @@ def test_invalid_value_fails_validation_naming_the_key(item, key):
 
 def test_qvae_config_breaking_the_sparsity_condition_fails_naming_the_key():
     # beta must be >= (1-q)/(1-q_1) zeta_1 = 50 for the stretch-reach q-VAE.
-    cfg = C.apply_overrides(C.make_config("stretch-reach", "tiny"), ["methods.qvae.beta=10"])
+    cfg = C.apply_overrides(PR.make_config("stretch-reach", "tiny"), ["methods.qvae.beta=10"])
     with pytest.raises(C.ConfigError) as e:
         C.validate(cfg)
     assert e.value.key == "methods.qvae.beta"
     assert "sparsity condition" in str(e.value)
-    cfg = C.apply_overrides(C.make_config("stretch-reach", "tiny"), ["methods.qvae.q_c=0.9,0.95"])
+    cfg = C.apply_overrides(PR.make_config("stretch-reach", "tiny"), ["methods.qvae.q_c=0.9,0.95"])
     with pytest.raises(C.ConfigError) as e:
         C.validate(cfg)
     assert e.value.key.startswith("methods.qvae")
     # A method that is not trained is not checked.
-    cfg = C.apply_overrides(C.make_config("stretch-reach", "tiny"), ["methods.vae.beta=-1"])
+    cfg = C.apply_overrides(PR.make_config("stretch-reach", "tiny"), ["methods.vae.beta=-1"])
     C.validate(cfg)
 
 
 def test_stage_hash_changes_only_for_the_stages_that_read_the_key():
-    base = C.make_config("stretch-reach", "tiny")
+    base = PR.make_config("stretch-reach", "tiny")
     h0 = {s: C.stage_hash(base, s) for s in C.STAGES}
     cases = {
         "world.epochs=7": {"train-world", "report"},
@@ -138,11 +139,11 @@ def test_stage_hash_changes_only_for_the_stages_that_read_the_key():
         cfg = C.apply_overrides(base, [item])
         got = {s for s in C.STAGES if C.stage_hash(cfg, s) != h0[s]}
         assert got == changed, item
-    assert C.stage_hash(C.make_config("stretch-reach", "tiny"), "train-vae") == h0["train-vae"]
+    assert C.stage_hash(PR.make_config("stretch-reach", "tiny"), "train-vae") == h0["train-vae"]
 
 
 def test_resolved_config_round_trips_through_json(tmp_path):
-    cfg = C.apply_overrides(C.make_config("highway", "quick"), ["train.epochs=3", "evaluate.episodes=2"])
+    cfg = C.apply_overrides(PR.make_config("highway", "quick"), ["train.epochs=3", "evaluate.episodes=2"])
     C.save_config(cfg, tmp_path / "config.json", task="highway", preset="quick", overrides=["train.epochs=3"])
     d = json.loads((tmp_path / "config.json").read_text())
     assert d["overrides"] == ["train.epochs=3"]
@@ -151,7 +152,7 @@ def test_resolved_config_round_trips_through_json(tmp_path):
 
 
 def test_from_dict_rejects_unknown_keys():
-    d = C.to_dict(C.make_config("stretch-reach", "tiny"))
+    d = C.to_dict(PR.make_config("stretch-reach", "tiny"))
     d["world"]["layers"] = 3
     with pytest.raises(C.ConfigError) as e:
         C.from_dict(d)
@@ -160,8 +161,8 @@ def test_from_dict_rejects_unknown_keys():
 
 def test_unknown_task_and_preset_are_named():
     with pytest.raises(C.ConfigError) as e:
-        C.make_config("cartpole", "quick")
+        PR.make_config("cartpole", "quick")
     assert e.value.key == "task"
     with pytest.raises(C.ConfigError) as e:
-        C.make_config("stretch-reach", "huge")
+        PR.make_config("stretch-reach", "huge")
     assert e.value.key == "preset"

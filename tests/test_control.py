@@ -13,7 +13,7 @@ import pytest
 pytest.importorskip("mujoco")
 
 from envs.stretch_reach.env import SUCCESS_REWARD, VELOCITY_WEIGHT, Y_RANGE, Z_RANGE, StretchReach  # noqa: E402
-from mqvae_jax.plan.cem import CEMConfig  # noqa: E402
+from mqvae_jax.experiment.presets import cem_config  # noqa: E402
 from mqvae_jax.plan.realtime import RealtimeCEM  # noqa: E402
 
 
@@ -74,7 +74,7 @@ def test_true_state_model_matches_the_env_step(env):
 @pytest.mark.parametrize("target_z", [0.2, 0.4])
 def test_realtime_cem_on_the_true_state_reaches_the_target_from_home(env, target_z):
     """Paper settings but K = 1,000 (CPU test): H = 5, 20 iterations, nu = 0.01, eta = 0.4."""
-    cfg = CEMConfig.stretch_reach(num_candidates=1000, init_std=0.5)
+    cfg = cem_config("stretch-reach", num_candidates=1000, init_std=0.5)
     planner = RealtimeCEM(true_state_model(env), cfg, budget_s=30.0, key=0)
     state = env.jit_reset_with_target(jax.random.PRNGKey(1), target_z)
     target = np.asarray(state.info["target"])

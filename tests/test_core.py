@@ -11,6 +11,7 @@ import numpy as np
 import optax
 import pytest
 
+from mqvae_jax.experiment import presets
 from mqvae_jax.core import data, distributions as D, latent, losses, networks, optim, tsallis as T
 
 jax.config.update("jax_enable_x64", False)
@@ -150,13 +151,13 @@ def test_gaussian_log_prob_sums_event_dims():
 
 # ---------------------------------------------------------------- config + loss
 def test_presets_satisfy_sparsity_condition_on_the_boundary():
-    for task, methods in losses.PRESETS.items():
+    for task, methods in presets.QVAE_TABLES.items():
         for name in methods:
-            cfg = losses.preset(task, name)
+            cfg = presets.qvae_preset(task, name)
             assert cfg.class_names == ("vec", "img")
-    hw = losses.preset("highway", "qvae")
+    hw = presets.qvae_preset("highway", "qvae")
     assert math.isclose(hw.min_beta(), 10.0, rel_tol=1e-9)
-    st = losses.preset("stretch-reach", "qvae")
+    st = presets.qvae_preset("stretch-reach", "qvae")
     assert math.isclose(st.min_beta(), 50.0, rel_tol=1e-9)
 
 
@@ -198,7 +199,7 @@ def test_mqvae_loss_equals_beta_vae_objective_at_q_one():
     log_pz = jnp.asarray(rng.normal(-40, 5, 8), jnp.float32)
     log_pz_x = jnp.asarray(rng.normal(-10, 5, 8), jnp.float32)
     for m in ("vae", "beta_vae"):
-        cfg = losses.preset("highway", m)
+        cfg = presets.qvae_preset("highway", m)
         got = losses.mqvae_loss(log_px, log_pz, log_pz_x, cfg)
         ref = losses.beta_vae_loss(log_px, log_pz, log_pz_x, cfg.zeta, cfg.beta, cfg.gamma)
         np.testing.assert_allclose(got, ref, rtol=1e-6)
@@ -222,7 +223,7 @@ def test_mqvae_loss_hand_computed_case():
 
 
 def test_mqvae_loss_finite_with_image_scale_likelihood():
-    cfg = losses.preset("highway", "qvae")
+    cfg = presets.qvae_preset("highway", "qvae")
     log_px = [jnp.array([2.0, -50.0]), jnp.array([-12000.0, 9000.0])]
     args = (jnp.array([-80.0, -30.0]), jnp.array([20.0, -5.0]))
     out = losses.mqvae_loss(log_px, *args, cfg)
@@ -233,7 +234,7 @@ def test_mqvae_loss_finite_with_image_scale_likelihood():
 
 def test_bracket_nonnegative_under_sparsity_condition():
     # eq. mqvae_anl1: zeta_1 ln_{q_1} p + beta/(1-q) >= 0 for any p when beta >= (1-q)/(1-q_1) zeta_1
-    cfg = losses.preset("stretch-reach", "qvae")
+    cfg = presets.qvae_preset("stretch-reach", "qvae")
     log_p = jnp.linspace(-1e5, 10.0, 1001)
     bracket = cfg.zeta[0] * T.log_q_from_log(log_p, cfg.q_c[0]) + cfg.beta / (1 - cfg.q)
     assert float(bracket.min()) >= -1e-3
@@ -380,7 +381,7 @@ def test_dataset_roundtrip_and_refusals(tmp_path):
 def test_vae_objective_short_training_reduces_loss():
     split = data.synthetic_dataset(64, vec_dim=2, seed=0)
     model = networks.VAE(latent_dim=8, vec_dim=2)
-    cfg = losses.preset("highway", "qvae")
+    cfg = presets.qvae_preset("highway", "qvae")
     k = jax.random.PRNGKey(0)
     params = model.init(k, jnp.zeros((1, 64, 64, 3)), jnp.zeros((1, 2)), k)
     opt = optim.tadam(3e-3)

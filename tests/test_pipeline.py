@@ -2,13 +2,13 @@
 config checks, and the whole pipeline end to end on tiny settings through the real stages."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from mqvae_jax.experiment import config as C
-from mqvae_jax.experiment import pipeline as P
+from mqvae_jax.experiment import presets as PR
+from mqvae_jax.experiment import layout as L, pipeline as P, stages as S
 
 
 # --------------------------------------------------------------------------- stub stages
@@ -36,7 +36,7 @@ def stubs(monkeypatch):
 
 
 def _cfg(*overrides):
-    return C.validate(C.apply_overrides(C.make_config("stretch-reach", "tiny"), list(overrides)))
+    return C.validate(C.apply_overrides(PR.make_config("stretch-reach", "tiny"), list(overrides)))
 
 
 def test_first_run_runs_every_stage_and_records_it(tmp_path, stubs):
@@ -157,14 +157,14 @@ def test_cli_rejects_a_bad_config_before_any_work(tmp_path, stubs, capsys, item,
 def test_window_starts_stay_inside_one_episode():
     split = {"episode": np.array([0, 0, 0, 1, 1, 1, 1, 2], np.int32),
              "step": np.array([0, 1, 2, 0, 1, 2, 3, 0], np.int32)}
-    assert P._window_starts(split, 2).tolist() == [0, 1, 3, 4, 5]
-    assert P._window_starts(split, 3).tolist() == [0, 3, 4]
+    assert S.window_starts(split, 2).tolist() == [0, 1, 3, 4, 5]
+    assert S.window_starts(split, 3).tolist() == [0, 3, 4]
 
 
 def test_normalize_record_fills_the_pipeline_vocabulary():
-    hw = P.normalize_record({"steps": 4, "reward": 2.0, "survived": False, "iterations": [3, 5]})
+    hw = S.normalize_record({"steps": 4, "reward": 2.0, "survived": False, "iterations": [3, 5]})
     assert (hw["total_reward"], hw["mean_reward"], hw["mean_iterations"], hw["success"]) == (2.0, 0.5, 4.0, False)
-    sr = P.normalize_record({"steps": 2, "rewards": [-0.5, -0.1], "success": True, "target_z": 0.2})
+    sr = S.normalize_record({"steps": 2, "rewards": [-0.5, -0.1], "success": True, "target_z": 0.2})
     assert sr["total_reward"] == pytest.approx(-0.6) and sr["success"] is True
 
 
@@ -185,7 +185,7 @@ def tiny_run(tmp_path_factory):
 
 @pytest.mark.slow
 def test_tiny_pipeline_produces_every_artifact_and_figure(tiny_run):
-    cfg = C.make_config("stretch-reach", "tiny")
+    cfg = PR.make_config("stretch-reach", "tiny")
     for s in C.STAGES:
         assert P.stage_status(tiny_run, cfg, s)[0] == "done", s
     from mqvae_jax.core.data import load_dataset
@@ -201,7 +201,7 @@ def test_tiny_pipeline_produces_every_artifact_and_figure(tiny_run):
         with np.load(tiny_run / "analyze" / m / "latents.npz") as f:
             assert f["test_z_mean"].shape == (splits["test"]["img"].shape[0], cfg.train.latent_dim)
     for m, k in cfg.combos():
-        s = json.loads((tiny_run / "train-world" / P.world_name(m, k) / "summary.json").read_text())
+        s = json.loads((tiny_run / "train-world" / L.world_name(m, k) / "summary.json").read_text())
         if k == "masked":
             mask = json.loads((tiny_run / "analyze" / m / "analysis.json").read_text())["mask"]
             assert s["state_dim"] == sum(mask)
@@ -210,10 +210,10 @@ def test_tiny_pipeline_produces_every_artifact_and_figure(tiny_run):
         # Every world-model seed is its own model and runs every trial.
         n_ws = cfg.world.num_seeds
         assert n_ws >= 2 and [w["seed_index"] for w in s["world_seeds"]] == list(range(n_ws))
-        folder = tiny_run / "train-world" / P.world_name(m, k)
-        with np.load(folder / "world_model.npz") as f0, np.load(P.world_seed_dir(folder, 1) / "world_model.npz") as f1:
+        folder = tiny_run / "train-world" / L.world_name(m, k)
+        with np.load(folder / "world_model.npz") as f0, np.load(L.world_seed_dir(folder, 1) / "world_model.npz") as f1:
             assert any(not np.array_equal(f0[key], f1[key]) for key in f0.files if f0[key].dtype.kind == "f")
-        ep = json.loads((tiny_run / "evaluate" / P.world_name(m, k) / "episodes.json").read_text())["records"]
+        ep = json.loads((tiny_run / "evaluate" / L.world_name(m, k) / "episodes.json").read_text())["records"]
         assert len(ep) == len(cfg.evaluate.target_heights) * cfg.evaluate.trials * n_ws
         assert sorted({r["world_seed"] for r in ep}) == list(range(n_ws))
         assert all(1 <= r["steps"] <= cfg.evaluate.max_steps and r["mean_iterations"] >= 1 for r in ep)
@@ -242,7 +242,7 @@ def test_tiny_pipeline_rerun_skips_and_forced_report_reruns(tiny_run):
     rec = json.loads((tiny_run / "report" / "stage.json").read_text())
     assert rec["finished"] > before["report"]
     # A changed world-model setting makes exactly train-world and what follows it stale.
-    cfg = C.apply_overrides(C.make_config("stretch-reach", "tiny"), ["world.epochs=1"])
+    cfg = C.apply_overrides(PR.make_config("stretch-reach", "tiny"), ["world.epochs=1"])
     status = {s: P.stage_status(tiny_run, cfg, s)[0] for s in C.STAGES}
     assert status == {"collect": "done", "train-vae": "done", "analyze": "done", "train-world": "stale",
                       "evaluate": "done", "report": "stale"}

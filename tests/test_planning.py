@@ -9,6 +9,7 @@ import pytest
 
 from mqvae_jax.plan import cem as P
 
+from mqvae_jax.experiment.presets import cem_config, world_config
 from mqvae_jax.plan.realtime import RealtimeCEM
 
 A_LQ = np.array([[1.0, 0.1], [0.0, 1.0]])
@@ -163,9 +164,9 @@ def test_latent_policy_plans_on_masked_encoder_mean():
         jax.random.PRNGKey(0))
     params = enc_params
     mask = np.array([True, False, True, False, False, True])
-    wm = W.init_world_model(3, 2, W.WorldModelConfig.experiment(), jax.random.PRNGKey(2), mask=mask)
-    cfg = P.CEMConfig.stretch_reach(num_candidates=64, max_iterations=2)
-    pol = LatentCEMPolicy(vae, params, mask, wm, cfg, budget_s=5.0, cpu_constrained=True)
+    wm = W.init_world_model(3, 2, world_config("stretch-reach"), jax.random.PRNGKey(2), mask=mask)
+    cfg = cem_config("stretch-reach", num_candidates=64, max_iterations=2)
+    pol = LatentCEMPolicy(vae, params, wm, cfg, budget_s=5.0, cpu_constrained=True)  # mask: the world model's
     s = pol.encode(img, vec)
     # Reference through the decoder-free path only; the policy must match its masked mean.
     full = jax.jit(lambda p, x, v: vae.apply(p, x, v, method=vae.encode)[0][0])(
@@ -173,8 +174,9 @@ def test_latent_policy_plans_on_masked_encoder_mean():
     np.testing.assert_allclose(s, full[mask], rtol=1e-5, atol=1e-6)
     a, info = pol(img, vec)
     assert a.shape == (2,) and info["iterations"] == 2 and "encode_s" in info
-    with pytest.raises(ValueError, match="mask"):
-        LatentCEMPolicy(vae, params, None, wm, cfg, budget_s=1.0)
+    unmasked_wrong_size = W.init_world_model(3, 2, world_config("stretch-reach"), jax.random.PRNGKey(2))
+    with pytest.raises(ValueError, match="state_dim"):
+        LatentCEMPolicy(vae, params, unmasked_wrong_size, cfg, budget_s=1.0)
 
 
 def test_pallas_selection_takes_top_ks_elite_set_and_refit():
@@ -210,8 +212,7 @@ SHARDED = """
 import json, jax, jax.numpy as jnp, numpy as np
 from mqvae_jax import world as W
 from mqvae_jax.plan import cem as P
-from mqvae_jax.plan.realtime import RealtimeCEM
-wm = W.init_world_model(6, 2, W.WorldModelConfig.experiment(), jax.random.PRNGKey(0))
+wm = W.init_world_model(6, 2, W.WorldModelConfig(dyn_hidden=(10, 10), rew_hidden=(10, 10)), jax.random.PRNGKey(0))
 m = W.model_fn(wm)
 cfg = P.CEMConfig(horizon=5, max_iterations=3, num_candidates=4000)
 s0 = np.random.default_rng(0).normal(size=6).astype(np.float32)

@@ -19,8 +19,9 @@ import numpy as np
 import pytest
 
 from mqvae_jax.core import data
-from mqvae_jax.vae import train
-from mqvae_jax.core.losses import preset
+from mqvae_jax import vae as train
+from mqvae_jax.experiment import figures, train_cli
+from mqvae_jax.experiment.presets import qvae_preset as preset
 
 QC = preset("highway", "qvae")
 TC = train.TrainConfig(epochs=3, batch_size=8, num_seeds=4, seed=7, latent_dim=4, checkpoint_every=1,
@@ -33,8 +34,8 @@ NAN_SEED = TC.seed + 1
 SUBPROCESS = textwrap.dedent("""
     import json, os, signal, sys
     import jax
-    from mqvae_jax.vae import train
-    from mqvae_jax.core.losses import preset
+    from mqvae_jax import vae as train
+    from mqvae_jax.experiment.presets import qvae_preset as preset
     ds, out_a, out_b, tc = sys.argv[1], sys.argv[2], sys.argv[3], json.loads(sys.argv[4])
     tc = train.TrainConfig.from_dict(tc)
     print(json.dumps({"device_count": jax.device_count()}), flush=True)
@@ -116,7 +117,7 @@ def test_divergence_guard_stops_only_the_poisoned_seed_and_median_uses_the_rest(
     assert all(summary["final_val_loss"][str(s)] == final[s] for s in live)
 
     # the diverged seed keeps its last finite parameters in the checkpoint
-    mngr = train._checkpoint_manager(out / "checkpoints", TC.keep_checkpoints)
+    mngr = train.checkpoint_manager(out / "checkpoints", TC.keep_checkpoints)
     assert mngr.all_steps() == [2, 3]  # keep_checkpoints = 2
     import orbax.checkpoint as ocp
 
@@ -268,18 +269,34 @@ def test_truncated_file_and_bad_configs_are_refused(dataset_dir, tmp_path):
     res = {"qvae": {}, "model": {}, "dataset": {k: 0 for k in ("n_train", "n_val", "train_fingerprint",
                                                                "val_fingerprint")}}
     old = {k: v for k, v in TC.to_dict().items() if k != "compute_dtype"}
-    fp = lambda t: train._run_fingerprint({**res, "train": t})  # noqa: E731
+    fp = lambda t: train.run_fingerprint({**res, "train": t})  # noqa: E731
     assert fp(TC.to_dict()) == fp(old) != fp(TC.replace(compute_dtype="bfloat16").to_dict())
-    qc, tc = train.apply_overrides(QC, TC, ["beta=20", "latent_dim=30", "q_c=0.99,0.999", "conv_impl=xla"])
+    qc, tc = train_cli.apply_overrides(QC, TC, ["beta=20", "latent_dim=30", "q_c=0.99,0.999", "conv_impl=xla"])
     assert qc.beta == 20.0 and tc.latent_dim == 30 and qc.q_c == (0.99, 0.999) and tc.conv_impl == "xla"
     with pytest.raises(ValueError, match="unknown key"):
-        train.apply_overrides(QC, TC, ["nope=1"])
+        train_cli.apply_overrides(QC, TC, ["nope=1"])
 
 
 def test_learning_curve_plot_and_cli_summary(reference, tmp_path):
     out, _ = reference
     png = tmp_path / "curves.png"
-    assert train.plot_main([str(out), str(out), "--out", str(png), "--labels", "q-VAE,copy"]) == 0
+    assert figures.plot_main([str(out), str(out), "--out", str(png), "--labels", "q-VAE,copy"]) == 0
     assert png.stat().st_size > 1000 and png.read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(train.TrainingError, match="no metric"):
-        train.plot_learning_curves([out], png, metrics=("nope",))
+        figures.plot_learning_curves([out], png, metrics=("nope",))
+
+
+def test_per_seed_loader_returns_the_median_model_for_the_median_seed(reference):
+    out, summary = reference
+    _, median = train.load_vae(out)
+    _, same = train.load_vae(out, seed=summary["median_seed"])
+    for a, b in zip(jax.tree.leaves(median), jax.tree.leaves(same)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    other = next(s for s in summary["seeds"] if s not in (summary["median_seed"], NAN_SEED))
+    _, p_other = train.load_vae(out, seed=other)
+    assert any(not np.array_equal(np.asarray(a), np.asarray(b))
+               for a, b in zip(jax.tree.leaves(median), jax.tree.leaves(p_other)))
+    with pytest.raises(train.CheckpointError, match="diverged"):
+        train.load_vae(out, seed=NAN_SEED)
+    with pytest.raises(train.CheckpointError, match="not a seed"):
+        train.load_vae(out, seed=10_000)

@@ -7,6 +7,7 @@ import pytest
 
 from mqvae_jax.plan import cem as planning
 from mqvae_jax import world as W
+from mqvae_jax.experiment.presets import world_config
 
 
 def _linear_system(n, s_dim=4, a_dim=2, seed=0, noise=0.05):
@@ -51,7 +52,7 @@ def test_masking_shrinks_model_inputs_and_outputs():
     masked = W.latent_transitions(z, z, rng.normal(size=(64, 2)), rng.normal(size=64), mask=mask)
     assert full["s"].shape == (64, 50) and masked["s"].shape == (64, 8)
     np.testing.assert_array_equal(masked["s"], z[:, mask])
-    cfg = W.WorldModelConfig.simulation()
+    cfg = world_config("highway")
     wm_full = W.init_world_model(50, 2, cfg, jax.random.PRNGKey(0))
     wm_mask = W.init_world_model(8, 2, cfg, jax.random.PRNGKey(0), mask=mask)
     pf, pm = W.param_count(wm_full), W.param_count(wm_mask)
@@ -113,7 +114,7 @@ def test_new_weights_do_not_recompile_the_planner():
 
 def test_save_load_roundtrip_and_clear_errors(tmp_path):
     mask = np.array([True, False, True, True, False])
-    wm = W.init_world_model(3, 2, W.WorldModelConfig.experiment(), jax.random.PRNGKey(0), mask=mask)
+    wm = W.init_world_model(3, 2, world_config("stretch-reach"), jax.random.PRNGKey(0), mask=mask)
     path = tmp_path / "wm.npz"
     W.save_world_model(path, wm)
     back = W.load_world_model(path)
@@ -144,4 +145,4 @@ def test_config_rejects_bad_values():
         W.WorldModelConfig(dyn_lr=0.0)
     with pytest.raises(ValueError, match="rew_hidden"):
         W.WorldModelConfig(rew_hidden=())
-    assert W.WorldModelConfig.experiment().dyn_hidden == (10, 10)
+    assert world_config("stretch-reach").dyn_hidden == (10, 10)

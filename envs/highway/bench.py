@@ -81,7 +81,7 @@ def bench_plan(candidates=(500,), iterations: int = 5, horizon: int = 10, vehicl
     model = K.make_model_fn(cfg)
     out = []
     for k in candidates:
-        c = P.CEMConfig.highway(num_candidates=int(k), horizon=horizon, max_iterations=iterations,
+        c = P.CEMConfig(num_candidates=int(k), horizon=horizon, max_iterations=iterations,
                                 elite_ratio=max(0.01, 10.0 / k), init_std=0.5)
         jax.block_until_ready(P.plan(c, model, s0, iterations=iterations))
         w, cpu = time.perf_counter(), time.process_time()

@@ -42,7 +42,7 @@ class ExpertPolicy:
         self.adapter = adapter
         # the paper's nu = 0.01 leaves too few elites at the expert's small K; keep >= 10
         elite_ratio = max(0.01, 10.0 / num_candidates) if elite_ratio is None else elite_ratio
-        self.cem = planning.CEMConfig.highway(
+        self.cem = planning.CEMConfig(
             num_candidates=int(num_candidates), horizon=int(horizon), max_iterations=int(iterations),
             elite_ratio=float(elite_ratio), smoothing=float(smoothing), init_std=float(init_std),
             action_low=-1.0, action_high=1.0, action_dim=2,

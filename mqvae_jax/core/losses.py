@@ -157,35 +157,6 @@ class QVAEConfig:
         return cls(**dict(d))
 
 
-# Paper presets. Table comp_highway / comp_stretch; class order (vector, image) as in the
-# appendix. In the q = 1 rows the table leaves gamma blank: the (beta-)VAE regulariser is
-# beta * KL = -beta (ln p(z) - ln p(z|x)), i.e. gamma = beta.
-PRESETS: dict[str, dict[str, QVAEConfig]] = {
-    "highway": {
-        "vae": QVAEConfig(q=1.0, q_c=(1.0, 1.0), zeta=(50.0, 1.0), beta=1.0, gamma=1.0),
-        "beta_vae": QVAEConfig(q=1.0, q_c=(1.0, 1.0), zeta=(50.0, 1.0), beta=0.3, gamma=0.3),
-        "qvae": QVAEConfig(q=0.99, q_c=(0.99, 0.999), zeta=(10.0, 1.0), beta=10.0, gamma=3.0),
-    },
-    "stretch-reach": {
-        # The paper ran no plain VAE on stretch-reach ("insufficient"); provided for sweeps.
-        "vae": QVAEConfig(q=1.0, q_c=(1.0, 1.0), zeta=(50.0, 1.0), beta=1.0, gamma=1.0),
-        "beta_vae": QVAEConfig(q=1.0, q_c=(1.0, 1.0), zeta=(50.0, 1.0), beta=0.3, gamma=0.3),
-        "qvae": QVAEConfig(q=0.95, q_c=(0.95, 0.999), zeta=(50.0, 1.0), beta=50.0, gamma=3.0),
-    },
-}
-# Methods the paper compares per task.
-PAPER_METHODS = {"highway": ("vae", "beta_vae", "qvae"), "stretch-reach": ("beta_vae", "qvae")}
-
-
-def preset(task: str, method: str) -> QVAEConfig:
-    """The paper's config for ``task`` in {highway, stretch-reach}, ``method`` in {vae, beta_vae, qvae}."""
-    if task not in PRESETS:
-        raise KeyError(f"task: unknown task {task!r}; expected one of {sorted(PRESETS)}")
-    if method not in PRESETS[task]:
-        raise KeyError(f"method: unknown method {method!r}; expected one of {sorted(PRESETS[task])}")
-    return PRESETS[task][method].validate()
-
-
 def mqvae_terms(
     log_px: Sequence[jax.Array],
     log_pz: jax.Array,
@@ -230,6 +201,34 @@ def beta_vae_loss(log_px, log_pz, log_pz_x, zeta, beta, gamma) -> jax.Array:
     return -(recon + beta * log_pz - gamma * log_pz_x)
 
 
+def vae_log_densities(params, img, vec, key, *, model, config: QVAEConfig):
+    """The inputs of eq. ``mqvae`` for one batch, and the VAE's outputs.
+
+    ``img`` in [0, 1] ``[B,H,W,C]``, ``vec`` ``[B,Dv]``; ``model`` a
+    :class:`mqvae_jax.core.networks.VAE`. Returns ``(out, log_like, log_pz, log_pz_x)``:
+    ``out`` the model's outputs (``z`` the reparameterised sample), ``log_like`` the per-class
+    ``log p(x_c|z)`` by class name, ``log_pz`` / ``log_pz_x`` the prior and encoder log-densities
+    at ``z``. Every caller of eq. ``mqvae`` (training, validation) assembles its inputs here.
+    """
+    from mqvae_jax.core.distributions import (
+        continuous_bernoulli_log_prob,
+        gaussian_log_prob,
+        standard_normal_log_prob,
+    )
+
+    out = model.apply(params, img, vec, key)
+    log_like = {
+        "img": continuous_bernoulli_log_prob(img, out["img_logits"], event_ndim=3),
+        "vec": gaussian_log_prob(vec, out["vec_mean"], out["vec_log_std"], event_ndim=1),
+    }
+    unknown = [c for c in config.class_names if c not in log_like]
+    if unknown:
+        raise ValueError(f"class_names: {unknown} are not observation classes of the VAE ({sorted(log_like)})")
+    log_pz = standard_normal_log_prob(out["z"])
+    log_pz_x = gaussian_log_prob(out["z"], out["z_mean"], out["z_log_std"])
+    return out, log_like, log_pz, log_pz_x
+
+
 def vae_objective(params, batch: Mapping[str, jax.Array], key: jax.Array, *, model, config: QVAEConfig):
     """Mean modified q-VAE loss over a batch, and per-term metrics.
 
@@ -244,24 +243,12 @@ def vae_objective(params, batch: Mapping[str, jax.Array], key: jax.Array, *, mod
       ``(loss, metrics)``; ``metrics`` holds batch means of the loss terms, the per-class
       negative log-likelihoods (``nll_vec``, ``nll_img``), and ``z_mean`` ``[B,|Z|]``.
     """
-    from mqvae_jax.core.distributions import (
-        continuous_bernoulli_log_prob,
-        gaussian_log_prob,
-        standard_normal_log_prob,
-    )
     from mqvae_jax.core.networks import image_to_unit
 
     img = image_to_unit(batch["img"])
     vec = jnp.asarray(batch["vec"], jnp.float32)
-    out = model.apply(params, img, vec, key)
-    log_like = {
-        "img": continuous_bernoulli_log_prob(img, out["img_logits"], event_ndim=3),
-        "vec": gaussian_log_prob(vec, out["vec_mean"], out["vec_log_std"], event_ndim=1),
-    }
-    log_px = [log_like[name] for name in config.class_names]
-    log_pz = standard_normal_log_prob(out["z"])
-    log_pz_x = gaussian_log_prob(out["z"], out["z_mean"], out["z_log_std"])
-    terms = mqvae_terms(log_px, log_pz, log_pz_x, config)
+    out, log_like, log_pz, log_pz_x = vae_log_densities(params, img, vec, key, model=model, config=config)
+    terms = mqvae_terms([log_like[name] for name in config.class_names], log_pz, log_pz_x, config)
     loss = jnp.mean(terms["loss"])
     metrics = {k: jnp.mean(v) for k, v in terms.items()}
     metrics["nll_img"] = -jnp.mean(log_like["img"])

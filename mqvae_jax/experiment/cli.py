@@ -24,8 +24,8 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "evaluate": ("mqvae_jax.experiment.pipeline", "evaluate_main", "closed-loop control with the real-time CEM"),
     "report": ("mqvae_jax.experiment.pipeline", "report_main", "report.md and figures"),
     # Low-level tools outside the pipeline's run folder.
-    "train": ("mqvae_jax.vae.train", "cli_main", "train one method on a dataset folder (no pipeline bookkeeping)"),
-    "plot": ("mqvae_jax.vae.train", "plot_main", "learning-curve PNGs from a training run's metrics.jsonl"),
+    "train": ("mqvae_jax.experiment.train_cli", "cli_main", "train one method on a dataset folder (no pipeline bookkeeping)"),
+    "plot": ("mqvae_jax.experiment.figures", "plot_main", "learning-curve PNGs from a training run's metrics.jsonl"),
 }
 
 

@@ -2,7 +2,7 @@
 
 A :class:`RunConfig` holds one dataclass per stage (``collect``, ``train``, ``analyze``,
 ``world``, ``evaluate``, ``report``) plus the q-VAE hyperparameters of every method
-(``methods.<method>``, Tables comp_highway / comp_stretch). :func:`make_config` builds the
+(``methods.<method>``, Tables comp_highway / comp_stretch). :func:`mqvae_jax.experiment.presets.make_config` builds the
 preset for a task (``tiny`` for tests, ``quick`` for a 2-core CPU in minutes, ``paper`` for
 the paper's settings); :func:`apply_overrides` applies ``--set a.b=value`` strings with type
 checking; :func:`validate` rejects a bad config before any work starts, naming the key.
@@ -17,10 +17,12 @@ written as comma lists (``evaluate.target_heights=0.2,0.3``) or JSON lists. An e
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import json
 import math
+import types
 import typing
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -212,113 +214,31 @@ class RunConfig:
         return [tuple(c.split(":", 1)) for c in self.evaluate.combos]
 
 
-# --------------------------------------------------------------------------- presets
+# --------------------------------------------------------------------------- seeds
+
+#: Every random stream of a run, by purpose, offset from the run's ``seed``: the one place seeds
+#: are derived (the offsets are the ones every earlier run used, so results stay reproducible).
+SEED_OFFSETS = {
+    "subsample": 0,  # the training subsample of train.max_train
+    "vae": 0,  # + 1000 * method index: the base seed of a method's train.num_seeds VAE seeds
+    "analyze": 7,  # which test tuples are reconstructed (Fig. sim_recon)
+    "world": 100,  # + combination index + 1000 * world-model seed index: world-model init and data order
+    "windows": 11,  # which test windows the H-step predictions show (Fig. exp_pred)
+    "evaluate": 500,  # targets / scenes of the closed-loop trials, the same for every policy
+}
 
 
-def _methods_from_paper(task: str) -> MethodsConfig:
-    from mqvae_jax.core.losses import PRESETS
-
-    def conv(c):
-        return MethodConfig(q=c.q, q_c=tuple(c.q_c), zeta=tuple(c.zeta), beta=c.beta, gamma=c.gamma)
-
-    return MethodsConfig(**{m: conv(PRESETS[task][m]) for m in METHODS})
-
-
-def paper_config(task: str) -> RunConfig:
-    """The paper's settings for ``task`` (Tables comp_*, net_*, learn, param_*).
-
-    Where the paper is silent (epochs, world-model epochs) the values are our choice and are
-    listed as such in docs/pipeline.md.
-    """
-    if task not in TASKS:
-        raise ConfigError("task", f"unknown task {task!r}; expected one of {list(TASKS)}")
-    if task == "stretch-reach":
-        return RunConfig(
-            task=task, preset="paper", label="paper settings (Tables comp_stretch, net_vae, net_world, learn, param_stretch)",
-            collect=CollectConfig(preset="paper", seed=0, explore_prob=0.3),
-            methods=_methods_from_paper(task),
-            train=TrainStageConfig(methods=("beta_vae", "qvae"), num_seeds=25, epochs=300, latent_dim=30),
-            analyze=AnalyzeConfig(),
-            # ~10k Adam steps (2,983 tuples: 5 batches of 512 per epoch); fewer left the reward
-            # model visibly unconverged in closed loop (docs/stretch_reach.md).
-            # Three world-model seeds per combination (ours): in the full run of session 2 two
-            # world models on the same latents reached 13/30 and 28/30 targets.
-            world=WorldStageConfig(maskings=("masked", "unmasked"), dyn_hidden=(10, 10), rew_hidden=(10, 10),
-                                   epochs=2000, horizon=5, num_seeds=3),
-            evaluate=EvalConfig(combos=("beta_vae:unmasked", "qvae:masked", "beta_vae:masked", "qvae:unmasked"),
-                                budget_s=0.56, num_candidates=10000, horizon=5, max_iterations=20,
-                                elite_ratio=0.01, smoothing=0.4, target_heights=(0.2, 0.3, 0.4), trials=10,
-                                max_steps=20),
-        )
-    return RunConfig(
-        task=task, preset="paper", label="paper settings (Tables comp_highway, net_vae, net_world, learn, param_highway)",
-        collect=CollectConfig(preset="paper", seed=0),
-        methods=_methods_from_paper(task),
-        train=TrainStageConfig(methods=("vae", "beta_vae", "qvae"), num_seeds=25, epochs=50, latent_dim=50),
-        analyze=AnalyzeConfig(),
-        world=WorldStageConfig(maskings=("masked", "unmasked"), dyn_hidden=(50, 50), rew_hidden=(20, 10),
-                               epochs=100, horizon=10),
-        evaluate=EvalConfig(combos=tuple(f"{m}:{k}" for m in ("vae", "beta_vae", "qvae") for k in MASKINGS),
-                            budget_s=0.1, num_candidates=10000, horizon=10, max_iterations=10,
-                            elite_ratio=0.01, smoothing=0.4, episodes=300, max_steps=200),
-    )
-
-
-def make_config(task: str, preset: str = "quick") -> RunConfig:
-    """The ``preset`` config for ``task``.
-
-    * ``paper``: the paper's settings (:func:`paper_config`).
-    * ``quick``: the README's main job, end to end on a 2-core CPU in about 10 minutes
-      (stretch-reach): few seeds, few epochs, a subsampled training set, one trial per
-      target height, the paper's CEM and real-time budget. The report labels every
-      deviation from the paper.
-    * ``tiny``: seconds-scale settings for tests and the walkthrough notebook.
-    """
-    if preset not in PRESET_NAMES:
-        raise ConfigError("preset", f"unknown preset {preset!r}; expected one of {list(PRESET_NAMES)}")
-    cfg = paper_config(task)
-    if preset == "paper":
-        return cfg
-    cfg.preset = preset
-    t, w, e = cfg.train, cfg.world, cfg.evaluate
-    if preset == "quick":
-        cfg.label = "quick: CPU-sized settings (few seeds, epochs and trials), NOT the paper's scale"
-        # ~1,100 t-Adam steps per seed on stretch-reach: a 10x learning rate makes them count
-        # (labelled in the report).
-        t.num_seeds, t.epochs, t.batch_size, t.learning_rate, t.checkpoint_every = 2, 12, 32, 1e-3, 4
-        e.trials, e.episodes = 2, 3
-        w.num_seeds = 1
-        if task == "stretch-reach":
-            # The paper's 2,983 tuples (6 s to collect on the CPU) and world-model training: with
-            # 600 tuples no quick policy reached a target, with these they do (docs/pipeline.md).
-            cfg.collect.preset = "paper"
-            e.combos = ("beta_vae:unmasked", "qvae:masked")
-        else:
-            cfg.collect.preset = "quick"
-            # 1,000 tuples are one batch of 512 per epoch: 5k Adam steps
-            w.epochs = 5000
-            t.methods = ("beta_vae", "qvae")
-            e.combos = tuple(f"{m}:{k}" for m in t.methods for k in MASKINGS)
-            e.max_steps = 50
-        return cfg
-    # tiny
-    cfg.label = "tiny: test-sized settings, numbers are meaningless"
-    cfg.collect.preset, cfg.collect.sizes = "quick", (64, 16, 24)
-    t.num_seeds, t.epochs, t.batch_size, t.max_train, t.checkpoint_every = 2, 1, 32, 0, 1
-    t.methods = ("beta_vae", "qvae")
-    t.latent_dim = 8
-    cfg.analyze.num_recon = 3
-    w.epochs, w.batch_size, w.num_pred, w.num_seeds = 3, 32, 2, 2
-    e.combos = ("beta_vae:unmasked", "qvae:masked")
-    e.num_candidates, e.max_iterations, e.trials, e.episodes = 64, 2, 1, 1
-    e.horizon = min(e.horizon, 3)
-    e.budget_s = 5.0  # generous: tests must not depend on the machine's speed
-    e.target_heights = (0.2, 0.4)
-    e.max_steps = 3
-    e.elite_ratio = 0.1
-    w.horizon = 2
-    cfg.report.dpi = 60
-    return cfg
+def run_seed(cfg: "RunConfig", purpose: str, *, method_index: int = 0, combo_index: int = 0,
+             world_seed: int = 0) -> int:
+    """The integer seed of ``purpose`` (a key of :data:`SEED_OFFSETS`) in run ``cfg``."""
+    if purpose not in SEED_OFFSETS:
+        raise KeyError(f"purpose: unknown seed purpose {purpose!r}; expected one of {sorted(SEED_OFFSETS)}")
+    base = cfg.seed + SEED_OFFSETS[purpose]
+    if purpose == "vae":
+        return base + 1000 * method_index
+    if purpose == "world":
+        return base + combo_index + 1000 * world_seed
+    return base
 
 
 # --------------------------------------------------------------------------- dict round trip
@@ -336,6 +256,11 @@ def _type_hints(cls) -> dict:
 def _coerce(key: str, value: Any, tp) -> Any:
     """Convert ``value`` (a Python value or an override string) to ``tp``; ConfigError if not."""
     origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType) and type(None) in typing.get_args(tp):
+        if value is None or (isinstance(value, str) and value.strip().lower() in ("none", "null")):
+            return None
+        (inner,) = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _coerce(key, value, inner)
     if origin is tuple:
         (elem,) = {a for a in typing.get_args(tp) if a is not Ellipsis}
         if isinstance(value, str):
@@ -346,7 +271,7 @@ def _coerce(key: str, value: Any, tp) -> Any:
                 except json.JSONDecodeError as e:
                     raise ConfigError(key, f"invalid JSON list {value!r} ({e})") from None
             else:
-                value = [] if s == "" else [v.strip() for v in s.split(",")]
+                value = [] if s == "" else [v.strip() for v in s.strip("()").split(",") if v.strip()]
         if not isinstance(value, (list, tuple)):
             raise ConfigError(key, f"expected a list of {elem.__name__}, got {value!r}")
         return tuple(_coerce(f"{key}[{i}]", v, elem) for i, v in enumerate(value))
@@ -427,36 +352,40 @@ def save_config(cfg: RunConfig, path, **extra) -> None:
 # --------------------------------------------------------------------------- overrides
 
 
-def apply_overrides(cfg: RunConfig, overrides: Sequence[str]) -> RunConfig:
-    """Apply ``a.b=value`` strings in order; returns a new config (``cfg`` is not changed).
+def apply_overrides(cfg, overrides: Sequence[str], prefix: str = ""):
+    """Apply ``a.b=value`` strings in order to a tree of config dataclasses (a :class:`RunConfig`,
+    or a frozen one such as :class:`~mqvae_jax.core.losses.QVAEConfig`); returns a new tree, ``cfg``
+    is not changed. The one ``--set`` parser of the project: ``mqvae run`` and ``mqvae train``
+    both use it.
 
     Unknown keys, sections assigned a value and values of the wrong type raise
-    :class:`ConfigError` naming the key.
+    :class:`ConfigError` naming the key (``prefix`` is prepended to it in messages).
     """
-    cfg = copy_config(cfg)
+    cfg = copy.deepcopy(cfg)  # sections the overrides do not touch must not be shared with the input
     for item in overrides:
         if "=" not in item:
             raise ConfigError(item, "override must look like section.key=value")
         key, value = item.split("=", 1)
-        key = key.strip()
-        parts = key.split(".")
-        obj = cfg
-        for i, p in enumerate(parts):
-            names = {f.name for f in dataclasses.fields(obj)}
-            here = ".".join(parts[: i + 1])
-            if p not in names:
-                raise ConfigError(here, f"unknown key; expected one of {sorted(names)}")
-            tp = _type_hints(type(obj))[p]
-            if i == len(parts) - 1:
-                if dataclasses.is_dataclass(tp):
-                    sub = sorted(f.name for f in dataclasses.fields(tp))
-                    raise ConfigError(here, f"is a section; set one of its keys {sub}")
-                setattr(obj, p, _coerce(here, value, tp))
-            else:
-                if not dataclasses.is_dataclass(tp):
-                    raise ConfigError(here, f"is a value, not a section (cannot set {key})")
-                obj = getattr(obj, p)
+        cfg = _set_path(cfg, key.strip().split("."), value, prefix)
     return cfg
+
+
+def _set_path(obj, parts: Sequence[str], value: str, prefix: str, done: Sequence[str] = ()):
+    """``obj`` with the field at ``parts`` set to ``value`` (coerced to the field's type), rebuilt
+    with :func:`dataclasses.replace` so frozen dataclasses work too."""
+    p, here = parts[0], prefix + ".".join([*done, parts[0]])
+    names = {f.name for f in dataclasses.fields(obj)}
+    if p not in names:
+        raise ConfigError(here, f"unknown key; expected one of {sorted(names)}")
+    tp = _type_hints(type(obj))[p]
+    if len(parts) == 1:
+        if dataclasses.is_dataclass(tp):
+            sub = sorted(f.name for f in dataclasses.fields(tp))
+            raise ConfigError(here, f"is a section; set one of its keys {sub}")
+        return dataclasses.replace(obj, **{p: _coerce(here, value, tp)})
+    if not dataclasses.is_dataclass(tp):
+        raise ConfigError(here, f"is a value, not a section (cannot set {'.'.join(parts)})")
+    return dataclasses.replace(obj, **{p: _set_path(getattr(obj, p), parts[1:], value, prefix, [*done, p])})
 
 
 def copy_config(cfg: RunConfig) -> RunConfig:
@@ -623,8 +552,3 @@ def diff_from(cfg: RunConfig, reference: RunConfig) -> list[tuple[str, Any, Any]
 
     walk(to_dict(cfg), to_dict(reference), "")
     return out
-
-
-def config_from_args(task: str, preset: str, overrides: Sequence[str] = ()) -> RunConfig:
-    """Preset + overrides, validated (what the CLI does)."""
-    return validate(apply_overrides(make_config(task, preset), overrides))

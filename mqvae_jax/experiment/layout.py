@@ -11,7 +11,28 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
+from mqvae_jax.core.data import atomic_write_text
+
 STAGE_FILE = "stage.json"
+
+
+def write_json(path: Path, obj) -> None:
+    """Atomically write ``obj`` as sorted, indented JSON (numpy values and paths allowed)."""
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=json_default))
+
+
+def json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o)}")
 
 
 def read_json(path) -> dict:

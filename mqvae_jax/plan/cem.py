@@ -82,16 +82,6 @@ class CEMConfig:
             vec("init_std", self.init_std)
         self.validate()
 
-    @classmethod
-    def highway(cls, **kw) -> "CEMConfig":
-        """Table param_highway: H = 10, K = 10,000, 10 iterations, nu = 0.01, eta = 0.4."""
-        return cls(**{"horizon": 10, "max_iterations": 10, **kw})
-
-    @classmethod
-    def stretch_reach(cls, **kw) -> "CEMConfig":
-        """Table param_stretch: H = 5, K = 10,000, 20 iterations, nu = 0.01, eta = 0.4."""
-        return cls(**{"horizon": 5, "max_iterations": 20, **kw})
-
     @property
     def num_elites(self) -> int:
         return max(1, math.ceil(self.elite_ratio * self.num_candidates - 1e-9))

@@ -18,8 +18,8 @@ from mqvae_jax.world import WorldModel, default_rollout_layout, model_fn
 class LatentCEMPolicy:
     """``policy(img_uint8 [64,64,3], vec [Dv]) -> (action np [A], info)``.
 
-    The state is the encoder mean ``E_{p(z|x)}[z]`` restricted to ``mask`` (or all ``|Z|``
-    dims with ``mask=None``), as the world model was trained. Planning is
+    The state is the encoder mean ``E_{p(z|x)}[z]`` restricted to the world model's own mask
+    (``wm.mask``; all ``|Z|`` dims when it has none), exactly as the world model was trained. Planning is
     :class:`~mqvae_jax.plan.realtime.RealtimeCEM` within ``budget_s``; encoding is not part of that
     budget (the paper's 0.56 s for stretch-reach is what is left after encoding), and is
     reported as ``info["encode_s"]``.
@@ -28,20 +28,20 @@ class LatentCEMPolicy:
     accelerator is present (the paper's setting: the controller's computer, not a GPU).
     """
 
-    def __init__(self, vae_model, vae_params, mask, wm: WorldModel, cem_config: CEMConfig, budget_s: float,
+    def __init__(self, vae_model, vae_params, wm: WorldModel, cem_config: CEMConfig, budget_s: float,
                  cpu_constrained: bool = False, key=0, fuse: str = "auto"):
         if cem_config.action_dim != wm.action_dim:
             raise ValueError(f"cem_config.action_dim: {cem_config.action_dim} != world model's {wm.action_dim}")
-        if mask is not None:
-            m = np.asarray(mask, bool).reshape(-1)
-            if int(m.sum()) != wm.state_dim:
-                raise ValueError(f"mask: keeps {int(m.sum())} dims but the world model's state has {wm.state_dim}")
-            if wm.mask is not None and tuple(m.tolist()) != tuple(wm.mask):
-                raise ValueError("mask: differs from the mask the world model was trained with")
+        # The world model owns the mask it was trained with: the policy's state is exactly its input.
+        latent_dim = int(vae_model.latent_dim)
+        if wm.mask is not None:
+            m = np.asarray(wm.mask, bool).reshape(-1)
+            if m.shape[0] != latent_dim:
+                raise ValueError(f"wm.mask: covers {m.shape[0]} dims but the VAE's latent has {latent_dim}")
             self._idx = mask_indices(m)
         else:
-            if wm.mask is not None:
-                raise ValueError("mask: None, but the world model was trained on a masked state (pass its mask)")
+            if wm.state_dim != latent_dim:
+                raise ValueError(f"wm.state_dim: {wm.state_dim} != the VAE's latent size {latent_dim} (unmasked)")
             self._idx = None
         self.device = jax.devices("cpu")[0] if cpu_constrained else None
         put = (lambda x: jax.device_put(x, self.device)) if self.device is not None else (lambda x: x)

@@ -1,1 +1,15 @@
-"""Training the VAE family: many seeds in one jitted, vmapped program, checkpoints, loading."""
+"""Training the VAE family: many seeds in one jitted, vmapped program (``engine``), its
+configuration (``config``), checkpoints (``checkpoints``), the run driver (``train``) and using
+a trained model (``io``). The public names are re-exported here:
+``from mqvae_jax import vae; vae.train_vae(...); vae.load_vae(run_dir)``."""
+
+from mqvae_jax.vae.checkpoints import checkpoint_manager, run_fingerprint  # noqa: F401
+from mqvae_jax.vae.config import (  # noqa: F401
+    GUARD_TERMS, TRAIN_METRICS, VAL_METRICS, CheckpointError, TrainConfig, TrainingError, default_label,
+)
+from mqvae_jax.vae.engine import (  # noqa: F401
+    Programs, TrainState, build_programs, init_params, init_state, make_model, make_optimizer, seed_inputs,
+    select_devices, train_step,
+)
+from mqvae_jax.vae.io import encode_dataset, load_vae, reconstruct  # noqa: F401
+from mqvae_jax.vae.train import read_metrics, train_vae  # noqa: F401

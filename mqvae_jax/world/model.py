@@ -70,16 +70,6 @@ class WorldModelConfig:
         object.__setattr__(self, "rew_hidden", tuple(int(u) for u in self.rew_hidden))
         self.validate()
 
-    @classmethod
-    def simulation(cls, **kw) -> "WorldModelConfig":
-        """highway-env: dynamics (50, 50), reward (20, 10)."""
-        return cls(dyn_hidden=(50, 50), rew_hidden=(20, 10), **kw)
-
-    @classmethod
-    def experiment(cls, **kw) -> "WorldModelConfig":
-        """stretch-reach: dynamics (10, 10), reward (10, 10)."""
-        return cls(dyn_hidden=(10, 10), rew_hidden=(10, 10), **kw)
-
     def validate(self) -> "WorldModelConfig":
         for name in ("dyn_hidden", "rew_hidden"):
             h = getattr(self, name)

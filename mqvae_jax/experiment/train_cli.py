@@ -1,0 +1,68 @@
+"""``mqvae train``: train one method's seeds on a dataset folder, outside a pipeline run folder."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from typing import Sequence
+
+from mqvae_jax.core.losses import QVAEConfig
+from mqvae_jax.experiment.config import ConfigError
+from mqvae_jax.experiment.config import apply_overrides as apply_overrides_tree
+from mqvae_jax.experiment.presets import TASK_LATENT_DIM, qvae_preset
+from mqvae_jax.vae.config import TrainConfig
+from mqvae_jax.vae.train import train_vae
+
+
+def apply_overrides(qc: QVAEConfig, tc: TrainConfig, sets: Sequence[str]) -> tuple[QVAEConfig, TrainConfig]:
+    """Apply ``key=value`` overrides to the QVAEConfig or TrainConfig field of that name, with the
+    project's one override parser (:func:`mqvae_jax.experiment.config.apply_overrides`)."""
+    qf = {f.name for f in dataclasses.fields(QVAEConfig)}
+    tf = {f.name for f in dataclasses.fields(TrainConfig)}
+    for s in sets:
+        k = s.split("=", 1)[0].strip()
+        if k in qf:
+            qc = apply_overrides_tree(qc, [s])
+        elif k in tf:
+            tc = apply_overrides_tree(tc, [s])
+        else:
+            raise ConfigError(k, f"unknown key; QVAEConfig: {sorted(qf)}; TrainConfig: {sorted(tf)}")
+    return qc, tc
+
+
+def cli_main(argv=None) -> int:
+    """``mqvae train --data DIR --out DIR --task T --method M --seeds N --epochs E [--set k=v ...]``."""
+    p = argparse.ArgumentParser(
+        prog="mqvae train",
+        description="Train VAE / beta-VAE / q-VAE over many seeds in one compiled program; keep the median model.",
+    )
+    p.add_argument("--data", required=True, help="dataset folder (train/val/test .npz + meta.json)")
+    p.add_argument("--out", required=True, help="run folder (resumed if it holds the same run)")
+    p.add_argument("--task", required=True, choices=["highway", "stretch-reach"])
+    p.add_argument("--method", required=True, choices=["vae", "beta_vae", "qvae"])
+    p.add_argument("--seeds", type=int, default=25, help="number of seeds (default 25, as the paper)")
+    p.add_argument("--epochs", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0, help="base seed")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a QVAEConfig or TrainConfig field, e.g. --set beta=5 --set latent_dim=30")
+    p.add_argument("--no-resume", action="store_true", help="start over, replacing an existing run in --out")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    qc = qvae_preset(a.task, a.method)
+    tc = TrainConfig(epochs=a.epochs, num_seeds=a.seeds, seed=a.seed, latent_dim=TASK_LATENT_DIM[a.task])
+    try:
+        qc, tc = apply_overrides(qc, tc, a.set)
+    except ConfigError as e:
+        p.error(str(e))
+    label = {"vae": "VAE", "beta_vae": "beta-VAE", "qvae": "q-VAE"}[a.method]
+    summary = train_vae(a.data, a.out, qc, tc, resume=not a.no_resume, progress=not a.no_progress, label=label)
+    brief = {k: summary[k] for k in ("median_seed", "diverged", "images_per_s", "train_wall_s")}
+    print(json.dumps(brief, indent=2))
+    return 0 if summary["median_seed"] is not None else 3
+
+
+if __name__ == "__main__":
+    sys.exit(cli_main())
+
