@@ -119,6 +119,11 @@ def test_qvae_config_breaking_the_sparsity_condition_fails_naming_the_key():
     with pytest.raises(C.ConfigError) as e:
         C.validate(cfg)
     assert e.value.key.startswith("methods.qvae")
+    # One q_c for two observation classes: q_c is the key to change, not zeta.
+    cfg = C.apply_overrides(PR.make_config("stretch-reach", "tiny"), ["methods.qvae.q_c=0.95"])
+    with pytest.raises(C.ConfigError) as e:
+        C.validate(cfg)
+    assert e.value.key == "methods.qvae.q_c" and "one entry per observation class" in str(e.value)
     # A method that is not trained is not checked.
     cfg = C.apply_overrides(PR.make_config("stretch-reach", "tiny"), ["methods.vae.beta=-1"])
     C.validate(cfg)

@@ -169,7 +169,7 @@ def test_sparsity_condition_violation_names_rule_and_min_beta():
     bad2 = losses.QVAEConfig(q=0.99, q_c=(0.99, 0.999), zeta=(10.0, 5.0), beta=100.0, gamma=3.0)
     with pytest.raises(losses.SparsityConditionError, match=r"zeta_1 = 10 < \(1-q\)/\(1-q_2\) zeta_2 = 50"):
         bad2.validate()
-    assert isinstance(losses.SparsityConditionError("x"), ValueError)
+    assert isinstance(losses.SparsityConditionError("beta", "x"), ValueError)
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
         bad.replace(allow_unsafe=True).validate()
@@ -185,12 +185,24 @@ def test_sparsity_condition_violation_names_rule_and_min_beta():
         (dict(q=0.9, q_c=(0.95, 1.2), zeta=(1, 1), beta=1, gamma=1), r"q_2=1.2"),
         (dict(q=1.0, q_c=(1.0, 1.0), zeta=(1, 0), beta=1, gamma=1), r"zeta_2 must be finite and > 0"),
         (dict(q=1.0, q_c=(1.0, 1.0), zeta=(1, 1), beta=-1, gamma=1), r"beta: must be > 0"),
-        (dict(q=1.0, q_c=(1.0, 1.0), zeta=(1,), beta=1, gamma=1), r"zeta: needs one entry per class"),
+        (dict(q=1.0, q_c=(1.0, 1.0), zeta=(1,), beta=1, gamma=1), r"zeta: needs one entry per observation class"),
+        (dict(q=0.95, q_c=(0.95,), zeta=(50, 1), beta=50, gamma=3), r"q_c: needs one entry per observation class \(2: vec, img\), got 1"),
     ],
 )
 def test_config_validation_rules(kwargs, match):
-    with pytest.raises(losses.SparsityConditionError, match=match):
+    with pytest.raises(losses.SparsityConditionError, match=match) as err:
         losses.QVAEConfig(**kwargs).validate()
+    assert str(err.value).startswith(err.value.field + ": ")  # the field to change comes first, as an attribute
+
+
+def test_sparsity_condition_error_names_the_field_to_change():
+    base = dict(q=0.95, q_c=(0.95, 0.999), gamma=3.0)
+    with pytest.raises(losses.SparsityConditionError) as err:
+        losses.QVAEConfig(**base, zeta=(50.0, 1.0), beta=10.0).validate()  # beta below its bound
+    assert err.value.field == "beta"
+    with pytest.raises(losses.SparsityConditionError) as err:
+        losses.QVAEConfig(**base, zeta=(50.0, 100.0), beta=50.0).validate()  # the per-class chain breaks
+    assert err.value.field == "zeta"
 
 
 def test_mqvae_loss_equals_beta_vae_objective_at_q_one():

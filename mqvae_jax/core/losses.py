@@ -26,7 +26,15 @@ from mqvae_jax.core.tsallis import log_q_from_log
 
 
 class SparsityConditionError(ValueError):
-    """A :class:`QVAEConfig` breaks the ordering or the sparsity condition (eq. ``condition``)."""
+    """A :class:`QVAEConfig` breaks the ordering or the sparsity condition (eq. ``condition``).
+
+    ``field`` names the config field to change (``q``, ``q_c``, ``zeta``, ``beta``, ...); the
+    message starts with it.
+    """
+
+    def __init__(self, field: str, message: str):
+        self.field = field
+        super().__init__(f"{field}: {message}")
 
 
 class UnsafeConfigWarning(UserWarning):
@@ -86,38 +94,38 @@ class QVAEConfig:
         ``q < 1``, ``beta >= (1-q)/(1-q_1) zeta_1 >= ... >= (1-q)/(1-q_C) zeta_C``
         (eq. ``condition``). Returns ``self`` so it can be chained.
         """
-        C = self.num_classes
+        C = len(self.class_names)  # the observation classes; q_c and zeta need one entry each
         if C == 0:
-            raise SparsityConditionError("q_c: at least one observation class is required")
+            raise SparsityConditionError("class_names", "at least one observation class is required")
+        if len(self.q_c) != C:
+            raise SparsityConditionError(
+                "q_c", f"needs one entry per observation class ({C}: {', '.join(self.class_names)}), got {len(self.q_c)}"
+            )
         if len(self.zeta) != C:
             raise SparsityConditionError(
-                f"zeta: needs one entry per class ({C} from q_c), got {len(self.zeta)}"
-            )
-        if len(self.class_names) != C:
-            raise SparsityConditionError(
-                f"class_names: needs one entry per class ({C}), got {len(self.class_names)}"
+                "zeta", f"needs one entry per observation class ({C}: {', '.join(self.class_names)}), got {len(self.zeta)}"
             )
         for name, v in (("q", self.q), ("beta", self.beta), ("gamma", self.gamma)):
             if not math.isfinite(v):
-                raise SparsityConditionError(f"{name}: must be finite, got {v}")
+                raise SparsityConditionError(name, f"must be finite, got {v}")
         if not 0.0 < self.q <= 1.0:
-            raise SparsityConditionError(f"q: must satisfy 0 < q <= 1, got q={self.q}")
+            raise SparsityConditionError("q", f"must satisfy 0 < q <= 1, got q={self.q}")
         chain = (self.q,) + self.q_c
         labels = ("q",) + tuple(f"q_{c + 1}" for c in range(C))
         for i in range(C):
             if not chain[i] <= chain[i + 1]:
                 raise SparsityConditionError(
-                    f"q_c: must satisfy q <= q_1 <= ... <= q_C; broken: {labels[i]}={chain[i]} "
+                    "q_c" if i > 0 else "q", f"must satisfy q <= q_1 <= ... <= q_C; broken: {labels[i]}={chain[i]} "
                     f"> {labels[i + 1]}={chain[i + 1]}"
                 )
         if self.q_c[-1] > 1.0:
-            raise SparsityConditionError(f"q_c: q_{C}={self.q_c[-1]} exceeds 1")
+            raise SparsityConditionError("q_c", f"q_{C}={self.q_c[-1]} exceeds 1")
         for c, z in enumerate(self.zeta):
             if not (z > 0.0 and math.isfinite(z)):
-                raise SparsityConditionError(f"zeta: zeta_{c + 1} must be finite and > 0, got {z}")
+                raise SparsityConditionError("zeta", f"zeta_{c + 1} must be finite and > 0, got {z}")
         for name, v in (("beta", self.beta), ("gamma", self.gamma)):
             if not v > 0.0:
-                raise SparsityConditionError(f"{name}: must be > 0, got {v}")
+                raise SparsityConditionError(name, f"must be > 0, got {v}")
         if self.q < 1.0:
             self._check_sparsity_condition()
         return self
@@ -144,7 +152,8 @@ class QVAEConfig:
                 if self.allow_unsafe:
                     warnings.warn(msg + " -- allowed by allow_unsafe=True", UnsafeConfigWarning, stacklevel=3)
                     return
-                raise SparsityConditionError(msg)
+                # the first link is beta's own bound; a later one is the per-class chain (zeta, q_c)
+                raise SparsityConditionError("beta" if i == 0 else "zeta", msg)
 
     def replace(self, **changes) -> "QVAEConfig":
         return dataclasses.replace(self, **changes)

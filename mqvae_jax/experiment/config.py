@@ -402,23 +402,31 @@ def _require(cond: bool, key: str, message: str):
 
 def validate(cfg: RunConfig) -> RunConfig:
     """Check every rule; raise :class:`ConfigError` naming the first bad key. Returns ``cfg``."""
-    from mqvae_jax.core.losses import SparsityConditionError
-
     _require(cfg.task in TASKS, "task", f"unknown task {cfg.task!r}; expected one of {list(TASKS)}")
     _require(cfg.preset in PRESET_NAMES, "preset", f"unknown preset {cfg.preset!r}; expected one of {list(PRESET_NAMES)}")
     _require(cfg.seed >= 0, "seed", f"must be >= 0, got {cfg.seed}")
-    _require(cfg.collect.seed >= 0, "collect.seed", f"must be >= 0, got {cfg.collect.seed}")
-    _require(0.0 <= cfg.collect.explore_prob <= 1.0, "collect.explore_prob",
-             f"must be in [0, 1], got {cfg.collect.explore_prob}")
-    _require(cfg.task == "stretch-reach" or cfg.collect.explore_prob == 0.0, "collect.explore_prob",
-             "applies to stretch-reach only (highway's expert adds N(0, I) action noise); must be 0")
-    _require(cfg.collect.preset in ("quick", "paper"), "collect.preset",
-             f"must be quick or paper (the environments' collection presets), got {cfg.collect.preset!r}")
-    if cfg.collect.sizes:
-        _require(len(cfg.collect.sizes) == 3 and all(n >= 1 for n in cfg.collect.sizes), "collect.sizes",
-                 f"needs three positive counts (train, val, test) or [] for the preset's, got {list(cfg.collect.sizes)}")
-        _require(cfg.collect.sizes[1] >= 2, "collect.sizes", "the validation split needs >= 2 tuples")
+    for check in (_validate_collect, _validate_train, _validate_methods, _validate_analyze, _validate_world,
+                  _validate_evaluate):
+        check(cfg)
+    _require(cfg.report.dpi >= 20, "report.dpi", f"must be >= 20, got {cfg.report.dpi}")
+    return cfg
 
+
+def _validate_collect(cfg: RunConfig) -> None:
+    c = cfg.collect
+    _require(c.seed >= 0, "collect.seed", f"must be >= 0, got {c.seed}")
+    _require(0.0 <= c.explore_prob <= 1.0, "collect.explore_prob", f"must be in [0, 1], got {c.explore_prob}")
+    _require(cfg.task == "stretch-reach" or c.explore_prob == 0.0, "collect.explore_prob",
+             "applies to stretch-reach only (highway's expert adds N(0, I) action noise); must be 0")
+    _require(c.preset in ("quick", "paper"), "collect.preset",
+             f"must be quick or paper (the environments' collection presets), got {c.preset!r}")
+    if c.sizes:
+        _require(len(c.sizes) == 3 and all(n >= 1 for n in c.sizes), "collect.sizes",
+                 f"needs three positive counts (train, val, test) or [] for the preset's, got {list(c.sizes)}")
+        _require(c.sizes[1] >= 2, "collect.sizes", "the validation split needs >= 2 tuples")
+
+
+def _validate_train(cfg: RunConfig) -> None:
     t = cfg.train
     _require(len(t.methods) > 0, "train.methods", "needs at least one method")
     for m in t.methods:
@@ -434,32 +442,30 @@ def validate(cfg: RunConfig) -> RunConfig:
     _require(t.compute_dtype in ("float32", "bfloat16"), "train.compute_dtype",
              f"must be 'float32' or 'bfloat16', got {t.compute_dtype!r}")
 
-    for m in t.methods:
-        mc = getattr(cfg.methods, m)
-        try:
-            mc.to_qvae().validate()
-        except SparsityConditionError as e:
-            msg = str(e)
-            field = msg.split(":", 1)[0].strip()
-            fields = {f.name for f in dataclasses.fields(MethodConfig)}
-            if field in fields:
-                key = f"methods.{m}.{field}"
-            elif "broken: beta " in msg:  # the chain's first link: beta too small
-                key = f"methods.{m}.beta"
-            elif "sparsity condition" in msg:  # a later link: the per-class weights
-                key = f"methods.{m}.zeta"
-            else:
-                key = f"methods.{m}"
-            raise ConfigError(key, msg) from None
-        _require(len(mc.q_c) == 2, f"methods.{m}.q_c",
-                 f"needs one entry per observation class (vec, img): 2, got {len(mc.q_c)}")
 
+def _validate_methods(cfg: RunConfig) -> None:
+    """Each trained method's q-VAE config, by :meth:`QVAEConfig.validate` (the sparsity condition);
+    the error's ``field`` says which key to blame."""
+    from mqvae_jax.core.losses import SparsityConditionError
+
+    for m in cfg.train.methods:
+        try:
+            getattr(cfg.methods, m).to_qvae().validate()
+        except SparsityConditionError as e:
+            fields = {f.name for f in dataclasses.fields(MethodConfig)}
+            key = f"methods.{m}.{e.field}" if e.field in fields else f"methods.{m}"
+            raise ConfigError(key, str(e).split(": ", 1)[1]) from None
+
+
+def _validate_analyze(cfg: RunConfig) -> None:
     a = cfg.analyze
     _finite_pos(a.threshold, "analyze.threshold")
     _require(a.num_recon >= 1, "analyze.num_recon", f"must be >= 1, got {a.num_recon}")
     _require(a.split in ("train", "val", "test"), "analyze.split", f"must be train, val or test, got {a.split!r}")
     _require(a.batch_size >= 1, "analyze.batch_size", f"must be >= 1, got {a.batch_size}")
 
+
+def _validate_world(cfg: RunConfig) -> None:
     w = cfg.world
     _require(len(w.maskings) > 0, "world.maskings", "needs at least one of masked / unmasked")
     for k in w.maskings:
@@ -475,7 +481,9 @@ def validate(cfg: RunConfig) -> RunConfig:
         v = getattr(w, name)
         _require(v >= 1, f"world.{name}", f"must be >= 1, got {v}")
 
-    e = cfg.evaluate
+
+def _validate_evaluate(cfg: RunConfig) -> None:
+    e, t, w = cfg.evaluate, cfg.train, cfg.world
     _require(len(e.combos) > 0, "evaluate.combos", "needs at least one method:masking pair")
     for c in e.combos:
         _require(c.count(":") == 1, "evaluate.combos", f"entries look like method:masking, got {c!r}")
@@ -496,9 +504,6 @@ def validate(cfg: RunConfig) -> RunConfig:
         for h in e.target_heights:
             # The object is placed in z in [0.15, 0.45] m (paper, Experiment / Task).
             _require(0.15 <= h <= 0.45, "evaluate.target_heights", f"{h} m is outside the object range [0.15, 0.45] m")
-
-    _require(cfg.report.dpi >= 20, "report.dpi", f"must be >= 20, got {cfg.report.dpi}")
-    return cfg
 
 
 def _finite_pos(v: float, key: str):
