@@ -182,8 +182,9 @@ def test_evaluate_records(env):
 
 
 def test_collect_is_resumable_and_deterministic(tmp_path):
+    # the serial path (workers=1); the parallel one is tested in test_highway_parallel.py
     opts = dict(sizes={"train": 12, "val": 4, "test": 4}, chunk_episodes=1, max_steps=6,
-                num_candidates=32, iterations=1, vehicles_count=4)
+                num_candidates=32, iterations=1, vehicles_count=4, workers=1)
     meta = collect(tmp_path / "a", preset="quick", seed=1, progress=False, **opts)
     assert meta["task"] == "highway" and meta["sizes"] == {"train": 12, "val": 4, "test": 4}
     data, m = load_dataset(tmp_path / "a")
@@ -219,6 +220,10 @@ def test_collect_rejects_bad_options(tmp_path):
         collect(tmp_path, preset="quick", bogus=1)
     with pytest.raises(ValueError, match="sizes.val"):
         collect(tmp_path, preset="quick", sizes={"train": 1, "val": 0, "test": 1})
+    with pytest.raises(ValueError, match="workers: must be >= 1"):
+        collect(tmp_path, preset="quick", workers=-2)
+    with pytest.raises(ValueError, match="planner: must be one of"):
+        collect(tmp_path, preset="quick", workers=2, planner="gpu")
 
 
 def test_env_config_rules():

@@ -4,28 +4,48 @@ The expert (:class:`envs.highway.expert.ExpertPolicy`: CEM on the true state und
 kinematics, plus ``N(0, noise_std^2 I)`` action noise, clipped) drives highway-env; every
 control step gives one tuple ``(img, vec, action, next_img, next_vec, reward, done)`` where
 ``action`` is the executed (noisy, clipped) action and ``done`` marks the last transition of
-an episode (crash, off-road or the 200-step limit).
+an episode (crash, off-road or the 200-step limit). Each tuple also holds the ego's true
+situation ``state`` / ``next_state`` (float32 ``[N, 15]``,
+:func:`envs.highway.truestate.ego_features`, names in meta.json's ``state_names``).
 
 Resumable chunks: each split is collected as chunks of ``chunk_episodes`` whole episodes,
 written atomically to ``out_dir/chunks/{split}-{k:05d}.npz``. Episode ``i`` of a split uses the
 simulator seed ``episode_seed(seed, split, i)`` and the same seed for the expert's CEM key and
 noise, so a chunk's content depends only on ``(options, k)``: a killed collection keeps its
-finished chunks and a rerun continues with the next one, producing the same dataset as an
+finished chunks and a rerun collects the missing ones, producing the same dataset as an
 uninterrupted run. The split takes the first ``size`` tuples of its chunks in order (the last
 episode is cut if needed). ``chunks/config.json`` pins the options; a rerun with different
 options is refused rather than mixing data.
+
+Parallel collection (``workers`` > 1, default: the machine's core count): episodes run
+concurrently in worker processes (:mod:`envs.highway.vector`), chunks finish in any order and
+each is written when its last episode is done. ``planner`` picks where the expert plans:
+
+* ``"batched"``: the workers only step the simulators; the parent plans every worker's step
+  in one jitted call (:class:`envs.highway.expert.BatchedExpert`, ``vmap`` over envs). The
+  default when JAX's default backend is an accelerator.
+* ``"workers"``: each worker plans its own episode on its CPU core (the serial code per
+  episode). The default on a CPU-only machine, where one XLA program runs on one core
+  whether it is batched or not (measured: docs/highway.md).
+
+Neither ``workers`` nor ``planner`` changes the data (same episodes, same seeds, the same
+per-env computation; tested tuple for tuple against the serial path on the CPU), so neither is
+pinned: a collection may be resumed with other values.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from mqvae_jax.core.data import SPLITS, DatasetError, concat_splits, load_split, save_dataset, save_split
+from mqvae_jax.core.data import (
+    KEYS, SPLITS, DatasetError, atomic_write, save_meta, validate_split,
+)
 
 PRESETS: dict[str, dict] = {
     # a few minutes on a 2-core CPU
@@ -37,6 +57,10 @@ DEFAULT_OPTIONS = {
     "vehicles_count": 10, "max_steps": 200, "noise_std": 1.0,
     "num_candidates": 500, "horizon": 10, "iterations": 5, "init_std": 0.5, "smoothing": 0.4,
 }
+PLANNERS = ("auto", "batched", "workers")
+#: The optional true-state arrays of a highway split (float32 [N, len(state_names)]).
+STATE_KEYS = ("state", "next_state")
+LANE_WIDTH = 4.0  # highway-env's StraightLane.DEFAULT_WIDTH, the road of highway-v0
 
 
 def resolve_options(preset: str, seed: int, **overrides) -> dict:
@@ -58,28 +82,333 @@ def resolve_options(preset: str, seed: int, **overrides) -> dict:
     return opts
 
 
-def _collect_episode(env, expert, episode_seed: int, episode_id: int) -> dict:
+# --------------------------------------------------------------------------- tuples
+
+
+def check_state(arrays, name: str, n_features: int) -> None:
+    """Validate a split's ``state`` / ``next_state``: float32 ``[N, n_features]``, finite.
+    Raises :class:`~mqvae_jax.core.data.DatasetError` naming the array."""
+    n = np.asarray(arrays["reward"]).shape[0]
+    for k in STATE_KEYS:
+        if k not in arrays:
+            raise DatasetError(f"{name}/{k}: missing; a highway split needs {list(STATE_KEYS)}")
+        a = np.asarray(arrays[k])
+        if a.dtype != np.float32:
+            raise DatasetError(f"{name}/{k}: dtype must be float32, got {a.dtype}")
+        if a.shape != (n, n_features):
+            raise DatasetError(f"{name}/{k}: shape must be {(n, n_features)}, got {a.shape}")
+        if not np.isfinite(a).all():
+            raise DatasetError(f"{name}/{k}: {int((~np.isfinite(a)).sum())} NaN/inf values")
+
+
+def _n_features() -> int:
+    from envs.highway.truestate import STATE_NAMES
+
+    return len(STATE_NAMES)
+
+
+def save_arrays(path, arrays) -> None:
+    """Validate and write a split with its state arrays atomically (uncompressed npz)."""
+    path = Path(path)
+    data = validate_split(arrays, name=path.stem)
+    check_state(arrays, path.stem, _n_features())
+    data.update({k: np.asarray(arrays[k]) for k in STATE_KEYS})
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            np.savez(f, **data)
+
+    atomic_write(path, write)
+
+
+def load_arrays(path) -> dict:
+    """Load and validate a split written by :func:`save_arrays` (with its state arrays)."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {k: f[k] for k in f.files}
+    except (OSError, ValueError, EOFError) as e:
+        raise DatasetError(f"{path}: not a readable .npz file ({e})") from e
+    data = validate_split(arrays, name=path.stem)
+    check_state(arrays, path.stem, _n_features())
+    data.update({k: arrays[k] for k in STATE_KEYS})
+    return data
+
+
+def concat(parts) -> dict:
+    keys = KEYS + STATE_KEYS
+    return {k: np.concatenate([np.asarray(p[k]) for p in parts], axis=0) for k in keys}
+
+
+class EpisodeRows:
+    """Tuples of one episode, in order; :meth:`arrays` gives the dataset's dtypes (one place
+    for the serial and the parallel collectors)."""
+
+    def __init__(self, episode_id: int, lanes_count: int):
+        self.episode_id, self.lanes_count = int(episode_id), int(lanes_count)
+        self.rows = {k: [] for k in ("img", "vec", "action", "next_img", "next_vec", "reward", "done", "s", "next_s")}
+
+    def add(self, obs, s, action, nxt, next_s, reward, done) -> None:
+        for k, v in (("img", obs["img"]), ("vec", obs["vec"]), ("action", action), ("next_img", nxt["img"]),
+                     ("next_vec", nxt["vec"]), ("reward", reward), ("done", done), ("s", s), ("next_s", next_s)):
+            self.rows[k].append(v)
+
+    def __len__(self) -> int:
+        return len(self.rows["reward"])
+
+    def arrays(self) -> dict:
+        from envs.highway.truestate import ego_features
+
+        r, n = self.rows, len(self)
+        feats = ego_features(np.stack(r["s"] + r["next_s"][-1:]), self.lanes_count, LANE_WIDTH)
+        return {
+            "img": np.stack(r["img"]).astype(np.uint8), "vec": np.stack(r["vec"]).astype(np.float32),
+            "action": np.stack(r["action"]).astype(np.float32), "next_img": np.stack(r["next_img"]).astype(np.uint8),
+            "next_vec": np.stack(r["next_vec"]).astype(np.float32), "reward": np.asarray(r["reward"], np.float32),
+            "done": np.asarray(r["done"], bool), "episode": np.full(n, self.episode_id, np.int32),
+            "step": np.arange(n, dtype=np.int32),
+            # consecutive states: next_state of step t is state of step t + 1
+            "state": feats[:-1], "next_state": feats[1:],
+        }
+
+
+def collect_episode(env, expert, episode_seed: int, episode_id: int, num_vehicles: int | None = None) -> dict:
+    """One expert episode on ``env`` (a HighwayAdapter) as a dict of tuple arrays (the serial path)."""
+    from envs.highway.truestate import state_vector_from_env
+
     obs = env.reset(episode_seed)
     expert.reset(episode_seed)
-    rows = {k: [] for k in ("img", "vec", "action", "next_img", "next_vec", "reward", "done", "episode", "step")}
-    t = 0
+    s = state_vector_from_env(env.env, num_vehicles)
+    rows = EpisodeRows(episode_id, env.config["lanes_count"])
     while True:
         action, _ = expert(obs["img"], obs["vec"])
         nxt, reward, terminated, truncated, _ = env.step(action)
+        s2 = state_vector_from_env(env.env, num_vehicles)
         done = terminated or truncated
-        for k, v in (("img", obs["img"]), ("vec", obs["vec"]), ("action", action), ("next_img", nxt["img"]),
-                     ("next_vec", nxt["vec"]), ("reward", reward), ("done", done), ("episode", episode_id), ("step", t)):
-            rows[k].append(v)
-        obs, t = nxt, t + 1
+        rows.add(obs, s, action, nxt, s2, reward, done)
+        obs, s = nxt, s2
         if done:
+            return rows.arrays()
+
+
+# --------------------------------------------------------------------------- runners
+# A runner runs episodes (split, index, seed) and hands back finished ones, in any order:
+# ``free()`` slots, ``submit(job)``, ``wait() -> [(job, arrays)]``, ``drop()`` (abandon the
+# running episodes), ``close()``.
+
+
+class _SerialRunner:
+    """The serial path: one env and expert in this process, one episode at a time."""
+
+    def __init__(self, env, expert, num_vehicles):
+        self.env, self.expert, self.nv = env, expert, num_vehicles
+        self.job = None
+
+    def free(self) -> int:
+        return 0 if self.job else 1
+
+    def submit(self, job) -> None:
+        self.job = job
+
+    def wait(self) -> list:
+        job, self.job = self.job, None
+        return [(job, collect_episode(self.env, self.expert, job[2], job[1], self.nv))]
+
+    def drop(self) -> None:
+        self.job = None
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class _EpisodeRunner:
+    """Each worker process runs whole episodes with its own expert (planner ``"workers"``)."""
+
+    def __init__(self, workers):
+        self.w = workers
+        self.jobs = [None] * len(workers)      # job running on worker i
+        self.discard = [False] * len(workers)  # its result is to be thrown away (dropped)
+
+    def free(self) -> int:
+        return sum(j is None for j in self.jobs)
+
+    def submit(self, job) -> None:
+        i = self.jobs.index(None)
+        self.jobs[i], self.discard[i] = job, False
+        self.w.send(i, "episode", (job[2], job[1]))
+
+    def wait(self) -> list:
+        """Finished episodes; empty when only dropped ones finished (their workers are free again)."""
+        busy = [i for i, j in enumerate(self.jobs) if j is not None]
+        out = []
+        for i in self.w.ready(busy):
+            arrays = self.w.recv(i)
+            if not self.discard[i]:
+                out.append((self.jobs[i], arrays))
+            self.jobs[i] = None
+        return out
+
+    def drop(self) -> None:
+        # a worker cannot be interrupted mid-episode: its result is received and thrown away
+        for i, j in enumerate(self.jobs):
+            if j is not None:
+                self.discard[i] = True
+
+    def close(self) -> None:
+        self.w.close()
+
+
+class _BatchedRunner:
+    """Workers step the simulators in lockstep; this process plans all of them in one jitted
+    call per control step (planner ``"batched"``)."""
+
+    def __init__(self, workers, expert, lanes_count: int, state_size: int):
+        self.w, self.expert, self.lanes = workers, expert, lanes_count
+        n = len(workers)
+        self.jobs = [None] * n
+        self.rows = [None] * n
+        self.obs = [None] * n
+        self.s0 = np.zeros((n, state_size), np.float32)
+        self.to_reset: list[int] = []
+
+    def free(self) -> int:
+        return sum(j is None for j in self.jobs)
+
+    def submit(self, job) -> None:
+        i = self.jobs.index(None)
+        self.jobs[i] = job
+        self.rows[i] = EpisodeRows(job[1], self.lanes)
+        self.expert.reset(i, job[2])
+        self.w.send(i, "reset", job[2])
+        self.to_reset.append(i)
+
+    def wait(self) -> list:
+        for i in self.to_reset:
+            self.obs[i], self.s0[i] = self.w.recv(i)
+        self.to_reset = []
+        out = []
+        while not out:
+            active = np.array([j is not None for j in self.jobs])
+            actions = self.expert.act(self.s0, active)
+            idx = np.flatnonzero(active)
+            for i in idx:
+                self.w.send(i, "step", actions[i])
+            for i in idx:
+                nxt, reward, terminated, truncated, s2 = self.w.recv(i)
+                done = terminated or truncated
+                self.rows[i].add(self.obs[i], self.s0[i].copy(), actions[i], nxt, s2, reward, done)
+                self.obs[i], self.s0[i] = nxt, s2
+                if done:
+                    out.append((self.jobs[i], self.rows[i].arrays()))
+                    self.jobs[i] = self.rows[i] = None
+        return out
+
+    def drop(self) -> None:
+        for i in self.to_reset:
+            self.w.recv(i)
+        self.to_reset = []
+        self.jobs = [None] * len(self.jobs)
+        self.rows = [None] * len(self.rows)
+
+    def close(self) -> None:
+        self.w.close()
+
+
+# --------------------------------------------------------------------------- scheduling
+
+
+def _collect_split(runner, split: str, need: int, E: int, seed: int, chunk_dir: Path, log) -> tuple[list, int]:
+    """The first chunks of ``split`` whose tuples cover ``need``: loaded when on disk, else
+    collected through ``runner`` (episodes in index order, as many at once as it has slots;
+    a chunk is written when its ``E`` episodes are done). Returns ``(parts, chunks used)``."""
+    from envs.highway.adapter import episode_seed
+
+    parts: dict[int, dict] = {}
+    pending: dict[int, dict[int, dict]] = {}
+    lengths: list[int] = []
+    next_i, inflight = 0, 0
+
+    def covered():
+        have, k = 0, 0
+        while k in parts:
+            have += len(parts[k]["reward"])
+            k += 1
+            if have >= need:
+                return k
+        return None
+
+    def expected() -> float:
+        # tuples done + what the running episodes will probably add (mean length so far)
+        done = sum(len(p["reward"]) for p in parts.values()) + sum(len(e["reward"]) for c in pending.values()
+                                                                   for e in c.values())
+        return done + inflight * (np.mean(lengths) if lengths else np.inf)
+
+    while (kc := covered()) is None:
+        while runner.free() > 0:
+            k, first = divmod(next_i, E)
+            if first == 0:
+                path = chunk_dir / f"{split}-{k:05d}.npz"
+                if path.exists():
+                    parts[k] = load_arrays(path)
+                    next_i += E
+                    log(split, k, parts, need, loaded=True)
+                    if covered() is not None:
+                        break
+                    continue
+                # start a new chunk only if the running episodes will probably not suffice
+                if inflight and lengths and expected() >= need:
+                    break
+            runner.submit((split, next_i, episode_seed(seed, split, next_i)))
+            next_i += 1
+            inflight += 1
+        if covered() is not None:
             break
-    return {
-        "img": np.stack(rows["img"]).astype(np.uint8), "vec": np.stack(rows["vec"]).astype(np.float32),
-        "action": np.stack(rows["action"]).astype(np.float32), "next_img": np.stack(rows["next_img"]).astype(np.uint8),
-        "next_vec": np.stack(rows["next_vec"]).astype(np.float32), "reward": np.asarray(rows["reward"], np.float32),
-        "done": np.asarray(rows["done"], bool), "episode": np.asarray(rows["episode"], np.int32),
-        "step": np.asarray(rows["step"], np.int32),
-    }
+        for (_, i, _), arrays in runner.wait():
+            inflight -= 1
+            lengths.append(len(arrays["reward"]))
+            k = i // E
+            chunk = pending.setdefault(k, {})
+            chunk[i] = arrays
+            if len(chunk) == E:
+                part = concat([chunk[j] for j in range(k * E, (k + 1) * E)])
+                save_arrays(chunk_dir / f"{split}-{k:05d}.npz", part)
+                parts[k] = part
+                del pending[k]
+                log(split, k, parts, need, loaded=False)
+    if inflight:
+        runner.drop()
+    kc = covered()
+    return [parts[k] for k in range(kc)], kc
+
+
+class _Progress:
+    """One line per finished chunk on stderr, at most every ``every_s`` seconds (plain lines,
+    so a log cut by a timeout still shows how far the collection got)."""
+
+    def __init__(self, enabled: bool, sizes: dict, every_s: float = 5.0):
+        self.enabled, self.sizes, self.every_s = enabled, sizes, every_s
+        self.t0 = time.perf_counter()
+        self.last = -np.inf
+        self.loaded = self.new = 0
+
+    def __call__(self, split, k, parts, need, loaded: bool) -> None:
+        n = len(parts[k]["reward"])
+        if loaded:
+            self.loaded += n
+        else:
+            self.new += n
+        now = time.perf_counter()
+        if not self.enabled or now - self.last < self.every_s:
+            return
+        self.last = now
+        have = sum(len(p["reward"]) for p in parts.values())
+        dt = now - self.t0
+        self.line(f"{split}: {min(have, need):,}/{need:,} tuples ({len(parts)} chunks) | on disk before: "
+                  f"{self.loaded:,} | new: {self.new:,} in {dt:.0f} s ({self.new / max(dt, 1e-9):.1f} tuples/s)")
+
+    def line(self, text: str) -> None:
+        if self.enabled:
+            print(f"[highway collect] {text}", file=sys.stderr, flush=True)
 
 
 def _check_config(chunk_dir: Path, config: dict) -> None:
@@ -99,64 +428,91 @@ def _check_config(chunk_dir: Path, config: dict) -> None:
         tmp.replace(path)
 
 
-def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True, **overrides) -> dict:
+def resolve_parallel(workers: int | None, planner: str = "auto") -> tuple[int, str]:
+    """``(workers, planner)`` with the defaults filled in: ``workers`` None or 0 is the core
+    count; ``planner="auto"`` is ``"batched"`` on an accelerator, ``"workers"`` on a CPU
+    (``"serial"`` when ``workers`` is 1)."""
+    from envs.highway.vector import default_workers
+
+    if planner not in PLANNERS:
+        raise ValueError(f"planner: must be one of {list(PLANNERS)}, got {planner!r}")
+    workers = default_workers() if not workers else int(workers)
+    if workers < 1:
+        raise ValueError(f"workers: must be >= 1 (0 for the core count), got {workers}")
+    if workers == 1:
+        return 1, "serial"
+    if planner == "auto":
+        import jax
+
+        planner = "workers" if jax.default_backend() == "cpu" else "batched"
+    return workers, planner
+
+
+def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True, workers: int | None = None,
+            planner: str = "auto", **overrides) -> dict:
     """Collect (or finish collecting) the highway dataset into ``out_dir``; returns its meta.
 
-    The dataset is written by :func:`mqvae_jax.core.data.save_dataset` (``train/val/test.npz`` +
-    ``meta.json`` with ``task="highway"``, ``preset``, ``seed``, ``env_version``, ``options``
-    and collection statistics). ``overrides`` change options of the preset (e.g.
-    ``sizes={"train": 50, "val": 10, "test": 10}``, ``noise_std=0.5``).
+    The dataset is ``train/val/test.npz`` (the :mod:`mqvae_jax.core.data` arrays plus ``state`` /
+    ``next_state``) and ``meta.json`` with ``task="highway"``, ``preset``, ``seed``,
+    ``env_version``, ``options``, ``state_names`` and collection statistics. ``overrides``
+    change options of the preset (e.g. ``sizes={"train": 50, "val": 10, "test": 10}``,
+    ``noise_std=0.5``). ``workers`` / ``planner``: see the module docstring (they do not change
+    the data).
     """
     import highway_env
 
-    from envs.highway.adapter import episode_seed, make_env
-    from envs.highway.expert import ExpertPolicy
+    from envs.highway.adapter import default_env_config
+    from envs.highway.expert import _options, cem_config
+    from envs.highway.truestate import STATE_NAMES, state_size
 
+    t_start = time.perf_counter()
     out_dir = Path(out_dir)
     opts = resolve_options(preset, seed, **overrides)
-    env = make_env(vehicles_count=opts["vehicles_count"], max_steps=opts["max_steps"])
-    expert = ExpertPolicy(env, num_candidates=opts["num_candidates"], horizon=opts["horizon"],
-                          iterations=opts["iterations"], init_std=opts["init_std"],
-                          smoothing=opts["smoothing"], noise_std=opts["noise_std"], seed=seed)
+    workers, planner = resolve_parallel(workers, planner)
+    nv = int(opts["vehicles_count"])
+    env_kwargs = {"vehicles_count": nv, "max_steps": opts["max_steps"]}
+    env_config = default_env_config(**env_kwargs)
+    expert_kwargs = {"num_candidates": opts["num_candidates"], "horizon": opts["horizon"],
+                     "iterations": opts["iterations"], "init_std": opts["init_std"],
+                     "smoothing": opts["smoothing"], "noise_std": opts["noise_std"]}
+    cem = cem_config(opts["num_candidates"], opts["horizon"], opts["iterations"], None, opts["smoothing"],
+                     opts["init_std"])
     chunk_dir = out_dir / "chunks"
-    config = {"options": opts, "env_config": env.config, "expert": expert.options(),
-              "env_version": highway_env.__version__}
+    config = {"options": opts, "env_config": env_config,
+              "expert": _options(cem, opts["iterations"], opts["noise_std"]),
+              "env_version": highway_env.__version__, "state_names": list(STATE_NAMES)}
     config = json.loads(json.dumps(config))
     _check_config(chunk_dir, config)
 
-    total = sum(opts["sizes"].values())
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
+    log = _Progress(progress, opts["sizes"])
+    on_disk = len(list(chunk_dir.glob("*.npz")))
+    log.line(f"{out_dir}: {on_disk} chunks on disk; {workers} worker(s), planner {planner}")
+    if planner == "serial":
+        from envs.highway.adapter import make_env
+        from envs.highway.expert import ExpertPolicy
 
-        bar = tqdm(total=total, desc="highway collect", unit="tuple")
+        env = make_env(**env_kwargs)
+        runner = _SerialRunner(env, ExpertPolicy(env, seed=seed, **expert_kwargs), nv)
+    else:
+        from envs.highway.vector import EnvWorkers
+
+        if planner == "workers":
+            runner = _EpisodeRunner(EnvWorkers(workers, env_kwargs, expert_kwargs, nv))
+        else:
+            from envs.highway.expert import BatchedExpert
+
+            runner = _BatchedRunner(EnvWorkers(workers, env_kwargs, None, nv),
+                                    BatchedExpert(env_config, workers, **expert_kwargs),
+                                    env_config["lanes_count"], state_size(nv))
+    startup = time.perf_counter() - t_start
+    t_collect = time.perf_counter()
+    log.t0 = t_collect
     splits, stats = {}, {}
-    new_tuples, new_time = 0, 0.0
-    E = opts["chunk_episodes"]
     try:
         for split in SPLITS:
             need = opts["sizes"][split]
-            parts, have, k = [], 0, 0
-            while have < need:
-                path = chunk_dir / f"{split}-{k:05d}.npz"
-                if path.exists():
-                    part = load_split(path)
-                else:
-                    t0 = time.perf_counter()
-                    eps = [_collect_episode(env, expert, episode_seed(seed, split, i), i)
-                           for i in range(k * E, (k + 1) * E)]
-                    part = concat_splits(eps)
-                    save_split(path, part)
-                    new_time += time.perf_counter() - t0
-                    new_tuples += len(part["reward"])
-                parts.append(part)
-                got = min(len(part["reward"]), need - have)
-                have += len(part["reward"])
-                k += 1
-                if bar is not None:
-                    bar.update(got)
-                    bar.set_postfix(split=split, chunks=k)
-            data = {key: v[:need] for key, v in concat_splits(parts).items()}
+            parts, k = _collect_split(runner, split, need, opts["chunk_episodes"], seed, chunk_dir, log)
+            data = {key: v[:need] for key, v in concat(parts).items()}
             splits[split] = data
             lengths = np.bincount(data["episode"])
             lengths = lengths[lengths > 0]
@@ -165,25 +521,29 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
                 "mean_episode_length": float(lengths.mean()),
                 "done_fraction": float(data["done"].mean()), "mean_reward": float(data["reward"].mean()),
             }
+            log.line(f"{split}: done, {need:,} tuples from {k} chunks")
     finally:
-        if bar is not None:
-            bar.close()
-        env.close()
+        runner.close()
+    new_time = time.perf_counter() - t_collect
 
     meta = {
         "task": "highway", "preset": preset, "seed": int(seed), "env_version": highway_env.__version__,
         "options": opts, "env_config": config["env_config"], "expert": config["expert"],
         "img_shape": [64, 64, 3], "vec": ["vx", "vy"], "action": ["acceleration", "steering"],
-        "stats": stats,
-        "collection": {"new_tuples": new_tuples, "seconds": round(new_time, 2),
-                       "tuples_per_s": round(new_tuples / new_time, 3) if new_time > 0 else None},
+        "state_names": list(STATE_NAMES), "stats": stats,
+        "collection": {"new_tuples": log.new, "seconds": round(new_time, 2), "startup_s": round(startup, 2),
+                       "tuples_per_s": round(log.new / new_time, 3) if log.new and new_time > 0 else None,
+                       "workers": workers, "planner": planner},
     }
-    save_dataset(out_dir, splits, meta)
-    return {**meta, "sizes": {s: opts["sizes"][s] for s in SPLITS}}
+    for s in SPLITS:
+        save_arrays(out_dir / f"{s}.npz", splits[s])
+    meta["sizes"] = {s: opts["sizes"][s] for s in SPLITS}
+    save_meta(out_dir, meta)  # last: its presence marks a complete dataset
+    return meta
 
 
 def collect_main(argv=None) -> int:
-    """``mqvae collect highway --preset quick|paper --out DIR --seed 0``."""
+    """``mqvae collect highway --preset quick|paper --out DIR --seed 0 [--workers N]``."""
     argv = list(argv or [])
     if argv and argv[0] == "highway":
         argv = argv[1:]
@@ -192,10 +552,13 @@ def collect_main(argv=None) -> int:
     p.add_argument("--out", type=Path, required=True, help="dataset folder (chunks/ inside it make it resumable)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise-std", type=float, default=None, help=f"action noise std (default {DEFAULT_OPTIONS['noise_std']})")
+    p.add_argument("--workers", type=int, default=0, help="worker processes (default 0: the core count; 1: serial)")
+    p.add_argument("--planner", choices=PLANNERS, default="auto", help="where the expert plans (see collect.py)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     overrides = {} if a.noise_std is None else {"noise_std": a.noise_std}
-    meta = collect(a.out, preset=a.preset, seed=a.seed, progress=not a.no_progress, **overrides)
+    meta = collect(a.out, preset=a.preset, seed=a.seed, progress=not a.no_progress, workers=a.workers,
+                   planner=a.planner, **overrides)
     print(json.dumps({"out": str(a.out), "sizes": meta["sizes"], "stats": meta["stats"],
                       "collection": meta["collection"]}, indent=2))
     return 0

@@ -43,6 +43,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from envs.highway.truestate import CAR_FIELDS as _CAR_FIELDS
+from envs.highway.truestate import EGO_FIELDS as _EGO_FIELDS
+from envs.highway.truestate import read_env, state_size  # noqa: F401 - state_size: part of the model's API
+
 
 @dataclass(frozen=True)
 class ModelConfig:
@@ -143,34 +147,13 @@ def state_from_env(env, num_vehicles: int | None = None) -> TrueState:
         num_vehicles: pad (inert, far behind) or refuse to truncate to this many slots; default
             ``len(road.vehicles) - 1``.
     """
-    env = getattr(env, "unwrapped", env)
-    ego = env.vehicle
-    others = [v for v in env.road.vehicles if v is not ego]
-    n = len(others) if num_vehicles is None else int(num_vehicles)
-    if len(others) > n:
-        raise ValueError(f"num_vehicles: the road has {len(others)} other cars, more than num_vehicles={n}")
-    f = np.zeros((9, n), np.float64)
-    crashed = np.zeros(n, bool)
-    valid = np.zeros(n, bool)
-    f[0] = -1e4  # padding: far behind everything, never a leader, never in collision range
-    for i, v in enumerate(others):
-        tli = getattr(v, "target_lane_index", None) or v.lane_index
-        target_lane = env.road.network.get_lane(tli)
-        f[:, i] = (
-            v.position[0], v.position[1], v.heading, v.speed,
-            float(target_lane.position(0.0, 0.0)[1]), float(getattr(v, "target_speed", v.speed)),
-            float(getattr(v, "DELTA", 4.0)), 0.0, 0.0,
-        )
-        crashed[i] = bool(v.crashed)
-        valid[i] = True
-    impact = ego.impact is not None
-    ended = bool(ego.crashed) or (bool(env.config.get("offroad_terminal", False)) and not bool(ego.on_road))
+    e, f = read_env(env, num_vehicles)
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     return TrueState(
-        ego_x=f32(ego.position[0]), ego_y=f32(ego.position[1]), ego_heading=f32(ego.heading), ego_speed=f32(ego.speed),
-        ego_crashed=jnp.asarray(bool(ego.crashed)), impact=jnp.asarray(impact), done=jnp.asarray(ended),
+        ego_x=f32(e[0]), ego_y=f32(e[1]), ego_heading=f32(e[2]), ego_speed=f32(e[3]),
+        ego_crashed=jnp.asarray(e[4] > 0.5), impact=jnp.asarray(e[5] > 0.5), done=jnp.asarray(e[6] > 0.5),
         x=f32(f[0]), y=f32(f[1]), heading=f32(f[2]), speed=f32(f[3]), target_y=f32(f[4]),
-        target_speed=f32(f[5]), delta=f32(f[6]), crashed=jnp.asarray(crashed), valid=jnp.asarray(valid),
+        target_speed=f32(f[5]), delta=f32(f[6]), crashed=jnp.asarray(f[7] > 0.5), valid=jnp.asarray(f[8] > 0.5),
     )
 
 
@@ -393,14 +376,7 @@ def step(cfg: ModelConfig, state: TrueState, action) -> tuple[TrueState, jax.Arr
     return nxt.replace(done=state.done | done), r
 
 
-_EGO_FIELDS = ("ego_x", "ego_y", "ego_heading", "ego_speed", "ego_crashed", "impact", "done")
-_CAR_FIELDS = ("x", "y", "heading", "speed", "target_y", "target_speed", "delta", "crashed", "valid")
 _BOOL_FIELDS = ("ego_crashed", "impact", "done", "crashed", "valid")
-
-
-def state_size(num_vehicles: int) -> int:
-    """Length ``S = 7 + 9 N`` of the flat state vector."""
-    return len(_EGO_FIELDS) + len(_CAR_FIELDS) * int(num_vehicles)
 
 
 def to_vector(state: TrueState) -> jax.Array:

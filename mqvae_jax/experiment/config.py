@@ -62,13 +62,17 @@ class CollectConfig:
     (stretch-reach only): per-step probability of a uniform random action instead of the
     feedback controller's (our addition to the paper's collector, see
     ``envs.stretch_reach.collect``; 0 reproduces the paper's; highway's expert has its own
-    N(0, I) action noise, so it must be 0 there).
+    N(0, I) action noise, so it must be 0 there). ``workers`` (highway only): worker processes
+    collecting in parallel, 0 for the machine's core count, 1 for the serial collector; it does
+    not change the data, so it is left out of the stage's hash (a collection killed by a
+    timeout resumes with any value).
     """
 
     preset: str = "quick"
     sizes: tuple[int, ...] = ()
     seed: int = 0
     explore_prob: float = 0.0
+    workers: int = 0
 
 
 @dataclasses.dataclass
@@ -483,6 +487,9 @@ def validate(cfg: RunConfig) -> RunConfig:
              f"must be in [0, 1], got {cfg.collect.explore_prob}")
     _require(cfg.task == "stretch-reach" or cfg.collect.explore_prob == 0.0, "collect.explore_prob",
              "applies to stretch-reach only (highway's expert adds N(0, I) action noise); must be 0")
+    _require(cfg.collect.workers >= 0, "collect.workers", f"must be >= 0 (0: the core count), got {cfg.collect.workers}")
+    _require(cfg.task == "highway" or cfg.collect.workers == 0, "collect.workers",
+             "applies to highway only (stretch-reach collects in one batched simulation); must be 0")
     _require(cfg.collect.preset in ("quick", "paper"), "collect.preset",
              f"must be quick or paper (the environments' collection presets), got {cfg.collect.preset!r}")
     if cfg.collect.sizes:
@@ -594,6 +601,10 @@ def stage_config(cfg: RunConfig, stage: str) -> dict:
     if isinstance(out.get("train"), dict) and out["train"].get("compute_dtype") == "float32":
         # the default: stages run before the field existed keep their hash
         out["train"] = {k: v for k, v in out["train"].items() if k != "compute_dtype"}
+    if isinstance(out.get("collect"), dict):
+        # how many processes collect does not change the data (tested), so a collection
+        # resumes across calls with any value
+        out["collect"] = {k: v for k, v in out["collect"].items() if k != "workers"}
     if stage == "train-vae":
         # Only the trained methods' hyperparameters matter.
         out["methods"] = {m: d["methods"][m] for m in cfg.train.methods}

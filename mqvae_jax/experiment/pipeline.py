@@ -333,6 +333,8 @@ def stage_collect(ctx: StageContext) -> dict:
     kw = {"sizes": dict(zip(("train", "val", "test"), (int(n) for n in c.sizes)))} if c.sizes else {}
     if ctx.cfg.task == "stretch-reach":
         kw["explore_prob"] = float(c.explore_prob)
+    else:
+        kw["workers"] = int(c.workers)
     env.collect(out, preset=c.preset, seed=c.seed, progress=ctx.progress, **kw)
     from mqvae_jax.core.data import load_meta
 

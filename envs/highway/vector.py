@@ -1,0 +1,185 @@
+"""highway-env instances in worker processes, for parallel expert collection.
+
+:class:`EnvWorkers` starts ``n`` processes (``spawn``: no JAX state is forked), each owning one
+:class:`~envs.highway.adapter.HighwayAdapter`. Two kinds of job:
+
+* ``reset`` / ``step``: the worker only runs the simulator and returns the observation, the
+  reward and flags, and the flat true state (:func:`envs.highway.truestate.state_vector_from_env`,
+  numpy). The planning happens in the parent, batched over all workers
+  (:class:`envs.highway.expert.BatchedExpert`): one jitted call plans every env's step.
+* ``episode``: the worker runs a whole expert episode itself with its own
+  :class:`~envs.highway.expert.ExpertPolicy` (the serial collector's code,
+  :func:`envs.highway.collect.collect_episode`) on its CPU and returns its tuples. On a CPU-only
+  machine this is what uses every core: XLA runs one plan on one core, batched or not.
+
+Workers run JAX on the CPU only (``JAX_PLATFORMS=cpu``, so they never take the accelerator's
+memory), and exit when the parent's end of their pipe closes, so a
+killed parent leaves no process behind.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import sys
+import traceback
+from contextlib import contextmanager
+from multiprocessing.connection import wait
+
+#: Environment of the worker processes (set around ``Process.start``; ``spawn`` copies it).
+#: XLA's flags are left as the parent's, so a worker compiles the parent's program (and
+#: shares its persistent compilation cache).
+WORKER_ENV = {"JAX_PLATFORMS": "cpu", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def _worker_env() -> dict:
+    """:data:`WORKER_ENV` plus the parent's persistent compilation cache, if it uses one
+    (workers compile the expert's plan; with the cache only the first process does)."""
+    env = dict(WORKER_ENV)
+    jax = sys.modules.get("jax")
+    if jax is not None and jax.config.jax_compilation_cache_dir:
+        env["JAX_COMPILATION_CACHE_DIR"] = str(jax.config.jax_compilation_cache_dir)
+        env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(jax.config.jax_persistent_cache_min_compile_time_secs)
+    return env
+
+
+def default_workers() -> int:
+    """The machine's core count (those this process may run on)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+@contextmanager
+def _environ(values: dict):
+    old = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _worker(conn, env_kwargs: dict, expert_kwargs: dict | None, num_vehicles: int) -> None:
+    from envs.highway.adapter import make_env
+    from envs.highway.truestate import state_vector_from_env
+
+    try:
+        env = make_env(**env_kwargs)
+        expert = None
+        if expert_kwargs is not None:
+            from envs.highway.expert import ExpertPolicy
+
+            expert = ExpertPolicy(env, **expert_kwargs)
+            # compile the plan before reporting ready (the episode's own reset re-seeds everything)
+            env.reset(0)
+            expert.reset(0)
+            expert.plan()
+        conn.send(("ready", None))
+    except BaseException:  # noqa: BLE001 - reported to the parent, which raises
+        conn.send(("error", traceback.format_exc()))
+        return
+    while True:
+        try:
+            cmd, arg = conn.recv()
+        except (EOFError, OSError):
+            break
+        try:
+            if cmd == "reset":
+                obs = env.reset(arg)
+                out = (obs, state_vector_from_env(env.env, num_vehicles))
+            elif cmd == "step":
+                obs, reward, terminated, truncated, _ = env.step(arg)
+                out = (obs, reward, terminated, truncated, state_vector_from_env(env.env, num_vehicles))
+            elif cmd == "episode":
+                from envs.highway.collect import collect_episode
+
+                seed, episode_id = arg
+                out = collect_episode(env, expert, seed, episode_id, num_vehicles)
+            elif cmd == "close":
+                break
+            else:
+                raise ValueError(f"unknown command {cmd!r}")
+            reply = ("ok", out)
+        except Exception:  # noqa: BLE001 - reported to the parent, which raises
+            reply = ("error", traceback.format_exc())
+        try:
+            conn.send(reply)
+        except (BrokenPipeError, OSError):  # the parent is gone (killed): stop
+            break
+    env.close()
+    conn.close()
+
+
+class WorkerError(RuntimeError):
+    """A worker process failed; the message holds its traceback."""
+
+
+class EnvWorkers:
+    """``n`` worker processes with one highway-env each (see the module docstring).
+
+    ``env_kwargs``: :func:`~envs.highway.adapter.make_env` arguments; ``expert_kwargs``:
+    :class:`~envs.highway.expert.ExpertPolicy` arguments for ``episode`` jobs (``None``: the
+    workers only step). ``send(i, cmd, arg)`` starts a job on worker ``i``;
+    ``recv(i)`` returns its result; ``ready(timeout)`` lists workers whose result is waiting.
+    """
+
+    def __init__(self, n: int, env_kwargs: dict, expert_kwargs: dict | None, num_vehicles: int):
+        if n < 1:
+            raise ValueError(f"workers: must be >= 1, got {n}")
+        ctx = mp.get_context("spawn")
+        self.conns, self.procs = [], []
+        with _environ(_worker_env()):
+            for _ in range(n):
+                parent, child = ctx.Pipe()
+                p = ctx.Process(target=_worker, args=(child, env_kwargs, expert_kwargs, num_vehicles), daemon=True)
+                p.start()
+                child.close()
+                self.conns.append(parent)
+                self.procs.append(p)
+        try:
+            for i in range(n):
+                self.recv(i)
+        except BaseException:
+            self.close()
+            raise
+
+    def __len__(self) -> int:
+        return len(self.conns)
+
+    def send(self, i: int, cmd: str, arg=None) -> None:
+        self.conns[i].send((cmd, arg))
+
+    def recv(self, i: int):
+        try:
+            status, out = self.conns[i].recv()
+        except EOFError:
+            raise WorkerError(f"highway worker {i} died (exit code {self.procs[i].exitcode})") from None
+        if status == "error":
+            raise WorkerError(f"highway worker {i} failed:\n{out}")
+        return out
+
+    def ready(self, indices, timeout: float | None = None) -> list[int]:
+        """The workers among ``indices`` whose result can be received now (blocks up to ``timeout``)."""
+        by_conn = {self.conns[i]: i for i in indices}
+        return sorted(by_conn[c] for c in wait(list(by_conn), timeout))
+
+    def close(self) -> None:
+        for c in self.conns:
+            try:
+                c.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for p in self.procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.terminate()
+                p.join(timeout=5)
+        for c in self.conns:
+            c.close()
+        self.conns, self.procs = [], []
