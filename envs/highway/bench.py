@@ -2,6 +2,9 @@
 
 ``python -m envs.highway.bench --out results.json [--candidates 500 2000 10000] [--iterations 5]``
 
+``python -m envs.highway.bench collect --workers 1 0 --planners workers batched --tuples 300 --out c.json``:
+collection throughput only, serial against parallel in one run, with the ratio.
+
 Parts that need highway-env (env step, collection, validation) are skipped with a note when it
 is not installed (the GPU host); the planning benchmark then runs on a recorded-shape dummy
 state, which costs the same as a real one (the model has no data-dependent control flow).
@@ -12,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import time
 
 import jax
@@ -94,20 +98,63 @@ def bench_plan(candidates=(500,), iterations: int = 5, horizon: int = 10, vehicl
     return out
 
 
-def bench_collect(episodes: int = 3, num_candidates: int = 500, iterations: int = 5, noise_std: float = 1.0) -> dict:
-    from envs.highway.adapter import episode_seed, make_env
-    from envs.highway.collect import _collect_episode
-    from envs.highway.expert import ExpertPolicy
+def bench_collect(workers=(1, 0), planners=("workers",), tuples: int = 300, reps: int = 1, vehicles: int = 10,
+                  num_candidates: int = 500, iterations: int = 5, noise_std: float = 1.0, progress: bool = False) -> dict:
+    """Collection throughput of :func:`envs.highway.collect` with the paper preset's expert
+    (K = 500, 5 iterations, H = 10, 10 cars, N(0, I) noise) for each setting in ``workers``
+    (0: the core count; 1: the serial path) x ``planners`` (parallel settings only), run in
+    turn ``reps`` times (interleaved, so a change of machine load hits every setting alike).
 
-    env = make_env()
-    expert = ExpertPolicy(env, num_candidates=num_candidates, iterations=iterations, noise_std=noise_std)
-    _collect_episode(env, expert, episode_seed(99, "train", 0), 0)  # compile
-    t = time.perf_counter()
-    n = sum(len(_collect_episode(env, expert, episode_seed(0, "train", i), i)["reward"]) for i in range(episodes))
-    dt = time.perf_counter() - t
-    env.close()
-    return {"episodes": episodes, "tuples": n, "seconds": dt, "tuples_per_s": n / dt,
-            "num_candidates": num_candidates, "iterations": iterations, "noise_std": noise_std}
+    Each run collects ``tuples`` training tuples (plus one val and one test episode) into a
+    fresh folder with one episode per chunk. ``tuples_per_s`` is the new tuples over the
+    collection time after start-up; ``startup_s`` (worker processes, compilation) is
+    reported beside it, and ``wall_tuples_per_s`` includes it. The ratio is against the
+    serial run of the same repetition.
+    """
+    import tempfile
+
+    from envs.highway.collect import collect, resolve_parallel
+
+    settings = []
+    for w in workers:
+        w_res, _ = resolve_parallel(w, "auto")
+        for pl in (["auto"] if w_res == 1 else planners):
+            settings.append((w, pl))
+    runs = []
+    for rep in range(reps):
+        for w, pl in settings:
+            with tempfile.TemporaryDirectory(prefix="bench_collect_") as d:
+                t = time.perf_counter()
+                meta = collect(d, preset="paper", seed=rep, progress=progress, workers=w, planner=pl,
+                               sizes={"train": tuples, "val": 1, "test": 1}, chunk_episodes=1,
+                               vehicles_count=vehicles, num_candidates=num_candidates, iterations=iterations,
+                               noise_std=noise_std)
+                wall = time.perf_counter() - t
+            c = meta["collection"]
+            runs.append({"rep": rep, "workers": c["workers"], "planner": c["planner"], "tuples": c["new_tuples"],
+                         "seconds": c["seconds"], "startup_s": c["startup_s"], "tuples_per_s": c["tuples_per_s"],
+                         "wall_s": round(wall, 2), "wall_tuples_per_s": round(c["new_tuples"] / wall, 3)})
+            print(json.dumps(runs[-1]), flush=True)
+    for r in runs:
+        base = next(b for b in runs if b["rep"] == r["rep"] and b["workers"] == 1)
+        r["ratio_vs_serial"] = round(r["tuples_per_s"] / base["tuples_per_s"], 3)
+        r["wall_ratio_vs_serial"] = round(r["wall_tuples_per_s"] / base["wall_tuples_per_s"], 3)
+    summary = {}
+    for r in runs:
+        key = "serial" if r["workers"] == 1 else f"{r['planner']} x{r['workers']}"
+        summary.setdefault(key, []).append(r["tuples_per_s"])
+    return {"settings": {"tuples": tuples, "reps": reps, "vehicles": vehicles, "num_candidates": num_candidates,
+                         "iterations": iterations, "noise_std": noise_std, "cpus": _cpus()},
+            "runs": runs,
+            "mean_tuples_per_s": {k: round(float(np.mean(v)), 3) for k, v in summary.items()},
+            "mean_ratio_vs_serial": {k: round(float(np.mean(v)) / float(np.mean(summary["serial"])), 3)
+                                     for k, v in summary.items()}}
+
+
+def _cpus() -> int:
+    from envs.highway.vector import default_workers
+
+    return default_workers()
 
 
 def bench_validation(seeds=(0, 1, 2, 3, 4), steps: int = 60, horizon: int = 10) -> list:
@@ -122,25 +169,40 @@ def bench_validation(seeds=(0, 1, 2, 3, 4), steps: int = 60, horizon: int = 10) 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m envs.highway.bench", description=__doc__.splitlines()[0])
+    p.add_argument("mode", nargs="?", choices=["all", "collect"], default="all",
+                   help="all: every part below; collect: only the collection throughput, serial vs parallel")
     p.add_argument("--out", required=True)
     p.add_argument("--candidates", type=int, nargs="+", default=[500, 1000, 2000])
     p.add_argument("--iterations", type=int, default=5)
-    p.add_argument("--collect-episodes", type=int, default=3)
+    p.add_argument("--workers", type=int, nargs="+", default=[1, 0],
+                   help="collect: worker counts to compare (1: serial, 0: the core count)")
+    p.add_argument("--planners", nargs="+", default=["workers"], choices=["auto", "batched", "workers"],
+                   help="collect: planners of the parallel settings")
+    p.add_argument("--tuples", type=int, default=300, help="collect: training tuples per run")
+    p.add_argument("--reps", type=int, default=1, help="collect: interleaved repetitions of every setting")
     p.add_argument("--skip", nargs="*", default=[], choices=["env", "plan", "collect", "validation"])
     a = p.parse_args(argv)
     res = {"platform": platform.platform(), "python": platform.python_version(), "jax": jax.__version__,
-           "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()]}
+           "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
+           "command": "python -m envs.highway.bench " + " ".join(argv if argv is not None else sys.argv[1:])}
     hw = _have_highway()
     if not hw:
         res["note"] = "highway-env not installed: env, collect and validation skipped; planning on a synthetic state"
-    if "plan" not in a.skip:
-        res["plan"] = bench_plan(a.candidates, a.iterations)
-    if hw and "env" not in a.skip:
-        res["env"] = [bench_env(vehicles=v) for v in (10, 20)]
-    if hw and "collect" not in a.skip:
-        res["collect"] = bench_collect(a.collect_episodes)
-    if hw and "validation" not in a.skip:
-        res["validation"] = bench_validation()
+    if a.mode == "collect":
+        if not hw:
+            raise SystemExit("python -m envs.highway.bench collect: highway-env is not installed")
+        res["collect"] = bench_collect(a.workers, a.planners, a.tuples, a.reps, iterations=a.iterations)
+        for k, v in res["collect"]["mean_tuples_per_s"].items():
+            print(f"{k:>16}: {v:8.2f} tuples/s  ({res['collect']['mean_ratio_vs_serial'][k]:.2f}x serial)")
+    else:
+        if "plan" not in a.skip:
+            res["plan"] = bench_plan(a.candidates, a.iterations)
+        if hw and "env" not in a.skip:
+            res["env"] = [bench_env(vehicles=v) for v in (10, 20)]
+        if hw and "collect" not in a.skip:
+            res["collect"] = bench_collect(a.workers, a.planners, a.tuples, a.reps, iterations=a.iterations)
+        if hw and "validation" not in a.skip:
+            res["validation"] = bench_validation()
     with open(a.out, "w") as f:
         json.dump(res, f, indent=2)
     print(json.dumps(res, indent=2))

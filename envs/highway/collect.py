@@ -492,7 +492,9 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
         from envs.highway.expert import ExpertPolicy
 
         env = make_env(**env_kwargs)
-        runner = _SerialRunner(env, ExpertPolicy(env, seed=seed, **expert_kwargs), nv)
+        expert = ExpertPolicy(env, seed=seed, **expert_kwargs)
+        expert.warm_up()  # compile now, as the workers do: collection speed is measured after start-up
+        runner = _SerialRunner(env, expert, nv)
     else:
         from envs.highway.vector import EnvWorkers
 

@@ -96,6 +96,14 @@ class ExpertPolicy:
         self._rng = noise_rng(self.seed)
         self._key = self.seed
 
+    def warm_up(self) -> None:
+        """Compile the plan on a throw-away episode (seed 0) of the adapter, so that timing
+        starts after compilation. The next episode's ``adapter.reset(seed)`` and
+        ``reset(seed)`` re-seed the scene, the CEM key and the noise: the data do not change."""
+        self.adapter.reset(0)
+        self.reset(0)
+        self.plan()
+
     def plan(self) -> tuple[np.ndarray, dict]:
         """Noise-free CEM action from the adapter's current true state."""
         s0 = truestate.state_vector_from_env(self.adapter.env, self.adapter.config.get("vehicles_count"))

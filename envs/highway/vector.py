@@ -76,10 +76,7 @@ def _worker(conn, env_kwargs: dict, expert_kwargs: dict | None, num_vehicles: in
             from envs.highway.expert import ExpertPolicy
 
             expert = ExpertPolicy(env, **expert_kwargs)
-            # compile the plan before reporting ready (the episode's own reset re-seeds everything)
-            env.reset(0)
-            expert.reset(0)
-            expert.plan()
+            expert.warm_up()  # compile before reporting ready
         conn.send(("ready", None))
     except BaseException:  # noqa: BLE001 - reported to the parent, which raises
         conn.send(("error", traceback.format_exc()))
