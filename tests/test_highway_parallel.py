@@ -83,14 +83,12 @@ def test_parallel_collection_killed_midway_resumes_to_the_serial_tuples(serial, 
     proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     chunks = out / "chunks"
     deadline = time.time() + 120
-    kids = []
     while time.time() < deadline and proc.poll() is None:
-        kids = kids or _children(proc.pid)
         if len(list(chunks.glob("train-*.npz"))) >= 2:
             break
         time.sleep(0.01)
     assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
-    kids = kids or _children(proc.pid)
+    kids = _children(proc.pid)  # every worker is up once chunks are written
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not (out / "meta.json").exists(), "the collection finished before it was killed"

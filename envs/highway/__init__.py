@@ -3,9 +3,12 @@
 * :func:`make_env` / :class:`HighwayAdapter`: highway-env (``ContinuousAction``, 10 Hz, 200
   steps, crash or off-road ends an episode) with ``{"img": uint8 [64,64,3], "vec": float32 [2]}``
   observations; :func:`resize_frame` is the one frame-resize function.
-* :mod:`envs.highway.kinematics`: pure-JAX model of highway-env's kinematics on the true state.
+* :mod:`envs.highway.kinematics`: pure-JAX model of highway-env's kinematics on the true state;
+  :mod:`envs.highway.truestate`: the flat true state read in numpy, and the ego features
+  stored as a dataset's ``state``.
 * :class:`ExpertPolicy`: CEM on that model (the data-collecting expert); :class:`RandomPolicy`.
-* :func:`collect` / :func:`collect_main`: resumable expert data collection.
+* :func:`collect` / :func:`collect_main`: resumable expert data collection, in parallel worker
+  processes (:mod:`envs.highway.vector`) by default.
 * :func:`evaluate`: closed-loop episodes of any policy ``(img, vec) -> (action, info)``.
 
 highway-env, JAX and the planner are imported lazily where possible (GPU hosts lack highway-env).

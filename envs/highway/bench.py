@@ -98,7 +98,39 @@ def bench_plan(candidates=(500,), iterations: int = 5, horizon: int = 10, vehicl
     return out
 
 
-def bench_collect(workers=(1, 0), planners=("workers",), tuples: int = 300, reps: int = 1, vehicles: int = 10,
+def bench_plan_batch(batches=(1, 16), num_candidates: int = 500, iterations: int = 5, vehicles: int = 10,
+                     reps: int = 3) -> list:
+    """The expert's plan for ``B`` envs in one call (:func:`envs.highway.expert._plan_batch`, the
+    batched planner of parallel collection) against ``B`` serial plans: ms per env."""
+    from envs.highway import expert as X
+    from mqvae_jax.plan import cem as P
+
+    s0, cfg = _state(vehicles)
+    cem = X.cem_config(num_candidates, 10, iterations)
+    model = X.kinematics.make_model_fn(cfg)
+    n = P._count(iterations)
+    one = P.init_state(cem, 0)
+    jax.block_until_ready(P.plan(cem, model, s0, state=one, iterations=iterations))
+    t = time.perf_counter()
+    for _ in range(reps):
+        jax.block_until_ready(P.plan(cem, model, s0, state=one, iterations=iterations))
+    serial = (time.perf_counter() - t) / reps
+    out = []
+    for b in batches:
+        states = jax.tree.map(lambda a: jax.numpy.stack([a] * b), one)
+        kd = np.zeros((b,) + jax.random.key_data(one.key).shape, np.uint32)
+        args = (cem, model, states, np.tile(np.asarray(s0), (b, 1)), np.zeros(b, bool), kd, n)
+        jax.block_until_ready(X._plan_batch_jit(*args))
+        t = time.perf_counter()
+        for _ in range(reps):
+            jax.block_until_ready(X._plan_batch_jit(*args))
+        dt = (time.perf_counter() - t) / reps
+        out.append({"batch": b, "num_candidates": num_candidates, "iterations": iterations, "call_ms": 1e3 * dt,
+                    "ms_per_env": 1e3 * dt / b, "serial_plan_ms": 1e3 * serial})
+    return out
+
+
+def bench_collect(workers=(1, 0), planners=("auto",), tuples: int = 300, reps: int = 1, vehicles: int = 10,
                   num_candidates: int = 500, iterations: int = 5, noise_std: float = 1.0, progress: bool = False) -> dict:
     """Collection throughput of :func:`envs.highway.collect` with the paper preset's expert
     (K = 500, 5 iterations, H = 10, 10 cars, N(0, I) noise) for each setting in ``workers``
@@ -133,22 +165,25 @@ def bench_collect(workers=(1, 0), planners=("workers",), tuples: int = 300, reps
             c = meta["collection"]
             runs.append({"rep": rep, "workers": c["workers"], "planner": c["planner"], "tuples": c["new_tuples"],
                          "seconds": c["seconds"], "startup_s": c["startup_s"], "tuples_per_s": c["tuples_per_s"],
+                         "cpu_ms_per_tuple": c["cpu_ms_per_tuple"],
                          "wall_s": round(wall, 2), "wall_tuples_per_s": round(c["new_tuples"] / wall, 3)})
             print(json.dumps(runs[-1]), flush=True)
     for r in runs:
         base = next(b for b in runs if b["rep"] == r["rep"] and b["workers"] == 1)
         r["ratio_vs_serial"] = round(r["tuples_per_s"] / base["tuples_per_s"], 3)
         r["wall_ratio_vs_serial"] = round(r["wall_tuples_per_s"] / base["wall_tuples_per_s"], 3)
-    summary = {}
+    summary, cpu = {}, {}
     for r in runs:
         key = "serial" if r["workers"] == 1 else f"{r['planner']} x{r['workers']}"
         summary.setdefault(key, []).append(r["tuples_per_s"])
+        cpu.setdefault(key, []).append(r["cpu_ms_per_tuple"])
     return {"settings": {"tuples": tuples, "reps": reps, "vehicles": vehicles, "num_candidates": num_candidates,
                          "iterations": iterations, "noise_std": noise_std, "cpus": _cpus()},
             "runs": runs,
             "mean_tuples_per_s": {k: round(float(np.mean(v)), 3) for k, v in summary.items()},
             "mean_ratio_vs_serial": {k: round(float(np.mean(v)) / float(np.mean(summary["serial"])), 3)
-                                     for k, v in summary.items()}}
+                                     for k, v in summary.items()},
+            "mean_cpu_ms_per_tuple": {k: round(float(np.mean(v)), 2) for k, v in cpu.items()}}
 
 
 def _cpus() -> int:
@@ -176,11 +211,13 @@ def main(argv=None) -> int:
     p.add_argument("--iterations", type=int, default=5)
     p.add_argument("--workers", type=int, nargs="+", default=[1, 0],
                    help="collect: worker counts to compare (1: serial, 0: the core count)")
-    p.add_argument("--planners", nargs="+", default=["workers"], choices=["auto", "batched", "workers"],
+    p.add_argument("--planners", nargs="+", default=["auto"], choices=["auto", "batched", "workers"],
                    help="collect: planners of the parallel settings")
     p.add_argument("--tuples", type=int, default=300, help="collect: training tuples per run")
     p.add_argument("--reps", type=int, default=1, help="collect: interleaved repetitions of every setting")
-    p.add_argument("--skip", nargs="*", default=[], choices=["env", "plan", "collect", "validation"])
+    p.add_argument("--plan-batches", type=int, nargs="*", default=[1, 16],
+                   help="batch sizes of the batched expert plan (K = 500) against serial plans")
+    p.add_argument("--skip", nargs="*", default=[], choices=["env", "plan", "plan_batch", "collect", "validation"])
     a = p.parse_args(argv)
     res = {"platform": platform.platform(), "python": platform.python_version(), "jax": jax.__version__,
            "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
@@ -193,10 +230,13 @@ def main(argv=None) -> int:
             raise SystemExit("python -m envs.highway.bench collect: highway-env is not installed")
         res["collect"] = bench_collect(a.workers, a.planners, a.tuples, a.reps, iterations=a.iterations)
         for k, v in res["collect"]["mean_tuples_per_s"].items():
-            print(f"{k:>16}: {v:8.2f} tuples/s  ({res['collect']['mean_ratio_vs_serial'][k]:.2f}x serial)")
+            print(f"{k:>16}: {v:8.2f} tuples/s  ({res['collect']['mean_ratio_vs_serial'][k]:.2f}x serial), "
+                  f"{res['collect']['mean_cpu_ms_per_tuple'][k]:.1f} CPU ms/tuple")
     else:
         if "plan" not in a.skip:
             res["plan"] = bench_plan(a.candidates, a.iterations)
+        if "plan_batch" not in a.skip and a.plan_batches:
+            res["plan_batch"] = bench_plan_batch(a.plan_batches, iterations=a.iterations)
         if hw and "env" not in a.skip:
             res["env"] = [bench_env(vehicles=v) for v in (10, 20)]
         if hw and "collect" not in a.skip:

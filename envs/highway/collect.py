@@ -507,7 +507,7 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
                                     BatchedExpert(env_config, workers, **expert_kwargs),
                                     env_config["lanes_count"], state_size(nv))
     startup = time.perf_counter() - t_start
-    t_collect = time.perf_counter()
+    t_collect, cpu_collect = time.perf_counter(), time.process_time()
     log.t0 = t_collect
     splits, stats = {}, {}
     try:
@@ -524,9 +524,12 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
                 "done_fraction": float(data["done"].mean()), "mean_reward": float(data["reward"].mean()),
             }
             log.line(f"{split}: done, {need:,} tuples from {k} chunks")
+        new_time = time.perf_counter() - t_collect
+        # CPU time of the collection (this process and the workers' jobs; start-up excluded):
+        # a measure of the work per tuple that a busy machine does not inflate as it does wall time
+        cpu = time.process_time() - cpu_collect + getattr(getattr(runner, "w", None), "cpu_s", 0.0)
     finally:
         runner.close()
-    new_time = time.perf_counter() - t_collect
 
     meta = {
         "task": "highway", "preset": preset, "seed": int(seed), "env_version": highway_env.__version__,
@@ -535,6 +538,8 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
         "state_names": list(STATE_NAMES), "stats": stats,
         "collection": {"new_tuples": log.new, "seconds": round(new_time, 2), "startup_s": round(startup, 2),
                        "tuples_per_s": round(log.new / new_time, 3) if log.new and new_time > 0 else None,
+                       "cpu_s": round(cpu, 2),
+                       "cpu_ms_per_tuple": round(1e3 * cpu / log.new, 2) if log.new else None,
                        "workers": workers, "planner": planner},
     }
     for s in SPLITS:

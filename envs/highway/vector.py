@@ -22,6 +22,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import sys
+import time
 import traceback
 from contextlib import contextmanager
 from multiprocessing.connection import wait
@@ -77,15 +78,16 @@ def _worker(conn, env_kwargs: dict, expert_kwargs: dict | None, num_vehicles: in
 
             expert = ExpertPolicy(env, **expert_kwargs)
             expert.warm_up()  # compile before reporting ready
-        conn.send(("ready", None))
+        conn.send(("ready", None, 0.0))
     except BaseException:  # noqa: BLE001 - reported to the parent, which raises
-        conn.send(("error", traceback.format_exc()))
+        conn.send(("error", traceback.format_exc(), 0.0))
         return
     while True:
         try:
             cmd, arg = conn.recv()
         except (EOFError, OSError):
             break
+        cpu = time.process_time()
         try:
             if cmd == "reset":
                 obs = env.reset(arg)
@@ -106,7 +108,7 @@ def _worker(conn, env_kwargs: dict, expert_kwargs: dict | None, num_vehicles: in
         except Exception:  # noqa: BLE001 - reported to the parent, which raises
             reply = ("error", traceback.format_exc())
         try:
-            conn.send(reply)
+            conn.send(reply + (time.process_time() - cpu,))
         except (BrokenPipeError, OSError):  # the parent is gone (killed): stop
             break
     env.close()
@@ -123,7 +125,8 @@ class EnvWorkers:
     ``env_kwargs``: :func:`~envs.highway.adapter.make_env` arguments; ``expert_kwargs``:
     :class:`~envs.highway.expert.ExpertPolicy` arguments for ``episode`` jobs (``None``: the
     workers only step). ``send(i, cmd, arg)`` starts a job on worker ``i``;
-    ``recv(i)`` returns its result; ``ready(timeout)`` lists workers whose result is waiting.
+    ``recv(i)`` returns its result; ``ready(timeout)`` lists workers whose result is waiting;
+    ``cpu_s`` sums the CPU time of the jobs received so far.
     """
 
     def __init__(self, n: int, env_kwargs: dict, expert_kwargs: dict | None, num_vehicles: int):
@@ -131,6 +134,7 @@ class EnvWorkers:
             raise ValueError(f"workers: must be >= 1, got {n}")
         ctx = mp.get_context("spawn")
         self.conns, self.procs = [], []
+        self.cpu_s = 0.0  # CPU time the workers spent on jobs (start-up excluded)
         with _environ(_worker_env()):
             for _ in range(n):
                 parent, child = ctx.Pipe()
@@ -154,11 +158,12 @@ class EnvWorkers:
 
     def recv(self, i: int):
         try:
-            status, out = self.conns[i].recv()
+            status, out, cpu = self.conns[i].recv()
         except EOFError:
             raise WorkerError(f"highway worker {i} died (exit code {self.procs[i].exitcode})") from None
         if status == "error":
             raise WorkerError(f"highway worker {i} failed:\n{out}")
+        self.cpu_s += cpu
         return out
 
     def ready(self, indices, timeout: float | None = None) -> list[int]:
