@@ -64,13 +64,17 @@ class CollectConfig:
     (stretch-reach only): per-step probability of a uniform random action instead of the
     feedback controller's (our addition to the paper's collector, see
     ``envs.stretch_reach.collect``; 0 reproduces the paper's; highway's expert has its own
-    N(0, I) action noise, so it must be 0 there).
+    N(0, I) action noise, so it must be 0 there). ``workers`` (highway only): worker processes
+    collecting in parallel, 0 for the machine's core count, 1 for the serial collector; it does
+    not change the data, so it is left out of the stage's hash (a collection killed by a
+    timeout resumes with any value).
     """
 
     preset: str = "quick"
     sizes: tuple[int, ...] = ()
     seed: int = 0
     explore_prob: float = 0.0
+    workers: int = 0
 
 
 @dataclasses.dataclass
@@ -420,6 +424,9 @@ def _validate_collect(cfg: RunConfig) -> None:
              "applies to stretch-reach only (highway's expert adds N(0, I) action noise); must be 0")
     _require(c.preset in ("quick", "paper"), "collect.preset",
              f"must be quick or paper (the environments' collection presets), got {c.preset!r}")
+    _require(c.workers >= 0, "collect.workers", f"must be >= 0 (0: the core count), got {c.workers}")
+    _require(cfg.task == "highway" or c.workers == 0, "collect.workers",
+             "applies to highway only (stretch-reach collects in one batched simulation); must be 0")
     if c.sizes:
         _require(len(c.sizes) == 3 and all(n >= 1 for n in c.sizes), "collect.sizes",
                  f"needs three positive counts (train, val, test) or [] for the preset's, got {list(c.sizes)}")
@@ -528,6 +535,10 @@ def stage_config(cfg: RunConfig, stage: str) -> dict:
     if isinstance(out.get("train"), dict) and out["train"].get("compute_dtype") == "float32":
         # the default: stages run before the field existed keep their hash
         out["train"] = {k: v for k, v in out["train"].items() if k != "compute_dtype"}
+    if isinstance(out.get("collect"), dict):
+        # how many processes collect does not change the data (tested), so a collection
+        # resumes across calls with any value
+        out["collect"] = {k: v for k, v in out["collect"].items() if k != "workers"}
     if stage == "train-vae":
         # Only the trained methods' hyperparameters matter.
         out["methods"] = {m: d["methods"][m] for m in cfg.train.methods}
