@@ -37,6 +37,34 @@ def test_nll_falls_on_synthetic_linear_system():
     np.testing.assert_allclose(hist2["val_dyn"], hist["val_dyn"], rtol=1e-6)
 
 
+def test_vmapped_members_equal_models_trained_alone_and_bootstrap_members_differ():
+    train, val = _linear_system(600, seed=0), _linear_system(100, seed=1)
+    cfg = W.WorldModelConfig(dyn_hidden=(8,), rew_hidden=(8,), epochs=6, batch_size=64)
+    keys = [jax.random.PRNGKey(s) for s in (3, 4, 5)]
+    wms, hists = W.train_world_models(train, val, cfg, keys, progress=False)
+    for k, wm, h in zip(keys, wms, hists):
+        alone, h_alone = W.train_world_model(train, val, cfg, key=k, progress=False)
+        for x, y in zip(jax.tree.leaves((wm.dyn_params, wm.rew_params)),
+                        jax.tree.leaves((alone.dyn_params, alone.rew_params))):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(h["val_dyn"], h_alone["val_dyn"], rtol=1e-5)
+        assert h["diverged_epoch"] is None
+    leaves = [np.concatenate([np.ravel(x) for x in jax.tree.leaves(m.dyn_params)]) for m in wms]
+    assert not np.allclose(leaves[0], leaves[1])  # members start from their own initialisation
+    # Bootstrap: each member sees its own resample, so even one key's curve changes.
+    boot, bh = W.train_world_models(train, val, cfg, keys[:1], progress=False, bootstrap=True)
+    assert not np.allclose(bh[0]["train_dyn"], hists[0]["train_dyn"])
+
+
+def test_divergence_guard_freezes_a_member_at_its_last_finite_parameters():
+    train, val = _linear_system(256, seed=0), _linear_system(64, seed=1)
+    cfg = W.WorldModelConfig(dyn_hidden=(8,), rew_hidden=(8,), epochs=4, batch_size=64, dyn_lr=1e30, rew_lr=1e30)
+    wm, hist = W.train_world_model(train, val, cfg, key=jax.random.PRNGKey(0), progress=False)
+    assert hist["diverged_epoch"] is not None
+    for x in jax.tree.leaves((wm.dyn_params, wm.rew_params)):
+        assert np.all(np.isfinite(np.asarray(x)))
+
+
 def _expected_params(in_dim, hidden, out_dim):
     sizes = [in_dim, *hidden]
     n = sum(sizes[i] * sizes[i + 1] + 3 * sizes[i + 1] for i in range(len(hidden)))  # W, b, LN scale+bias

@@ -247,11 +247,13 @@ def stage_train_world(ctx: StageContext) -> dict:
                                            splits[s]["reward"], mask) for s in ("train", "val", "test")}
         folder = ctx.dir / world_name(m, k)
         seeds, trained = [], []
-        for si in range(w.num_seeds):
-            wcfg_i = world_model_config(cfg, j, si)
-            wm_i, hist = wmod.train_world_model(data["train"], data["val"], wcfg_i,
-                                                key=jax.random.PRNGKey(wcfg_i.seed), progress=ctx.progress,
-                                                mask=mask, latent_dim=lat["train_z_mean"].shape[1])
+        # Every world-model seed of the combination in one vmapped program; each equals a model
+        # trained alone with its seed (world.model.train_world_models).
+        wcfgs = [world_model_config(cfg, j, si) for si in range(w.num_seeds)]
+        wms, hists = wmod.train_world_models(data["train"], data["val"], wcfgs[0],
+                                             [jax.random.PRNGKey(c.seed) for c in wcfgs], progress=ctx.progress,
+                                             mask=mask, latent_dim=lat["train_z_mean"].shape[1])
+        for si, (wcfg_i, wm_i, hist) in enumerate(zip(wcfgs, wms, hists)):
             sdir = world_seed_dir(folder, si)
             sdir.mkdir(parents=True, exist_ok=True)
             wmod.save_world_model(sdir / "world_model.npz", wm_i)
@@ -259,7 +261,8 @@ def stage_train_world(ctx: StageContext) -> dict:
             nll_i = {key: np.asarray(v) for key, v in wmod.nll(wm_i, data["test"]).items()}
             seeds.append({"seed_index": si, "seed": wcfg_i.seed, "dir": str(sdir.relative_to(folder)),
                           "test_nll_dyn_mean": float(np.mean(nll_i["dyn"])),
-                          "test_nll_rew_mean": float(np.mean(nll_i["rew"]))})
+                          "test_nll_rew_mean": float(np.mean(nll_i["rew"])),
+                          "diverged_epoch": hist["diverged_epoch"]})
             trained.append((wcfg_i, wm_i, nll_i))
         # The figures' data and the summary describe seed 0.
         wcfg, wm, nll = trained[0]

@@ -7,6 +7,7 @@ from mqvae_jax.world.layers import check_pallas_options, mlp_layers, rational_ta
 from mqvae_jax.world.model import (  # noqa: F401
     FORMAT_VERSION, WorldModel, WorldModelConfig, WorldModelError, decode_states, init_world_model,
     latent_transitions, layer_sizes, load_world_model, nll, param_count, save_world_model, train_world_model,
+    train_world_models,
     unmask_latent,
 )
 from mqvae_jax.world.rollout import (  # noqa: F401
