@@ -13,6 +13,10 @@ cannot tell what other actions do and the CEM exploits its extrapolation: with t
 the latent, a world model on ``explore_prob=0`` data reached no target in 6 trials, on 0.3 all 6
 (docs/stretch_reach.md). ``explore_prob=0`` reproduces the paper's collector.
 
+Every split also stores the true state before and after each transition (``state`` /
+``next_state``, columns named by ``meta["state_names"]``: y, z, vy, vz, target_z, object_dx), for
+probing what the latent dims hold; the VAE never sees them.
+
 Presets (tuples train / val / test): ``paper`` 2,983 / 63 / 107 as in the paper; ``quick`` 600 / 40 / 60.
 
 CLI: ``mqvae collect stretch-reach --preset quick --out DIR --seed 0`` (or ``python -m envs.stretch_reach.collect``).
@@ -73,7 +77,7 @@ def make_rollout(env: StretchReach, noise_std: float = NOISE_STD, explore_prob: 
             s2 = env.step(s, a)
             out = {"img": s.obs["img"], "vec": s.obs["vec"], "action": a, "next_img": s2.obs["img"],
                    "next_vec": s2.obs["vec"], "reward": s2.reward, "done": s2.done > 0,
-                   "valid": s.done == 0, "target_z": s.info["target_z"]}
+                   "valid": s.done == 0, "state": true_state(env, s), "next_state": true_state(env, s2)}
             return s2, out
 
         _, traj = jax.lax.scan(body, state, jax.random.split(k_noise, horizon))
@@ -82,9 +86,29 @@ def make_rollout(env: StretchReach, noise_std: float = NOISE_STD, explore_prob: 
     return jax.jit(jax.vmap(episode))
 
 
+def state_names(env: StretchReach) -> list[str]:
+    """Names of the columns of :func:`true_state`: the arm (y, z, vy, vz), the object height,
+    and the object's x misalignment when it varies per episode (``x_jitter > 0``)."""
+    names = ["y", "z", "vy", "vz", "target_z"]
+    return names + ["object_dx"] if env.options["x_jitter"] > 0 else names
+
+
+def true_state(env: StretchReach, s) -> jax.Array:
+    """float32 [F] true state of an env state, in the order of :func:`state_names`: what varies
+    from tuple to tuple (arm) or episode to episode (object). ``object_dx`` is the object's x
+    offset from its nominal position (m)."""
+    cols = [s.obs["vec"], s.info["target_z"][None]]
+    if env.options["x_jitter"] > 0:
+        cols.append((s.info["object_x"] - env._object_x)[None])
+    return jnp.concatenate(cols).astype(jnp.float32)
+
+
+_SPLIT_ARRAYS = ("img", "vec", "action", "next_img", "next_vec", "reward", "done", "state", "next_state")
+
+
 def collect_split(rollout, key, n_tuples: int, batch: int, pbar=None) -> tuple[dict, int]:
     """Collect exactly ``n_tuples`` tuples from batches of ``batch`` episodes; returns (arrays, episodes)."""
-    parts = {k: [] for k in ("img", "vec", "action", "next_img", "next_vec", "reward", "done", "episode", "step")}
+    parts = {k: [] for k in _SPLIT_ARRAYS + ("episode", "step")}
     have, episode, chunk = 0, 0, 0
     while have < n_tuples:
         keys = jax.random.split(jax.random.fold_in(key, chunk), batch)
@@ -95,7 +119,7 @@ def collect_split(rollout, key, n_tuples: int, batch: int, pbar=None) -> tuple[d
             take = min(n, n_tuples - have)
             if take <= 0:
                 break
-            for k in ("img", "vec", "action", "next_img", "next_vec", "reward", "done"):
+            for k in _SPLIT_ARRAYS:
                 parts[k].append(np.asarray(traj[k][b, :take]))
             parts["episode"].append(np.full(take, episode, np.int32))
             parts["step"].append(np.arange(take, dtype=np.int32))
@@ -104,7 +128,7 @@ def collect_split(rollout, key, n_tuples: int, batch: int, pbar=None) -> tuple[d
             if pbar is not None:
                 pbar.update(take)
     out = {k: np.concatenate(v, 0) for k, v in parts.items()}
-    for k in ("vec", "action", "next_vec", "reward"):
+    for k in ("vec", "action", "next_vec", "reward", "state", "next_state"):
         out[k] = out[k].astype(np.float32)
     out["done"] = out["done"].astype(bool)
     return out, episode
@@ -163,6 +187,7 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
                       "noise_std": NOISE_STD, "explore_prob": float(explore_prob), "batch": int(batch)},
         "episodes": episodes, "success_rate": {s: _success_rate(splits[s]) for s in splits},
         "vec_names": ["y", "z", "vy", "vz"], "action_names": ["vy_cmd", "vz_cmd"],
+        "state_names": state_names(env),
         "sizes": {s: int(splits[s]["img"].shape[0]) for s in splits},
         "seconds": round(time.time() - t0, 2),
     }
@@ -190,12 +215,21 @@ def collect_main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=64, help="episodes simulated at once")
     p.add_argument("--explore-prob", type=float, default=EXPLORE_PROB,
                    help="per-step probability of a uniform random action (0: the paper's collector)")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=NUMBER",
+                   help="a StretchReach option, e.g. --option exposure=0.55 --option sensor_noise=0.02")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     if args.task != "stretch-reach":
         p.error(f"task: this collector handles stretch-reach, got {args.task!r}")
+    env_options = {}
+    for item in args.option:
+        key, _, value = item.partition("=")
+        try:
+            env_options[key.strip()] = float(value)
+        except ValueError:
+            p.error(f"--option {item!r}: expected KEY=NUMBER")
     meta = collect(args.out, preset=args.preset, seed=args.seed, progress=not args.no_progress, batch=args.batch,
-                   explore_prob=args.explore_prob)
+                   explore_prob=args.explore_prob, env_options=env_options)
     print(f"wrote {args.out}: {meta['sizes']} tuples, {meta['episodes']} episodes in {meta['seconds']} s")
     return 0
 

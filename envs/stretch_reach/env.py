@@ -66,6 +66,13 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     "max_steps": MAX_STEPS,
     "image_size": 64,
     "fovy": None,                      # None: the MJCF camera's 30 deg
+    # Camera realism (all off by default: the clean render). A real camera's frame is the scene's
+    # radiance times an exposure gain, with per-episode lighting changes and per-frame sensor
+    # noise; docs/stretch_reach.md ("Minimal realization: measurements") measures what they do
+    # to the q-VAE's loss terms.
+    "exposure": 1.0,                   # gain on the rendered intensity before quantisation (< 1: darker)
+    "light_jitter": 0.0,               # per-episode gain factor U(1 - j, 1 + j) on top of the exposure
+    "sensor_noise": 0.0,               # per-frame, per-pixel N(0, s^2) added in [0, 1] units
 }
 
 
@@ -111,6 +118,12 @@ def _check_options(opts: Mapping[str, Any]) -> dict:
         raise ValueError(f"v_max: need two positive speeds (y, z), got {o['v_max']}")
     if int(o["substeps"]) < 1 or o["control_dt"] <= 0:
         raise ValueError(f"substeps >= 1 and control_dt > 0 required, got {o['substeps']}, {o['control_dt']}")
+    if not o["exposure"] > 0:
+        raise ValueError(f"exposure: must be > 0, got {o['exposure']}")
+    if not 0.0 <= o["light_jitter"] < 1.0:
+        raise ValueError(f"light_jitter: must be in [0, 1), got {o['light_jitter']}")
+    if not o["sensor_noise"] >= 0:
+        raise ValueError(f"sensor_noise: must be >= 0, got {o['sensor_noise']}")
     if int(o["max_steps"]) < 1 or int(o["image_size"]) < 8:
         raise ValueError(f"max_steps >= 1 and image_size >= 8 required, got {o['max_steps']}, {o['image_size']}")
     o["target_z_range"] = (float(lo), float(hi))
@@ -160,6 +173,8 @@ class StretchReach(_BraxEnv):
         self.renderer = Renderer(m, "head_rgb", n, n, fovy=o["fovy"])
         self._v_max = jnp.asarray(o["v_max"], jnp.float32)
         self._carry = self._velocity_carry()
+        # the camera-realism options need per-episode randomness, kept in info only when on
+        self._camera_on = (o["exposure"] != 1.0 or o["light_jitter"] > 0 or o["sensor_noise"] > 0)
 
     def _velocity_carry(self) -> np.ndarray:
         """Displacement over one control step per unit initial velocity with zero command, (y, z).
@@ -228,6 +243,7 @@ class StretchReach(_BraxEnv):
         """New episode with the object's height fixed to ``target_z`` (m); the key draws the rest."""
         o = self.options
         k_x, k_init, k_y, k_z = jax.random.split(key, 4)
+        k_cam = jax.random.fold_in(key, 5)  # apart from the split: the other draws stay as they were
         target_z = jnp.asarray(target_z, jnp.float32)
         x = self._object_x + jax.random.uniform(k_x, (), minval=-o["x_jitter"], maxval=o["x_jitter"])
         home = jnp.asarray(o["home"], jnp.float32)
@@ -235,9 +251,9 @@ class StretchReach(_BraxEnv):
                           jax.random.uniform(k_z, (), minval=Z_RANGE[0], maxval=Z_RANGE[1])])
         use_rand = jax.random.uniform(k_init, ()) < o["random_init_prob"]
         yz = jnp.where(use_rand, rand, home)
-        return self._reset_at(yz, target_z, x)
+        return self._reset_at(yz, target_z, x, k_cam)
 
-    def _reset_at(self, yz, target_z, object_x) -> State:
+    def _reset_at(self, yz, target_z, object_x, camera_key=None) -> State:
         from mujoco import mjx
 
         d = self._data0
@@ -249,7 +265,13 @@ class StretchReach(_BraxEnv):
         reward, e, v = self._reward(d, target)
         info = {"success": jnp.float32(0.0), "target_z": target_z, "target": target,
                 "object_x": jnp.asarray(object_x, jnp.float32), "steps": jnp.int32(0)}
-        return State(pipeline_state=d, obs=self._obs(d), reward=jnp.float32(0.0), done=jnp.float32(0.0),
+        if self._camera_on:
+            k = jax.random.PRNGKey(0) if camera_key is None else camera_key
+            k_gain, k_noise = jax.random.split(k)
+            j = self.options["light_jitter"]
+            info["camera_gain"] = self.options["exposure"] * jax.random.uniform(k_gain, (), minval=1.0 - j, maxval=1.0 + j)
+            info["camera_key"] = k_noise
+        return State(pipeline_state=d, obs=self._obs(d, info), reward=jnp.float32(0.0), done=jnp.float32(0.0),
                      metrics={"distance": e, "speed": v}, info=info)
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -284,7 +306,7 @@ class StretchReach(_BraxEnv):
         success = (reward >= SUCCESS_REWARD).astype(jnp.float32)
         done = jnp.maximum(success, (steps >= o["max_steps"]).astype(jnp.float32))
         info = {**state.info, "success": success, "steps": steps}
-        return state.replace(pipeline_state=d, obs=self._obs(d), reward=reward, done=done,
+        return state.replace(pipeline_state=d, obs=self._obs(d, info), reward=reward, done=done,
                              metrics={"distance": e, "speed": v}, info=info)
 
     def observation(self, state: State):
@@ -309,9 +331,21 @@ class StretchReach(_BraxEnv):
     def _vyz(self, d):
         return jnp.stack([d.qvel[self._arm_v], d.qvel[self._lift_v]])
 
-    def _obs(self, d):
+    def _obs(self, d, info=None):
         vec = jnp.concatenate([self._yz(d), self._vyz(d)]).astype(jnp.float32)
-        return {"img": self.renderer.render(d.geom_xpos, d.geom_xmat), "vec": vec}
+        if not self._camera_on:
+            return {"img": self.renderer.render(d.geom_xpos, d.geom_xmat), "vec": vec}
+        return {"img": self._camera_image(d, info), "vec": vec}
+
+    def _camera_image(self, d, info):
+        """The render through the camera model: gain (exposure x the episode's lighting), then
+        sensor noise (a fresh draw per frame: the key is folded with the step), then 8-bit."""
+        img = self.renderer.render_float(d.geom_xpos, d.geom_xmat) * info["camera_gain"]
+        sigma = self.options["sensor_noise"]
+        if sigma > 0:
+            k = jax.random.fold_in(info["camera_key"], info["steps"])
+            img = img + sigma * jax.random.normal(k, img.shape, img.dtype)
+        return jnp.round(jnp.clip(img, 0.0, 1.0) * 255.0).astype(jnp.uint8)
 
     def _reward(self, d, target):
         e = jnp.linalg.norm(self._yz(d) - target)

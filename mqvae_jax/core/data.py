@@ -16,7 +16,14 @@ key             dtype      shape             meaning
 ``done``        bool       [N]               episode ended with this transition
 ``episode``     int32      [N]               episode id (contiguous steps share it)
 ``step``        int32      [N]               time step within the episode
+``state``       float32    [N, F]            optional: the simulator's true state at x
+``next_state``  float32    [N, F]            optional: the true state at x'
 ==============  =========  ================  ==========================================
+
+``state`` / ``next_state`` (both or neither) hold the task's true factors, named in order by
+``meta["state_names"]`` (F names); a split without them is still valid (datasets from before
+they existed). They are what a probe regresses latent dims onto
+(:mod:`mqvae_jax.latent`), never a VAE input.
 
 ``meta.json`` records at least ``task``, ``preset``, ``seed``, ``env_version`` and the
 split sizes. Loading validates every array (presence, dtype, shape, NaN/inf, range) and
@@ -39,6 +46,8 @@ SPLITS = ("train", "val", "test")
 IMAGE_KEYS = ("img", "next_img")
 FLOAT_KEYS = ("vec", "next_vec", "action", "reward")
 KEYS = ("img", "vec", "action", "next_img", "next_vec", "reward", "done", "episode", "step")
+#: Optional arrays: the simulator's true state before / after each transition, [N, F] float32.
+STATE_KEYS = ("state", "next_state")
 
 
 class DatasetError(ValueError):
@@ -51,6 +60,12 @@ def validate_split(arrays: Mapping[str, np.ndarray], name: str = "split", img_sh
     if missing:
         raise DatasetError(f"{name}: missing arrays {missing}; a split needs {list(KEYS)}")
     out = {k: np.asarray(arrays[k]) for k in KEYS}
+    has_state = [k for k in STATE_KEYS if k in arrays]
+    if has_state and len(has_state) != len(STATE_KEYS):
+        raise DatasetError(f"{name}/{has_state[0]}: {list(STATE_KEYS)} come together; "
+                           f"missing {sorted(set(STATE_KEYS) - set(has_state))}")
+    for k in has_state:
+        out[k] = np.asarray(arrays[k])
     n = out["img"].shape[0] if out["img"].ndim else -1
     if n <= 0:
         raise DatasetError(f"{name}/img: empty or scalar array, shape {out['img'].shape}")
@@ -85,7 +100,46 @@ def validate_split(arrays: Mapping[str, np.ndarray], name: str = "split", img_sh
             raise DatasetError(f"{name}/{k}: must be int32 [N], got {out[k].dtype} {out[k].shape}")
         if (out[k] < 0).any():
             raise DatasetError(f"{name}/{k}: values must be >= 0")
+    if has_state:
+        _validate_state(out, name, n)
     return out
+
+
+def _validate_state(out: Mapping[str, np.ndarray], name: str, n: int) -> None:
+    """``state`` and ``next_state``: float32 [N, F] with the same F >= 1, finite."""
+    for k in STATE_KEYS:
+        a = out[k]
+        if a.dtype != np.float32:
+            raise DatasetError(f"{name}/{k}: dtype must be float32, got {a.dtype}")
+        if a.ndim != 2 or a.shape[0] != n or a.shape[1] < 1:
+            raise DatasetError(f"{name}/{k}: shape must be [N={n}, F >= 1], got {a.shape}")
+        bad = ~np.isfinite(a)
+        if bad.any():
+            idx = int(np.argwhere(bad.any(-1))[0, 0])
+            raise DatasetError(f"{name}/{k}: {int(bad.sum())} NaN/inf values (first at tuple {idx})")
+    if out["next_state"].shape != out["state"].shape:
+        raise DatasetError(f"{name}/next_state: shape must equal state's {out['state'].shape}, "
+                           f"got {out['next_state'].shape}")
+
+
+def check_state_names(meta: Mapping, splits: Mapping[str, Mapping[str, np.ndarray]]) -> None:
+    """``meta["state_names"]`` must name every column of each split's ``state`` (when present)."""
+    with_state = {s: a for s, a in splits.items() if "state" in a}
+    if not with_state:
+        return
+    names = meta.get("state_names")
+    if not isinstance(names, (list, tuple)) or not all(isinstance(v, str) for v in names):
+        raise DatasetError(f"meta.json/state_names: needs a list of factor names when the splits hold "
+                           f"'state', got {names!r}")
+    if len(set(names)) != len(names):
+        raise DatasetError(f"meta.json/state_names: duplicate names in {list(names)}")
+    for s, a in with_state.items():
+        f = a["state"].shape[1]
+        if len(names) != f:
+            raise DatasetError(f"meta.json/state_names: {len(names)} names for {s}/state with F={f} columns")
+    if len(with_state) != len(splits):
+        raise DatasetError(f"state: present in splits {sorted(with_state)} but not in "
+                           f"{sorted(set(splits) - set(with_state))}; all splits or none")
 
 
 def atomic_write(path, write_fn) -> None:
@@ -167,6 +221,7 @@ def save_dataset(folder, splits: Mapping[str, Mapping[str, np.ndarray]], meta: M
     for s in SPLITS:
         if s not in splits:
             raise DatasetError(f"splits: missing split {s!r}")
+    check_state_names(meta, {s: splits[s] for s in SPLITS})
     sizes = {}
     for s in SPLITS:
         save_split(folder / f"{s}.npz", splits[s])
@@ -178,12 +233,22 @@ def load_dataset(folder, splits=SPLITS) -> tuple[dict, dict]:
     """Return ``({split: arrays}, meta)`` for a dataset folder, validated."""
     folder = Path(folder)
     meta = load_meta(folder)
-    return {s: load_split(folder / f"{s}.npz") for s in splits}, meta
+    out = {s: load_split(folder / f"{s}.npz") for s in splits}
+    check_state_names(meta, out)
+    return out, meta
+
+
+def state_names(meta: Mapping) -> list[str]:
+    """The true-state factor names of a dataset (``[]`` for a dataset without ``state``)."""
+    return list(meta.get("state_names") or [])
 
 
 def concat_splits(parts) -> dict:
-    """Concatenate a list of split dicts along the tuple axis."""
-    return {k: np.concatenate([np.asarray(p[k]) for p in parts], axis=0) for k in KEYS}
+    """Concatenate a list of split dicts along the tuple axis (``state`` / ``next_state``
+    too when every part has them)."""
+    parts = list(parts)
+    keys = KEYS + (STATE_KEYS if parts and all("state" in p for p in parts) else ())
+    return {k: np.concatenate([np.asarray(p[k]) for p in parts], axis=0) for k in keys}
 
 
 def synthetic_dataset(n: int, vec_dim: int = 2, seed: int = 0, n_episodes: int | None = None) -> dict:
