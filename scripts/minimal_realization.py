@@ -64,6 +64,8 @@ def main(argv=None) -> int:
     p.add_argument("--data", help="dataset folder")
     p.add_argument("--collect", choices=["stretch-reach"], help="collect a fresh dataset of this task first")
     p.add_argument("--preset", default="paper", help="collection preset with --collect")
+    p.add_argument("--sizes", type=int, nargs=3, metavar=("TRAIN", "VAL", "TEST"),
+                   help="tuple counts with --collect (default: the preset's)")
     p.add_argument("--seed", type=int, default=0, help="collection seed (with --collect) and probe seed")
     p.add_argument("--max-loss", type=float, default=0.01)
     p.add_argument("--steps", type=int, default=1500, help="Adam steps per MLP fit")
@@ -76,7 +78,8 @@ def main(argv=None) -> int:
         from envs.stretch_reach.collect import collect
 
         data = tempfile.mkdtemp(prefix="minreal_")
-        collect(data, preset=args.preset, seed=args.seed, progress=False)
+        sizes = dict(zip(("train", "val", "test"), args.sizes)) if args.sizes else None
+        collect(data, preset=args.preset, seed=args.seed, progress=False, sizes=sizes)
     res = measure(data, max_loss=args.max_loss, steps=args.steps, seed=args.seed)
     print(format_table(res))
     if args.out:

@@ -61,6 +61,30 @@ def term_balance(model, params, qc, img_u8, vec, seed: int = 0) -> dict:
     return rec
 
 
+def scale_response(model, params, img_u8, vec, factors=(0.5, 0.8, 1.25)) -> dict:
+    """How much the decoded image changes when every latent dim is scaled by ``c``: image MSE
+    between ``decode(c * E[z|x])`` and ``decode(E[z|x])`` and against the data, per ``c``.
+
+    A decoder whose first layer is followed by LayerNorm is close to invariant to a common
+    scale of z (exactly so without the layer's bias), so the prior can shrink every dim at
+    almost no reconstruction cost: the absolute std of a dim then says little about use."""
+    import jax
+    import jax.numpy as jnp
+
+    from mqvae_jax.distributions import continuous_bernoulli_mean
+    from mqvae_jax.networks import VAE, image_to_unit
+
+    x = image_to_unit(jnp.asarray(img_u8))
+    mean, _ = model.apply(params, x, jnp.asarray(vec, jnp.float32), method=VAE.encode)
+    dec = jax.jit(lambda z: continuous_bernoulli_mean(model.apply(params, z, method=VAE.decode)["img_logits"]))
+    base = dec(mean)
+    out = {"mse_data": float(jnp.mean((base - x) ** 2))}
+    for c in factors:
+        y = dec(c * mean)
+        out[f"x{c}"] = {"mse_vs_unscaled": float(jnp.mean((y - base) ** 2)), "mse_data": float(jnp.mean((y - x) ** 2))}
+    return out
+
+
 def probe_run(vae_dir, data_dir, threshold: float = 0.15, split: str = "train", balance_n: int = 256,
               mlp_steps: int = 1500, seed: int = 0) -> dict:
     from mqvae_jax import latent, train as train_mod
@@ -90,13 +114,18 @@ def probe_run(vae_dir, data_dir, threshold: float = 0.15, split: str = "train", 
     test = splits["test"]
     n = min(balance_n, test["img"].shape[0])
     bal = term_balance(model, params, qc, test["img"][:n], test["vec"][:n], seed=seed)
+    # signal-to-noise per dim: spread of the encoder means over the encoder's own std
+    zs, zls = train_mod.encode_dataset(model, params, splits[split]["img"], splits[split]["vec"])
+    snr = np.std(zs, axis=0, ddof=1) / np.mean(np.exp(zls), axis=0)
+    scale = scale_response(model, params, test["img"][:n], test["vec"][:n])
     return {"vae": str(vae_dir), "data": str(data_dir), "qvae": qc.to_dict(), "state_names": names,
             "split": split, "threshold": threshold, "std_sorted": np.sort(std)[::-1].tolist(),
             "n_active": int(mask.sum()), "active_dims": np.flatnonzero(mask).tolist(),
             "hoyer": float(latent.hoyer_sparsity(z[split])),
             "mse_img": float(np.mean((rimg - test["img"].astype(np.float32) / 255.0) ** 2)),
             "mse_vec": float(np.mean((rvec - test["vec"]) ** 2)),
-            "probe": probes, "sweep": sweep, "balance": bal, "balance_n": n}
+            "probe": probes, "sweep": sweep, "balance": bal, "balance_n": n,
+            "snr_sorted_by_std": snr[np.argsort(-std)].tolist(), "scale_response": scale}
 
 
 def summary_line(r: dict) -> str:
@@ -116,6 +145,10 @@ def summary_line(r: dict) -> str:
         f"  terms: recon {b['recon']:.4g} reg {b['reg']:.4g} entropy {b['entropy']:.4g}; log p(img) "
         f"{b['log_px_img']:.1f} log p(vec) {b['log_px_vec']:.1f}; grad norms recon {b['grad_norm_recon']:.3g} "
         f"reg {b['grad_norm_reg']:.3g} entropy {b['grad_norm_entropy']:.3g}",
+        "  SNR (std of means / posterior std, dims by std): " + " ".join(f"{v:.0f}" for v in r["snr_sorted_by_std"][:10])
+        + " ... " + " ".join(f"{v:.0f}" for v in r["snr_sorted_by_std"][-3:]),
+        "  decode(c z) image MSE vs decode(z): " + ", ".join(
+            f"c={k[1:]} {v['mse_vs_unscaled']:.2e}" for k, v in r["scale_response"].items() if k != "mse_data"),
         "  posterior std (sorted): " + " ".join(f"{s:.3f}" for s in sorted(b["post_std"])[::-1][:8]) + " ...",
     ])
 

@@ -184,11 +184,36 @@ def test_renderer_refuses_unsupported_geoms():
     np.testing.assert_allclose(rays[0], np.array([-0.5, 0.5, -1.0]) / np.sqrt(1.5), atol=1e-6)
 
 
+def test_camera_realism_options_scale_and_perturb_the_frame_only(env):
+    cam = StretchReach(exposure=0.5, light_jitter=0.2, sensor_noise=0.03)
+    key = jax.random.PRNGKey(8)
+    clean, real = env.jit_reset_with_target(key, 0.3), cam.jit_reset_with_target(key, 0.3)
+    # same physics and object: the options change the picture only
+    np.testing.assert_array_equal(np.asarray(clean.obs["vec"]), np.asarray(real.obs["vec"]))
+    assert float(clean.info["object_x"]) == float(real.info["object_x"])
+    gain = float(real.info["camera_gain"])
+    assert 0.5 * 0.8 <= gain <= 0.5 * 1.2
+    d = clean.pipeline_state
+    ideal = np.clip(np.asarray(env.renderer.render_float(d.geom_xpos, d.geom_xmat)) * gain, 0, 1) * 255
+    resid = np.asarray(real.obs["img"], np.float64) - ideal
+    assert abs(resid.mean()) < 1.0 and 0.02 * 255 < resid.std() < 0.04 * 255  # N(0, 0.03^2) noise, quantised
+    # a fresh noise draw every frame; a fixed one would be learnable scene content
+    a = jnp.zeros(2)
+    s1 = cam.jit_step(real, a)
+    s2 = cam.jit_step(s1, a)
+    diff = np.asarray(s2.obs["img"], np.int32) - np.asarray(s1.obs["img"], np.int32)
+    assert np.abs(diff).mean() > 2.0
+    # off (the default) is the plain render and keeps no camera state
+    assert "camera_gain" not in clean.info
+
+
 def test_bad_options_are_named():
     with pytest.raises(ValueError, match="target_z_range"):
         StretchReach(target_z_range=(0.2, 0.49))
     with pytest.raises(ValueError, match="unknown options"):
         StretchReach(substep=3)
+    with pytest.raises(ValueError, match="light_jitter: must be in"):
+        StretchReach(light_jitter=1.5)
 
 
 def test_gym_wrapper_terminates_on_success_and_truncates_at_max_steps(env):
@@ -252,6 +277,14 @@ def test_collect_writes_a_valid_deterministic_dataset(tmp_path):
     assert np.all((tr["reward"][ends] >= SUCCESS_REWARD) | (tr["step"][ends] == MAX_STEPS - 1))
     # the noisy controller moves the arm toward the target: reward rises along episodes
     assert np.mean(np.diff(tr["reward"])[same_ep]) > 0
+    # the true state: the arm columns are the vector observation, the object is fixed per episode
+    assert meta_read["state_names"] == ["y", "z", "vy", "vz", "target_z", "object_dx"]
+    np.testing.assert_array_equal(tr["state"][:, :4], tr["vec"])
+    np.testing.assert_array_equal(tr["next_state"][:, :4], tr["next_vec"])
+    np.testing.assert_array_equal(tr["next_state"][:-1][same_ep], tr["state"][1:][same_ep])
+    np.testing.assert_array_equal(tr["state"][1:, 4:][same_ep], tr["state"][:-1, 4:][same_ep])
+    assert np.all((tr["state"][:, 4] >= 0.15) & (tr["state"][:, 4] <= 0.45))
+    assert np.all(np.abs(tr["state"][:, 5]) <= 0.01) and np.std(tr["state"][:, 5]) > 0
     collect(tmp_path / "b", preset="quick", seed=3, progress=False, batch=8, sizes=sizes, explore_prob=0.0)
     again, _ = load_dataset(tmp_path / "b")
     for k in ("img", "vec", "action", "reward"):
