@@ -51,6 +51,12 @@ def format_table(res: dict) -> str:
     lines.append(row("all", res["full"]))
     for n, r2 in res["drop_one"].items():
         lines.append(row(f"all but {n}", r2))
+    if "target_std" in res:  # the same fits as RMSE in the targets' units
+        sd = np.asarray(res["target_std"])
+        rmse = lambda r2: np.sqrt(np.clip(1.0 - np.asarray(r2, float), 0, None)) * sd  # noqa: E731
+        lines.append(row("RMSE, all", rmse(res["full"])))
+        for n, r2 in res["drop_one"].items():
+            lines.append(row(f"RMSE, all but {n}", rmse(r2)))
     for st in res["steps"]:
         lines.append(row("{" + ", ".join(st["remaining"]) + "}", st["r2"]))
     lines.append("")

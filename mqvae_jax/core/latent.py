@@ -314,7 +314,9 @@ def minimal_factors(train, test, names, *, max_loss: float = 0.01, mlp_kwargs=No
       dict with ``names``, ``targets`` (names of the F + 1 targets), ``full`` (R^2 per target
       with every factor), ``drop_one`` ({factor: R^2 per target with it dropped; NaN for its
       own target}), ``steps`` (the elimination: dropped factor, remaining set, worst margin),
-      ``minimal`` (the factors kept), ``dimension`` (their count) and ``max_loss``.
+      ``minimal`` (the factors kept), ``dimension`` (their count), ``max_loss`` and
+      ``target_std`` (test std per target: RMSE = sqrt(1 - R^2) * std, in the target's units,
+      e.g. metres to compare with a success radius).
     """
     import numpy as np
 
@@ -360,4 +362,4 @@ def minimal_factors(train, test, names, *, max_loss: float = 0.01, mlp_kwargs=No
     minimal = [names[j] for j in sorted(kept)]
     return {"names": names, "targets": [f"{n}'" for n in names] + ["r"], "full": full.tolist(),
             "drop_one": drop_one, "steps": steps, "minimal": minimal, "dimension": len(minimal),
-            "max_loss": float(max_loss)}
+            "max_loss": float(max_loss), "target_std": y_te.std(axis=0).tolist()}
