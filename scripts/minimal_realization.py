@@ -1,8 +1,8 @@
 """The simulator's measured minimal realization: which true factors predict (s', r) given a.
 
-Fits small MLPs on a dataset's true state (``state`` / ``next_state``, see mqvae_jax.data) with
+Fits small MLPs on a dataset's true state (``state`` / ``next_state``, see mqvae_jax.core.data) with
 factors dropped, scores them on the test split and eliminates factors greedily
-(:func:`mqvae_jax.latent.minimal_factors`). Prints a table and writes JSON.
+(:func:`mqvae_jax.core.latent.minimal_factors`). Prints a table and writes JSON.
 
     python scripts/minimal_realization.py --data DIR [--max-loss 0.01] [--out result.json]
     python scripts/minimal_realization.py --collect stretch-reach --preset paper --out result.json
@@ -24,9 +24,9 @@ import numpy as np
 
 def measure(data_dir, max_loss: float = 0.01, steps: int = 1500, seed: int = 0, fit_split: str = "train",
             score_split: str = "test") -> dict:
-    """:func:`mqvae_jax.latent.minimal_factors` on a dataset folder (train -> test by default)."""
-    from mqvae_jax.data import DatasetError, load_dataset, state_names
-    from mqvae_jax.latent import minimal_factors
+    """:func:`mqvae_jax.core.latent.minimal_factors` on a dataset folder (train -> test by default)."""
+    from mqvae_jax.core.data import DatasetError, load_dataset, state_names
+    from mqvae_jax.core.latent import minimal_factors
 
     splits, meta = load_dataset(data_dir)
     if "state" not in splits[fit_split]:

@@ -1,14 +1,14 @@
 """What a trained VAE's latent dims hold, and how its loss terms balance.
 
 For the median model of a training folder (``mqvae train`` output, or ``RUN/train-vae/METHOD``
-of a pipeline run) and a dataset with the true state (mqvae_jax.data ``state``):
+of a pipeline run) and a dataset with the true state (mqvae_jax.core.data ``state``):
 
 - the std spectrum of the encoder means (on ``--split``, the paper's training split), Hoyer
   sparsity, the active dims (std > ``--threshold``), the encoder's posterior std;
 - linear and MLP probe R^2 of every true factor from the active dims and from all dims
-  (fit on train, scored on test; :func:`mqvae_jax.latent.probe_r2`) and the threshold sweep;
+  (fit on train, scored on test; :func:`mqvae_jax.core.latent.probe_r2`) and the threshold sweep;
 - test reconstruction MSE of the image and the vector;
-- the terms of eq. ``mqvae`` on ``--balance-n`` test tuples (:func:`mqvae_jax.losses.mqvae_terms`)
+- the terms of eq. ``mqvae`` on ``--balance-n`` test tuples (:func:`mqvae_jax.core.losses.mqvae_terms`)
   with the gradient norm of each weighted term over all parameters.
 
     python scripts/probe_latents.py --vae RUN/train-vae/qvae --data RUN/collect/dataset --out probe.json
@@ -33,9 +33,9 @@ def term_balance(model, params, qc, img_u8, vec, seed: int = 0) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from mqvae_jax.distributions import continuous_bernoulli_log_prob, gaussian_log_prob, standard_normal_log_prob
-    from mqvae_jax.losses import mqvae_terms
-    from mqvae_jax.networks import image_to_unit
+    from mqvae_jax.core.distributions import continuous_bernoulli_log_prob, gaussian_log_prob, standard_normal_log_prob
+    from mqvae_jax.core.losses import mqvae_terms
+    from mqvae_jax.core.networks import image_to_unit
 
     img = image_to_unit(jnp.asarray(img_u8))
     vec = jnp.asarray(vec, jnp.float32)
@@ -71,8 +71,8 @@ def scale_response(model, params, img_u8, vec, factors=(0.5, 0.8, 1.25)) -> dict
     import jax
     import jax.numpy as jnp
 
-    from mqvae_jax.distributions import continuous_bernoulli_mean
-    from mqvae_jax.networks import VAE, image_to_unit
+    from mqvae_jax.core.distributions import continuous_bernoulli_mean
+    from mqvae_jax.core.networks import VAE, image_to_unit
 
     x = image_to_unit(jnp.asarray(img_u8))
     mean, _ = model.apply(params, x, jnp.asarray(vec, jnp.float32), method=VAE.encode)
@@ -87,9 +87,10 @@ def scale_response(model, params, img_u8, vec, factors=(0.5, 0.8, 1.25)) -> dict
 
 def probe_run(vae_dir, data_dir, threshold: float = 0.15, split: str = "train", balance_n: int = 256,
               mlp_steps: int = 1500, seed: int = 0) -> dict:
-    from mqvae_jax import latent, train as train_mod
-    from mqvae_jax.data import load_dataset, state_names
-    from mqvae_jax.losses import QVAEConfig
+    from mqvae_jax.core import latent
+    from mqvae_jax.vae import io as train_mod
+    from mqvae_jax.core.data import load_dataset, state_names
+    from mqvae_jax.core.losses import QVAEConfig
 
     splits, meta = load_dataset(data_dir)
     names = state_names(meta)

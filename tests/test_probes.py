@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mqvae_jax import data, latent
+from mqvae_jax.core import data, latent
 
 
 # ---------------------------------------------------------------- state arrays in a dataset

@@ -23,7 +23,7 @@ key             dtype      shape             meaning
 ``state`` / ``next_state`` (both or neither) hold the task's true factors, named in order by
 ``meta["state_names"]`` (F names); a split without them is still valid (datasets from before
 they existed). They are what a probe regresses latent dims onto
-(:mod:`mqvae_jax.latent`), never a VAE input.
+(:mod:`mqvae_jax.core.latent`), never a VAE input.
 
 ``meta.json`` records at least ``task``, ``preset``, ``seed``, ``env_version`` and the
 split sizes. Loading validates every array (presence, dtype, shape, NaN/inf, range) and

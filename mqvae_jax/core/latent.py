@@ -306,7 +306,7 @@ def minimal_factors(train, test, names, *, max_loss: float = 0.01, mlp_kwargs=No
 
     Args:
       train, test: mappings with ``state`` [N, F], ``action`` [N, A], ``next_state`` [N, F],
-        ``reward`` [N] (dataset splits, :mod:`mqvae_jax.data`).
+        ``reward`` [N] (dataset splits, :mod:`mqvae_jax.core.data`).
       names: F factor names (``meta["state_names"]``).
       max_loss: allowed R^2 loss per target relative to the full fit.
       mlp_kwargs: passed to :func:`mlp_probe`.
