@@ -10,6 +10,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 #: The paper's threshold on the per-dimension std of encoder means (Figs. sim_latent / exp_latent).
 ACTIVE_THRESHOLD = 0.15
@@ -52,8 +53,6 @@ def active_mask(z_mean: jax.Array, threshold: float = ACTIVE_THRESHOLD) -> jax.A
 
 def mask_indices(mask) -> jax.Array:
     """Indices of the kept dimensions, ordered by dimension index (static-size gather)."""
-    import numpy as np
-
     return jnp.asarray(np.flatnonzero(np.asarray(mask)), dtype=jnp.int32)
 
 
@@ -78,12 +77,10 @@ def importance_order(z_mean: jax.Array) -> jax.Array:
 SWEEP_THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3)
 
 
-def r2_score(y_true, y_pred) -> "np.ndarray":
+def r2_score(y_true, y_pred) -> np.ndarray:
     """``[F]`` coefficient of determination per column: ``1 - SSE / SST``, SST about the
     column's own mean. 1 is a perfect prediction, 0 is as good as the mean, < 0 worse; NaN
     for a constant column."""
-    import numpy as np
-
     y_true = np.asarray(y_true, np.float64)
     y_pred = np.asarray(y_pred, np.float64)
     if y_true.ndim == 1:
@@ -97,8 +94,6 @@ def r2_score(y_true, y_pred) -> "np.ndarray":
 
 
 def _check_xy(x_train, y_train, x_test, y_test):
-    import numpy as np
-
     arrs = [np.asarray(a, np.float64) for a in (x_train, y_train, x_test, y_test)]
     arrs = [a[:, None] if a.ndim == 1 else a for a in arrs]
     xt, yt, xs, ys = arrs
@@ -118,23 +113,19 @@ def _check_xy(x_train, y_train, x_test, y_test):
 
 
 def _standardise(train, *others):
-    import numpy as np
-
     mu = train.mean(axis=0)
     sd = train.std(axis=0)
     sd = np.where(sd > 1e-12, sd, 1.0)  # a constant column stays 0 after centring
     return [(a - mu) / sd for a in (train,) + others], mu, sd
 
 
-def linear_probe(x_train, y_train, x_test, y_test, ridge: float = 1e-3) -> "np.ndarray":
+def linear_probe(x_train, y_train, x_test, y_test, ridge: float = 1e-3) -> np.ndarray:
     """``[F]`` test R^2 of a ridge regression ``y ~ W x + b`` fitted on the training rows.
 
     Closed form on standardised inputs/targets: ``W = (X^T X + ridge * N I)^-1 X^T Y``
     (``ridge`` is per sample, so it does not depend on N). ``x`` with zero columns (no
     dims) predicts the training mean.
     """
-    import numpy as np
-
     xt, yt, xs, ys = _check_xy(x_train, y_train, x_test, y_test)
     if ridge < 0:
         raise ValueError(f"ridge: must be >= 0, got {ridge}")
@@ -195,7 +186,7 @@ def _fit_mlp(x_fit, y_fit, x_val, y_val, x_test, in_mask, out_mask, key, *, hidd
 
 def mlp_probe(x_train, y_train, x_test, y_test, *, hidden=(64, 64), steps: int = 1500, lr: float = 3e-3,
               weight_decay: float = 1e-5, val_fraction: float = 0.2, seed: int = 0, in_mask=None,
-              out_mask=None) -> "np.ndarray":
+              out_mask=None) -> np.ndarray:
     """``[F]`` test R^2 of a small tanh MLP ``y ~ f(x)`` fitted on the training rows.
 
     One network predicts all F standardised targets (full-batch Adam, cosine-decayed
@@ -205,8 +196,6 @@ def mlp_probe(x_train, y_train, x_test, y_test, *, hidden=(64, 64), steps: int =
     repeated calls with different subsets reuse one compilation; a dropped target's R^2 is
     NaN. No input column predicts the training mean.
     """
-    import numpy as np
-
     xt, yt, xs, ys = _check_xy(x_train, y_train, x_test, y_test)
     d, f = xt.shape[1], yt.shape[1]
     in_mask = np.ones(d, bool) if in_mask is None else np.asarray(in_mask, bool)
@@ -237,7 +226,7 @@ def mlp_probe(x_train, y_train, x_test, y_test, *, hidden=(64, 64), steps: int =
     return np.where(out_mask, r2, np.nan)
 
 
-def probe_r2(z_train, state_train, z_test, state_test, dims=None, kind: str = "linear", **kwargs) -> "np.ndarray":
+def probe_r2(z_train, state_train, z_test, state_test, dims=None, kind: str = "linear", **kwargs) -> np.ndarray:
     """``[F]`` test R^2 of each true factor (columns of ``state``) from the latent ``dims``.
 
     Args:
@@ -248,8 +237,6 @@ def probe_r2(z_train, state_train, z_test, state_test, dims=None, kind: str = "l
       kind: ``"linear"`` (:func:`linear_probe`) or ``"mlp"`` (:func:`mlp_probe`); ``kwargs``
         go to it.
     """
-    import numpy as np
-
     z_train = np.asarray(z_train)
     n_dim = z_train.shape[-1]
     if dims is None:
@@ -275,8 +262,6 @@ def threshold_sweep(z_train, state_train, z_test, state_test, z_for_std=None, th
     paper: the training data); ``mlp_kwargs`` go to :func:`mlp_probe`. Returns one dict per threshold: ``threshold``, ``n_active``,
     ``dims`` (indices) and ``r2_<kind>`` ``[F]`` lists, so the choice of 0.15 is visible.
     """
-    import numpy as np
-
     std = np.asarray(dimension_std(z_train if z_for_std is None else z_for_std))
     out = []
     for t in thresholds:
@@ -318,8 +303,6 @@ def minimal_factors(train, test, names, *, max_loss: float = 0.01, mlp_kwargs=No
       ``target_std`` (test std per target: RMSE = sqrt(1 - R^2) * std, in the target's units,
       e.g. metres to compare with a success radius).
     """
-    import numpy as np
-
     names = list(names)
     s, a, s2, r = (np.asarray(train[k], np.float64) for k in ("state", "action", "next_state", "reward"))
     ts, ta, ts2, tr = (np.asarray(test[k], np.float64) for k in ("state", "action", "next_state", "reward"))
