@@ -413,3 +413,28 @@ def test_vae_objective_short_training_reduces_loss():
         first = float(l) if first is None else first
         assert np.isfinite(float(l))
     assert float(l) < first - 0.1 * abs(first)
+
+
+def test_standardised_vector_vae_is_the_plain_vae_on_standardised_data():
+    """encode / decode / the vector likelihood of a VAE with vec_loc/vec_scale equal those of the
+    same parameters on (vec - loc) / scale, mapped back to the observation's units."""
+    loc, scale = (0.9, 0.25, 0.0, 0.01), (0.05, 0.1, 0.002, 0.004)
+    plain = networks.VAE(latent_dim=3, vec_dim=4)
+    std = networks.VAE(latent_dim=3, vec_dim=4, vec_loc=loc, vec_scale=scale)
+    rng = np.random.default_rng(0)
+    img = jnp.asarray(rng.uniform(size=(2, 64, 64, 3)), jnp.float32)
+    vec = jnp.asarray(np.asarray(loc) + np.asarray(scale) * rng.normal(size=(2, 4)), jnp.float32)
+    key = jax.random.PRNGKey(1)
+    params = plain.init(key, img, vec, key)
+    v_std = (vec - jnp.asarray(loc)) / jnp.asarray(scale)
+    np.testing.assert_allclose(std.apply(params, img, vec, method=std.encode)[0],
+                               plain.apply(params, img, v_std, method=plain.encode)[0], rtol=1e-5, atol=1e-6)
+    z = jnp.asarray(rng.normal(size=(2, 3)), jnp.float32)
+    d_plain, d_std = plain.apply(params, z, method=plain.decode), std.apply(params, z, method=std.decode)
+    np.testing.assert_allclose(d_std["vec_mean"], d_plain["vec_mean"] * jnp.asarray(scale) + jnp.asarray(loc),
+                               rtol=1e-5, atol=1e-7)
+    cfg = presets.qvae_preset("stretch-reach", "qvae")
+    _, ll_std, _, _ = losses.vae_log_densities(params, img, vec, key, model=std, config=cfg)
+    _, ll_plain, _, _ = losses.vae_log_densities(params, img, v_std, key, model=plain, config=cfg)
+    np.testing.assert_allclose(ll_std["vec"], ll_plain["vec"], rtol=1e-4)
+    np.testing.assert_allclose(ll_std["img"], ll_plain["img"], rtol=1e-5)

@@ -300,3 +300,22 @@ def test_per_seed_loader_returns_the_median_model_for_the_median_seed(reference)
         train.load_vae(out, seed=NAN_SEED)
     with pytest.raises(train.CheckpointError, match="not a seed"):
         train.load_vae(out, seed=10_000)
+
+
+def test_vector_standardisation_is_recorded_and_the_loaded_model_uses_it(dataset_dir, tmp_path):
+    tc = TC.replace(num_seeds=1, epochs=1, plant_nan=None, vec_standardize=True)
+    out = tmp_path / "std"
+    summary = train.train_vae(dataset_dir, out, QC, tc, progress=False)
+    vec = data.load_split(dataset_dir / "train.npz")["vec"].astype(np.float64)
+    loc, scale = json.loads((out / "config.json").read_text())["model"]["vec_norm"]
+    np.testing.assert_allclose(loc, vec.mean(0), rtol=1e-6)
+    np.testing.assert_allclose(scale, vec.std(0), rtol=1e-6)
+    model, params = train.load_vae(out)
+    assert model.vec_loc == tuple(loc) and model.vec_scale == tuple(scale)
+    _, same = train.load_vae(out, seed=summary["median_seed"])
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(same)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # Without the option nothing is recorded, so earlier runs keep their config and fingerprint.
+    plain = train.train_vae(dataset_dir, tmp_path / "plain", QC, tc.replace(vec_standardize=False), progress=False)
+    assert "vec_norm" not in json.loads((tmp_path / "plain" / "config.json").read_text())["model"]
+    assert plain["median_seed"] is not None

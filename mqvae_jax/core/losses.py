@@ -228,7 +228,8 @@ def vae_log_densities(params, img, vec, key, *, model, config: QVAEConfig):
     out = model.apply(params, img, vec, key)
     log_like = {
         "img": continuous_bernoulli_log_prob(img, out["img_logits"], event_ndim=3),
-        "vec": gaussian_log_prob(vec, out["vec_mean"], out["vec_log_std"], event_ndim=1),
+        # the density of the (possibly standardised) vector the model is trained on
+        "vec": gaussian_log_prob(vec, out["vec_mean"], out["vec_log_std"], event_ndim=1) + model.vec_log_jacobian(),
     }
     unknown = [c for c in config.class_names if c not in log_like]
     if unknown:

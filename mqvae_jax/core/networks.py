@@ -272,6 +272,12 @@ class VAE(nn.Module):
 
     ``conv_impl`` (``"xla"`` or ``"matmul"``, see the module docstring) and ``dtype`` do not
     change the parameters, so a model trained with one can be applied with the other.
+
+    ``vec_loc`` / ``vec_scale`` (per component, or ``None``): the vector observation is
+    standardised, ``(vec - loc) / scale``, before the encoder, and the decoder's Gaussian lives
+    in those units; ``decode`` returns it in the observation's own units (mean ``* scale +
+    loc``, log-std ``+ log scale``). The model's likelihood of ``x_vec`` is the standardised
+    one, ``log p(vec) + vec_log_jacobian()`` (:func:`mqvae_jax.core.losses.vae_log_densities`).
     """
 
     latent_dim: int = 50
@@ -279,24 +285,43 @@ class VAE(nn.Module):
     img_shape: Sequence[int] = (64, 64, 3)
     conv_impl: str = "xla"
     dtype: Any = jnp.float32
+    vec_loc: tuple | None = None
+    vec_scale: tuple | None = None
 
     def setup(self):
         self.encoder = Encoder(latent_dim=self.latent_dim, conv_impl=self.conv_impl, dtype=self.dtype)
         self.decoder = Decoder(vec_dim=self.vec_dim, img_shape=tuple(self.img_shape), conv_impl=self.conv_impl,
                                dtype=self.dtype)
 
+    def _standardise(self, vec):
+        if self.vec_loc is None:
+            return vec
+        return (vec - jnp.asarray(self.vec_loc, vec.dtype)) / jnp.asarray(self.vec_scale, vec.dtype)
+
+    def _to_observation_units(self, out):
+        if self.vec_loc is None:
+            return out
+        scale = jnp.asarray(self.vec_scale, jnp.float32)
+        return {**out, "vec_mean": out["vec_mean"] * scale + jnp.asarray(self.vec_loc, jnp.float32),
+                "vec_log_std": out["vec_log_std"] + jnp.log(scale)}
+
+    def vec_log_jacobian(self) -> float:
+        """``sum log scale``: added to a Gaussian log-density of the raw vector it gives the
+        density of the standardised vector the model is trained on (0 without standardisation)."""
+        return 0.0 if self.vec_scale is None else float(np.sum(np.log(np.asarray(self.vec_scale, np.float64))))
+
     def encode(self, img, vec):
-        return self.encoder(img, vec)
+        return self.encoder(img, self._standardise(vec))
 
     def decode(self, z):
-        return self.decoder(z)
+        return self._to_observation_units(self.decoder(z))
 
     def __call__(self, img, vec, key):
         """Encode, draw ``z = mean + std * eps`` (reparameterisation), decode."""
-        mean, log_std = self.encoder(img, vec)
+        mean, log_std = self.encoder(img, self._standardise(vec))
         eps = jax.random.normal(key, mean.shape, mean.dtype)
         z = mean + jnp.exp(log_std) * eps
-        return {"z": z, "z_mean": mean, "z_log_std": log_std, **self.decoder(z)}
+        return {"z": z, "z_mean": mean, "z_log_std": log_std, **self.decode(z)}
 
 
 class GaussianMLP(nn.Module):

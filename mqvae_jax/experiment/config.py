@@ -67,7 +67,10 @@ class CollectConfig:
     N(0, I) action noise, so it must be 0 there). ``workers`` (highway only): worker processes
     collecting in parallel, 0 for the machine's core count, 1 for the serial collector; it does
     not change the data, so it is left out of the stage's hash (a collection killed by a
-    timeout resumes with any value).
+    timeout resumes with any value). ``camera_*`` (stretch-reach only): a real camera's
+    exposure gain, per-episode lighting jitter and per-pixel sensor noise on the rendered image
+    (docs/stretch_reach.md, "Minimal realization: measurements"); the defaults are the clean
+    render.
     """
 
     preset: str = "quick"
@@ -75,6 +78,17 @@ class CollectConfig:
     seed: int = 0
     explore_prob: float = 0.0
     workers: int = 0
+    camera_exposure: float = 1.0
+    camera_light_jitter: float = 0.0
+    camera_sensor_noise: float = 0.0
+
+    def env_options(self) -> dict:
+        """The stretch-reach camera options (:data:`envs.stretch_reach.env.DEFAULT_OPTIONS`:
+        ``exposure``, ``light_jitter``, ``sensor_noise``) that differ from the clean render; the
+        same options render the evaluation's observations."""
+        opts = {"exposure": self.camera_exposure, "light_jitter": self.camera_light_jitter,
+                "sensor_noise": self.camera_sensor_noise}
+        return {k: float(v) for k, v in opts.items() if v != {"exposure": 1.0}.get(k, 0.0)}
 
 
 @dataclasses.dataclass
@@ -107,7 +121,9 @@ class TrainStageConfig:
     """VAE training (stage ``train-vae``, Table learn): ``num_seeds`` models per method, the
     median one kept. ``max_train`` > 0 subsamples the training split (CPU presets).
     ``compute_dtype``: ``"float32"`` (the paper) or ``"bfloat16"`` activations during
-    training (mixed precision, faster on a GPU; see :class:`mqvae_jax.vae.train.TrainConfig`)."""
+    training (mixed precision, faster on a GPU; see :class:`mqvae_jax.vae.train.TrainConfig`).
+    ``vec_standardize``: standardise the vector observation with the training split's statistics
+    (:class:`mqvae_jax.vae.config.TrainConfig`)."""
 
     methods: tuple[str, ...] = ("beta_vae", "qvae")
     num_seeds: int = 25
@@ -120,6 +136,7 @@ class TrainStageConfig:
     keep_checkpoints: int = 2
     max_train: int = 0
     compute_dtype: str = "float32"
+    vec_standardize: bool = False
 
 
 @dataclasses.dataclass
@@ -424,6 +441,14 @@ def _validate_collect(cfg: RunConfig) -> None:
              "applies to stretch-reach only (highway's expert adds N(0, I) action noise); must be 0")
     _require(c.preset in ("quick", "paper"), "collect.preset",
              f"must be quick or paper (the environments' collection presets), got {c.preset!r}")
+    _require(c.camera_exposure > 0 and math.isfinite(c.camera_exposure), "collect.camera_exposure",
+             f"must be finite and > 0, got {c.camera_exposure}")
+    _require(0.0 <= c.camera_light_jitter < 1.0, "collect.camera_light_jitter",
+             f"must be in [0, 1), got {c.camera_light_jitter}")
+    _require(c.camera_sensor_noise >= 0 and math.isfinite(c.camera_sensor_noise), "collect.camera_sensor_noise",
+             f"must be finite and >= 0, got {c.camera_sensor_noise}")
+    _require(cfg.task == "stretch-reach" or not c.env_options(), "collect.camera_exposure",
+             "the camera options apply to stretch-reach only (highway renders its own frames); keep the defaults")
     _require(c.workers >= 0, "collect.workers", f"must be >= 0 (0: the core count), got {c.workers}")
     _require(cfg.task == "highway" or c.workers == 0, "collect.workers",
              "applies to highway only (stretch-reach collects in one batched simulation); must be 0")
@@ -519,6 +544,11 @@ def _finite_pos(v: float, key: str):
 
 # --------------------------------------------------------------------------- hashing
 
+_LATER_FIELDS = {
+    "train": {"compute_dtype": "float32", "vec_standardize": False},
+    "collect": {"camera_exposure": 1.0, "camera_light_jitter": 0.0, "camera_sensor_noise": 0.0},
+}
+
 
 def _digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:16]
@@ -532,9 +562,11 @@ def stage_config(cfg: RunConfig, stage: str) -> dict:
     out = {"task": d["task"], "seed": d["seed"]}
     for sec in STAGE_SECTIONS[stage]:
         out[sec] = d[sec]
-    if isinstance(out.get("train"), dict) and out["train"].get("compute_dtype") == "float32":
-        # the default: stages run before the field existed keep their hash
-        out["train"] = {k: v for k, v in out["train"].items() if k != "compute_dtype"}
+    for sec, defaults in _LATER_FIELDS.items():
+        # fields added after runs were made: at their default they stay out of the hash, so
+        # those runs keep their hashes
+        if isinstance(out.get(sec), dict):
+            out[sec] = {k: v for k, v in out[sec].items() if not (k in defaults and v == defaults[k])}
     if isinstance(out.get("collect"), dict):
         # how many processes collect does not change the data (tested), so a collection
         # resumes across calls with any value

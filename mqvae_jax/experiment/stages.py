@@ -70,6 +70,7 @@ def stage_collect(ctx: StageContext) -> dict:
     kw = {"sizes": dict(zip(("train", "val", "test"), (int(n) for n in c.sizes)))} if c.sizes else {}
     if ctx.cfg.task == "stretch-reach":
         kw["explore_prob"] = float(c.explore_prob)
+        kw["env_options"] = c.env_options()
     else:
         kw["workers"] = int(c.workers)
     env.collect(out, preset=c.preset, seed=c.seed, progress=ctx.progress, **kw)
@@ -114,7 +115,7 @@ def train_config_for(cfg: RunConfig, method_index: int = 0):
     kw = dict(epochs=t.epochs, batch_size=t.batch_size, learning_rate=t.learning_rate, num_seeds=t.num_seeds,
               seed=run_seed(cfg, "vae", method_index=method_index), latent_dim=t.latent_dim, k_dof=t.k_dof,
               checkpoint_every=t.checkpoint_every, keep_checkpoints=t.keep_checkpoints,
-              compute_dtype=t.compute_dtype)
+              compute_dtype=t.compute_dtype, vec_standardize=t.vec_standardize)
     return train_mod.TrainConfig(**{k: v for k, v in kw.items() if k in fields})
 
 
@@ -391,7 +392,8 @@ def stage_evaluate(ctx: StageContext) -> dict:
     env = task_module(cfg.task)
     done_worlds = {p.name for p in (ctx.path("train-world")).iterdir() if (p / "world_model.npz").exists()}
     # One env for every combo (its jitted step compiles once).
-    sim = env.StretchReach(max_steps=e.max_steps) if cfg.task == "stretch-reach" else None
+    # the evaluation renders with the collection's camera, so the policy sees the images it was trained on
+    sim = env.StretchReach(max_steps=e.max_steps, **cfg.collect.env_options()) if cfg.task == "stretch-reach" else None
     out = {"mode": "cpu-constrained" if e.cpu_constrained else f"native ({jax.default_backend()})",
            "budget_s": e.budget_s, "backend": jax.default_backend(), "combos": {}}
     for j, (m, k) in enumerate(cfg.combos()):

@@ -34,8 +34,9 @@ def dataset_fingerprint(split: Mapping[str, np.ndarray]) -> str:
 
 def run_fingerprint(resolved: Mapping) -> str:
     train_fields = {k: v for k, v in resolved["train"].items() if k not in RESUMABLE_FIELDS}
-    if train_fields.get("compute_dtype") == "float32":  # the default: runs saved before the field still resume
-        del train_fields["compute_dtype"]
+    for field, default in (("compute_dtype", "float32"), ("vec_standardize", False)):
+        if train_fields.get(field) == default:  # the default: runs saved before the field still resume
+            train_fields.pop(field)
     keep = {
         "qvae": resolved["qvae"],
         "train": train_fields,

@@ -64,6 +64,9 @@ class TrainConfig:
         a batched matmul when the seeds are vmapped instead of becoming a grouped
         convolution; on CPU it is also several times faster for one seed). Same
         parameters and, up to float rounding, the same numbers.
+      vec_standardize: standardise the vector observation with the training split's per-component
+        mean and std (the encoder's input and the decoder's Gaussian; the stretch-reach arm
+        velocities are ~2 % of the positions' scale). ``False`` feeds it raw, as before.
       plant_nan: ``(seed_index, epoch, step)`` -- fault injection for testing the
         divergence guard: that seed's vector input is set to NaN at that (1-based) epoch
         and (0-based) step. ``None`` in real runs.
@@ -85,6 +88,7 @@ class TrainConfig:
     max_devices: int | None = None
     conv_impl: str = "matmul"
     compute_dtype: str = "float32"
+    vec_standardize: bool = False
     plant_nan: tuple[int, int, int] | None = None
 
     def __post_init__(self):

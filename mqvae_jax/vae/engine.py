@@ -85,10 +85,21 @@ def make_optimizer(tc: TrainConfig) -> optax.GradientTransformation:
 
 
 def make_model(latent_dim: int, vec_dim: int, img_shape=(64, 64, 3), conv_impl: str = "xla",
-               compute_dtype: str = "float32") -> VAE:
+               compute_dtype: str = "float32", vec_norm=None) -> VAE:
+    """The VAE of a run; ``vec_norm``: ``(loc, scale)`` of the vector observation, or ``None``."""
     check_compute_dtype(compute_dtype)
+    loc, scale = (None, None) if vec_norm is None else (tuple(map(float, vec_norm[0])), tuple(map(float, vec_norm[1])))
     return VAE(latent_dim=int(latent_dim), vec_dim=int(vec_dim), img_shape=tuple(int(v) for v in img_shape),
-               conv_impl=conv_impl, dtype=jnp.dtype(compute_dtype))
+               conv_impl=conv_impl, dtype=jnp.dtype(compute_dtype), vec_loc=loc, vec_scale=scale)
+
+
+def vector_norm(vec) -> tuple[tuple, tuple]:
+    """``(loc, scale)`` standardising the training split's vector observation: per-component mean
+    and std (floored at 1e-6 of the largest, so a constant component stays finite)."""
+    v = np.asarray(vec, np.float64)
+    std = v.std(axis=0)
+    std = np.maximum(std, 1e-6 * max(float(std.max()), 1e-12))
+    return tuple(float(x) for x in v.mean(axis=0)), tuple(float(x) for x in std)
 
 
 _TRUNC_STD = 0.87962566103423978  # std of a standard normal truncated to [-2, 2] (flax/JAX constant)
@@ -272,11 +283,11 @@ def _numeric_key(tc: TrainConfig) -> tuple:
 @functools.lru_cache(maxsize=16)
 def _programs(qvae_config: QVAEConfig, numeric: tuple, latent_dim: int, vec_dim: int, img_shape: tuple,
               n_train: int, n_val: int, num_seeds: int, eval_bs: int, device_ids: tuple,
-              conv_impl: str, compute_dtype: str = "float32") -> Programs:
+              conv_impl: str, compute_dtype: str = "float32", vec_norm=None) -> Programs:
     batch_size, lr, base_seed, k_dof, b1, b2, eps, plant_nan = numeric
     tc = TrainConfig(batch_size=batch_size, learning_rate=lr, seed=base_seed, k_dof=k_dof, b1=b1, b2=b2, eps=eps)
-    model = make_model(latent_dim, vec_dim, img_shape, conv_impl, compute_dtype)
-    eval_model = make_model(latent_dim, vec_dim, img_shape, conv_impl)  # validation in float32
+    model = make_model(latent_dim, vec_dim, img_shape, conv_impl, compute_dtype, vec_norm)
+    eval_model = make_model(latent_dim, vec_dim, img_shape, conv_impl, vec_norm=vec_norm)  # validation in float32
     tx = make_optimizer(tc)
     by_id = {d.id: d for d in jax.devices()}
     devices = [by_id[i] for i in device_ids]
@@ -315,12 +326,14 @@ def select_devices(max_devices: int | None = None) -> list:
 
 
 def build_programs(qvae_config: QVAEConfig, tc: TrainConfig, *, vec_dim: int, img_shape=(64, 64, 3),
-                   n_train: int, n_val: int = 2, devices=None) -> Programs:
-    """The jitted init / epoch / evaluate programs for a run layout (used by benchmarks)."""
+                   n_train: int, n_val: int = 2, devices=None, vec_norm=None) -> Programs:
+    """The jitted init / epoch / evaluate programs for a run layout (used by benchmarks);
+    ``vec_norm``: ``(loc, scale)`` when ``tc.vec_standardize`` (:func:`vector_norm`)."""
     devices = devices if devices is not None else select_devices(tc.max_devices)
     eval_bs = min(tc.eval_batch_size, n_val)
     return _programs(qvae_config, _numeric_key(tc), tc.latent_dim, vec_dim, tuple(img_shape), n_train, n_val,
-                     tc.num_seeds, eval_bs, tuple(d.id for d in devices), tc.conv_impl, tc.compute_dtype)
+                     tc.num_seeds, eval_bs, tuple(d.id for d in devices), tc.conv_impl, tc.compute_dtype,
+                     vec_norm)
 
 
 def put_global(x, sharding):

@@ -16,6 +16,13 @@ from mqvae_jax.core.networks import VAE, image_to_unit
 from mqvae_jax.vae.config import CheckpointError
 from mqvae_jax.vae.engine import make_model
 
+
+def model_vec_norm(model_entry):
+    """``(loc, scale)`` recorded in a model description (``model.json`` / ``config.json``'s ``model``), or ``None``."""
+    vn = model_entry.get("vec_norm")
+    return None if vn is None else (tuple(vn[0]), tuple(vn[1]))
+
+
 def load_vae(out_dir, seed: int | None = None) -> tuple[VAE, Any]:
     """``(model, params)`` of a run's median model (``out_dir/median``), or of any ``seed`` of the
     run (an integer seed value as listed in ``summary.json``'s ``seeds``), read from the final
@@ -42,7 +49,7 @@ def load_vae(out_dir, seed: int | None = None) -> tuple[VAE, Any]:
         raise CheckpointError(f"{mpath}: no median model in {out_dir}{why}; train it with train_vae first")
     try:
         mm = json.loads(mpath.read_text())
-        model = make_model(mm["latent_dim"], mm["vec_dim"], mm["img_shape"])
+        model = make_model(mm["latent_dim"], mm["vec_dim"], mm["img_shape"], vec_norm=model_vec_norm(mm))
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{mpath}: corrupt model description ({type(e).__name__}: {e})") from e
     shapes = jax.eval_shape(
@@ -128,7 +135,7 @@ def _load_seed(out_dir: Path, seed: int) -> tuple[VAE, Any]:
     seeds = [tc.seed + i for i in range(tc.num_seeds)]
     if seed not in seeds:
         raise CheckpointError(f"seed: {seed} is not a seed of {out_dir} (its seeds are {seeds[0]}..{seeds[-1]})")
-    model = make_model(mm["latent_dim"], mm["vec_dim"], mm["img_shape"])
+    model = make_model(mm["latent_dim"], mm["vec_dim"], mm["img_shape"], vec_norm=model_vec_norm(mm))
     mngr = checkpoint_manager(out_dir / "checkpoints", tc.keep_checkpoints)
     try:
         step = mngr.latest_step()

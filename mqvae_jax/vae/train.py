@@ -75,8 +75,10 @@ from mqvae_jax.vae.config import (
     FORMAT_VERSION, GUARD_TERMS, RESUMABLE_FIELDS, VAL_METRICS, CheckpointError, TrainConfig, TrainingError,
     default_label,
 )
+from mqvae_jax.vae.io import model_vec_norm
 from mqvae_jax.vae.engine import (
     Programs, build_programs, make_model, make_optimizer, put_global, seed_inputs, select_devices, to_host,
+    vector_norm,
 )
 
 def read_metrics_file(path: Path) -> list[dict]:
@@ -151,7 +153,7 @@ def train_vae(dataset_dir, out_dir, qvae_config: QVAEConfig, train_config: Train
     is_main = jax.process_index() == 0
     _prepare_out_dir(out_dir, resolved, resume, is_main)
     progs = build_programs(qc, tc, vec_dim=data.vec_dim, img_shape=data.img_shape, n_train=data.n_train,
-                           n_val=data.n_val, devices=devices)
+                           n_val=data.n_val, devices=devices, vec_norm=model_vec_norm(resolved["model"]))
     run = _Run(tc=tc, progs=progs, out_dir=out_dir, fingerprint=resolved["fingerprint"], is_main=is_main,
                seeds=[tc.seed + i for i in range(tc.num_seeds)])
     mngr = checkpoint_manager(out_dir / "checkpoints", tc.keep_checkpoints)
@@ -217,7 +219,8 @@ def _resolve(qc: QVAEConfig, tc: TrainConfig, label, dataset_dir: Path, data: _D
         "label": label or default_label(qc),
         "qvae": qc.to_dict(),
         "train": tc.to_dict(),
-        "model": {"latent_dim": tc.latent_dim, "vec_dim": data.vec_dim, "img_shape": list(data.img_shape)},
+        "model": {"latent_dim": tc.latent_dim, "vec_dim": data.vec_dim, "img_shape": list(data.img_shape),
+                  **_vec_norm_entry(tc, data)},
         "dataset": {
             "dir": str(dataset_dir.absolute()), "meta": data.meta, "n_train": data.n_train, "n_val": data.n_val,
             "train_fingerprint": dataset_fingerprint(data.train), "val_fingerprint": dataset_fingerprint(data.val),
@@ -227,6 +230,15 @@ def _resolve(qc: QVAEConfig, tc: TrainConfig, label, dataset_dir: Path, data: _D
     }
     resolved["fingerprint"] = run_fingerprint(resolved)
     return resolved
+
+
+def _vec_norm_entry(tc: TrainConfig, data: _Data) -> dict:
+    """``{"vec_norm": [loc, scale]}`` from the training split when ``tc.vec_standardize``, else
+    nothing (so runs without it keep their config and fingerprint)."""
+    if not tc.vec_standardize:
+        return {}
+    loc, scale = vector_norm(data.train["vec"])
+    return {"vec_norm": [list(loc), list(scale)]}
 
 
 def _comparable(cfg: Mapping) -> dict:
@@ -274,7 +286,8 @@ def _init_or_restore(run: _Run, mngr, data: _Data, resume: bool):
         if run.is_main and run.metrics_path.exists():
             run.metrics_path.unlink()
         return progs.init(*seed_inputs(progs, S)), 0
-    model = make_model(tc.latent_dim, data.vec_dim, data.img_shape, tc.conv_impl)
+    model = make_model(tc.latent_dim, data.vec_dim, data.img_shape, tc.conv_impl,
+                       vec_norm=_vec_norm_entry(tc, data).get("vec_norm"))
     host_state = restore_checkpoint(mngr, latest, S, model, make_optimizer(tc), data.img_shape, data.vec_dim, tc,
                                     run.fingerprint)
     state = jax.tree.map(
@@ -432,7 +445,8 @@ def _summarise(run: _Run, resolved: dict, loop: dict, dev: dict, devices, start_
             mm = resolved["model"]
             save_median(run.out_dir, params_i, {
                 "format_version": FORMAT_VERSION, "latent_dim": mm["latent_dim"], "vec_dim": mm["vec_dim"],
-                "img_shape": mm["img_shape"], "seed": median_seed, "epoch": tc.epochs,
+                "img_shape": mm["img_shape"], **({"vec_norm": mm["vec_norm"]} if "vec_norm" in mm else {}),
+                "seed": median_seed, "epoch": tc.epochs,
                 "fingerprint": run.fingerprint, "qvae": resolved["qvae"], "label": resolved["label"],
                 "val_loss": final_loss[median_seed],
             })
