@@ -61,7 +61,7 @@ def main(argv=None) -> int:
     wm = W.init_world_model(args.S, 2, getattr(W.WorldModelConfig, args.net)(), jax.random.PRNGKey(0))
     s0 = jnp.asarray(np.random.default_rng(1).normal(size=args.S).astype(np.float32))
     state = P.init_state(cfg, 0)
-    cand0 = P._sample_hak(cfg, state, jax.random.PRNGKey(2))
+    cand0 = P.sample_hak(cfg, state, jax.random.PRNGKey(2))
     # distinct scores, as a rollout gives: all-equal scores (ties everywhere) made XLA:CPU's
     # top_k ~40x slower and are not what the planner sees
     scores0 = jax.random.normal(jax.random.PRNGKey(3), (args.K,), jnp.float32)
@@ -118,7 +118,7 @@ def main(argv=None) -> int:
     def sample_loop(st):
         def body(i, c):
             st, acc = c
-            cand = P._sample_hak(cfg, st, jax.random.fold_in(st.key, i))
+            cand = P.sample_hak(cfg, st, jax.random.fold_in(st.key, i))
             return st.replace(mean=st.mean + 1e-9 * cand[:, :, 0]), acc + cand[0, 0, 0]
         return jax.lax.fori_loop(0, reps, body, (st, 0.0))
 
@@ -131,12 +131,12 @@ def main(argv=None) -> int:
             def body(i, c):
                 st, acc = c
                 key, sub = jax.random.split(st.key)
-                cand = P._sample_hak(cfg_i, st, sub)
+                cand = P.sample_hak(cfg_i, st, sub)
                 return st.replace(key=key, mean=st.mean + 1e-9 * cand[:, :, 0]), acc + cand[0, 0, 0]
             return jax.lax.fori_loop(0, reps, body, (st, 0.0))
 
         out["us"][f"sample_split_{impl}"] = timed(sample_impl, st_i) * 1e6
-    out["us"]["update_topk"] = timed(refit_loop(lambda st, c, sc: P._update_hak(cfg, st, c, sc)),
+    out["us"]["update_topk"] = timed(refit_loop(lambda st, c, sc: P.update_hak(cfg, st, c, sc)),
                                      state, cand0, scores0) * 1e6
 
     def update_slice0(st, cand, sc):  # session 2's refit: best = top[0] / elites[..., 0]
@@ -186,7 +186,7 @@ def main(argv=None) -> int:
     out["us"]["sort_only"] = timed(sort_loop, scores0) * 1e6
     out["us"]["update_threshold"] = timed(refit_loop(update_threshold), state, cand0, scores0) * 1e6
     a_thr = update_threshold(state, cand0, scores0)
-    a_top = P._update_hak(cfg, state, cand0, scores0)
+    a_top = P.update_hak(cfg, state, cand0, scores0)
     out["max_abs_diff_threshold_vs_topk_mean_std"] = float(max(
         jnp.max(jnp.abs(a_thr.mean - a_top.mean)), jnp.max(jnp.abs(a_thr.std - a_top.std))))
     # the sort-free Pallas elite selection (GPU only: the interpreter is slow on a CPU)
@@ -212,7 +212,7 @@ def main(argv=None) -> int:
 
         attempt("select_pallas_only", lambda: timed(select_loop, scores0) * 1e6)
         attempt("update_pallas_select",
-                lambda: timed(refit_loop(lambda st, c, sc: P._update_hak(cfg_p, st, c, sc)), state, cand0,
+                lambda: timed(refit_loop(lambda st, c, sc: P.update_hak(cfg_p, st, c, sc)), state, cand0,
                               scores0) * 1e6)
     for v in [x for x in args.variants.split(",") if x]:
         m = variant_model(v)
@@ -240,9 +240,10 @@ def main(argv=None) -> int:
         # the floor under any plan on this machine: a trivial jit and the copy of its result
         triv = jax.jit(lambda x: x + 1)
         it0 = jnp.asarray(0, jnp.int32)
+        plan0 = P.lower_plan(cfg, m, s0, state, 0).compile()
         mp = P.as_pytree(m)
         for name, f in (("trivial_jit_and_device_get", lambda: jax.device_get(triv(s0))),
-                        ("plan_0_iters_no_copy", lambda: jax.block_until_ready(P._plan_jit(cfg, mp, state, s0, it0)))):
+                        ("plan_0_iters_no_copy", lambda: jax.block_until_ready(plan0(mp, state, s0, it0)))):
             out["us"][name] = median_us(f, 30)
         slope, icpt = np.polyfit(ns, ts_n, 1)
         out["plan_fit_us"] = {"variant": pv, "fixed": float(icpt), "per_iteration": float(slope)}

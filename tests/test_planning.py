@@ -79,7 +79,7 @@ def test_refit_selects_elites_with_top_k_not_a_full_sort():
     # of all K scores (25x slower refit on the CPU); the refit must keep the top-k.
     cfg = P.CEMConfig(horizon=4, max_iterations=2, num_candidates=2000)
     st = P.init_state(cfg, 0)
-    hlo = jax.jit(lambda s, c, x: P._update_hak(cfg, s, c, x)).lower(
+    hlo = jax.jit(lambda s, c, x: P.update_hak(cfg, s, c, x)).lower(
         st, jnp.zeros((4, 2, 2000)), jnp.zeros((2000,))).compile().as_text()
     assert 'custom_call_target="TopK"' in hlo
     assert not [line for line in hlo.splitlines() if " sort(" in line]
@@ -199,9 +199,9 @@ def test_pallas_selection_takes_top_ks_elite_set_and_refit():
     cfg = P.CEMConfig(horizon=3, num_candidates=1000, elite_ratio=0.01)
     cfg_p = P.CEMConfig(horizon=3, num_candidates=1000, elite_ratio=0.01, selection="pallas")
     st = P.init_state(cfg, 0)
-    cand = P._sample_hak(cfg, st, jax.random.key(1))
+    cand = P.sample_hak(cfg, st, jax.random.key(1))
     sc = jnp.asarray(rng.normal(size=1000).astype(np.float32))
-    a, b = P._update_hak(cfg, st, cand, sc), P._update_hak(cfg_p, st, cand, sc)
+    a, b = P.update_hak(cfg, st, cand, sc), P.update_hak(cfg_p, st, cand, sc)
     for f in ("mean", "std", "best_seq", "best_score"):
         np.testing.assert_allclose(np.asarray(getattr(b, f)), np.asarray(getattr(a, f)), rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="selection"):
@@ -219,8 +219,7 @@ s0 = np.random.default_rng(0).normal(size=6).astype(np.float32)
 a = P.plan(cfg, m, s0, key=2)
 b = P.plan(cfg, m, s0, key=2, devices=jax.devices())
 _, act = P.plan_and_act(cfg, m, s0, key=2, devices=jax.devices())
-hlo = P._plan_jit.lower(cfg, P.as_pytree(m), P.init_state(cfg, 2), jnp.asarray(s0), P._count(3),
-                        P.population_sharding(cfg, jax.devices())).compile().as_text()
+hlo = P.lower_plan(cfg, m, s0, iterations=3, key=2, devices=jax.devices()).compile().as_text()
 gathers = [l.split("=")[1].split()[0] for l in hlo.splitlines() if " all-gather(" in l]
 mp = W.model_fn(wm, impl="pallas")  # the Pallas rollout per device (interpreted on CPU)
 cfg_p = P.CEMConfig(horizon=5, max_iterations=2, num_candidates=512)

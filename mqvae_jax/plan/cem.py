@@ -145,9 +145,10 @@ def init_state(config: CEMConfig, key=None) -> CEMState:
                     key=_key(config, key))
 
 
-def _sample_hak(config: CEMConfig, state: CEMState, key) -> jax.Array:
-    # Candidates are drawn and kept as [H, A, K] (candidates minor): with A = 2 minor, every
-    # elementwise op on [K, H, A] runs at a fraction of the vector width on CPU.
+def sample_hak(config: CEMConfig, state: CEMState, key) -> jax.Array:
+    """``[H, A, K]`` candidates ``clip(mean + std * eps, low, high)``, the planner's internal
+    layout. Candidates are drawn and kept candidates-minor: with ``A = 2`` minor, every
+    elementwise op on ``[K, H, A]`` runs at a fraction of the vector width on CPU."""
     lo, hi = config.bounds()
     eps = jax.random.normal(key, (config.horizon, config.action_dim, config.num_candidates), state.mean.dtype)
     return jnp.clip(state.mean[..., None] + state.std[..., None] * eps, lo[:, None], hi[:, None])
@@ -155,61 +156,78 @@ def _sample_hak(config: CEMConfig, state: CEMState, key) -> jax.Array:
 
 def sample(config: CEMConfig, state: CEMState, key) -> jax.Array:
     """``[K, H, A]`` candidates ``clip(mean + std * eps, low, high)``."""
-    return jnp.transpose(_sample_hak(config, state, key), (2, 0, 1))
+    return jnp.transpose(sample_hak(config, state, key), (2, 0, 1))
 
 
-def _update_masked(config: CEMConfig, state: CEMState, cand, scores, w=None, sharded=False) -> CEMState:
-    """The refit from an elite mask ``w [K]`` (exactly ``num_elites`` ones; default: the
-    Pallas selection): masked sums instead of a gather, so with candidates sharded over
-    devices every device reduces its own shard (and, ``sharded``, the best candidate is
-    read by a one-hot sum too, which is exact, instead of an indexed read that would gather
-    every candidate onto every device)."""
-    n = config.num_elites
-    if w is None:
-        from mqvae_jax.plan.pallas_select import elite_mask
-
-        w = elite_mask(scores, n)
-    mean_e = jnp.sum(cand * w, axis=2) / n
-    var_e = jnp.sum(jnp.square(cand - mean_e[..., None]) * w, axis=2) / n
+def refit(config: CEMConfig, state: CEMState, elite_mean, elite_std, best_seq, best_score) -> CEMState:
+    """The CEM refit, the one place it is written: ``theta <- eta theta + (1 - eta) theta_elite``
+    for ``theta = [mean, std]`` (``elite_mean`` / ``elite_std [H, A]``), and the best sequence
+    seen replaced by ``best_seq [H, A]`` when ``best_score`` beats the one kept."""
     eta = config.smoothing
-    j = jnp.argmax(scores)  # the first of the highest, as top_k's first
-    best = jnp.max(scores)
-    if sharded:
-        seq = jnp.sum(jnp.where(jnp.arange(scores.shape[0]) == j, cand, 0.0), axis=2)
-    else:
-        seq = jax.lax.dynamic_index_in_dim(cand, j, 2, False)
-    better = best > state.best_score
-    return state.replace(mean=eta * state.mean + (1 - eta) * mean_e,
-                         std=eta * state.std + (1 - eta) * jnp.sqrt(var_e),
-                         best_seq=jnp.where(better, seq, state.best_seq),
-                         best_score=jnp.where(better, best, state.best_score))
+    better = best_score > state.best_score
+    return state.replace(mean=eta * state.mean + (1 - eta) * elite_mean,
+                         std=eta * state.std + (1 - eta) * elite_std,
+                         best_seq=jnp.where(better, best_seq, state.best_seq),
+                         best_score=jnp.where(better, best_score, state.best_score))
 
 
-def _update_hak(config: CEMConfig, state: CEMState, cand, scores) -> CEMState:
-    scores = jnp.where(jnp.isfinite(scores), scores, -jnp.inf)
-    if config.selection == "pallas":
-        return _update_masked(config, state, cand, scores)
+def _elites_top_k(config: CEMConfig, cand, scores):
+    """Elite moments, best sequence and score by ``lax.top_k`` and a gather of the elites."""
     top, idx = jax.lax.top_k(scores, config.num_elites)  # partial selection, no full sort
     elites = jnp.take(cand, idx, axis=2)  # [H, A, n_elite]
-    eta = config.smoothing
-    mean = eta * state.mean + (1 - eta) * jnp.mean(elites, axis=2)
-    std = eta * state.std + (1 - eta) * jnp.std(elites, axis=2)
     # The best is top[0] / elites[..., 0], but slicing element 0 out of top_k's results lets
     # XLA fold the slice into the selection, which then no longer matches its top-k pattern
     # and becomes a full sort of all K scores (XLA:CPU: 1.7 ms instead of 0.08 ms per
     # iteration at K = 10,000). Reductions over the whole top-k keep it a top-k.
     j = jnp.argmax(top)
-    best = jnp.max(top)
-    better = best > state.best_score
-    return state.replace(mean=mean, std=std,
-                         best_seq=jnp.where(better, jax.lax.dynamic_index_in_dim(elites, j, 2, False), state.best_seq),
-                         best_score=jnp.where(better, best, state.best_score))
+    return (jnp.mean(elites, axis=2), jnp.std(elites, axis=2), jax.lax.dynamic_index_in_dim(elites, j, 2, False),
+            jnp.max(top))
+
+
+def _elites_masked(config: CEMConfig, cand, scores, w, sharded: bool):
+    """Elite moments from an elite mask ``w [K]`` (exactly ``num_elites`` ones): masked sums
+    instead of a gather, so with candidates sharded over devices every device reduces its
+    own shard (and, ``sharded``, the best candidate is read by a one-hot sum too, which is
+    exact, instead of an indexed read that would gather every candidate onto every device)."""
+    n = config.num_elites
+    mean_e = jnp.sum(cand * w, axis=2) / n
+    var_e = jnp.sum(jnp.square(cand - mean_e[..., None]) * w, axis=2) / n
+    j = jnp.argmax(scores)  # the first of the highest, as top_k's first
+    if sharded:
+        seq = jnp.sum(jnp.where(jnp.arange(scores.shape[0]) == j, cand, 0.0), axis=2)
+    else:
+        seq = jax.lax.dynamic_index_in_dim(cand, j, 2, False)
+    return mean_e, jnp.sqrt(var_e), seq, jnp.max(scores)
+
+
+def update_hak(config: CEMConfig, state: CEMState, candidates, scores, sharding=None) -> CEMState:
+    """Elite selection and :func:`refit` for ``candidates [H, A, K]`` (the planner's layout)
+    and ``scores [K]`` (higher is better; NaN / inf count as the worst score).
+    ``config.selection`` picks how the elites are found (``top_k``: gather of ``lax.top_k``'s
+    indices; ``pallas``: the sort-free elite mask and masked sums); with ``sharding`` (the
+    candidates' :func:`population_sharding`) the elites are ``top_k``'s, turned into a mask
+    that stays sharded like the candidates, so no device receives them all."""
+    scores = jnp.where(jnp.isfinite(scores), scores, -jnp.inf)
+    if sharding is not None:
+        P_ = jax.sharding.PartitionSpec
+        (axis,) = sharding.mesh.axis_names
+        _, idx = jax.lax.top_k(scores, config.num_elites)
+        w = jnp.zeros_like(scores).at[idx].set(1.0)
+        w = jax.lax.with_sharding_constraint(w, jax.sharding.NamedSharding(sharding.mesh, P_(axis)))
+        moments = _elites_masked(config, candidates, scores, w, sharded=True)
+    elif config.selection == "pallas":
+        from mqvae_jax.plan.pallas_select import elite_mask
+
+        moments = _elites_masked(config, candidates, scores, elite_mask(scores, config.num_elites), sharded=False)
+    else:
+        moments = _elites_top_k(config, candidates, scores)
+    return refit(config, state, *moments)
 
 
 def update(config: CEMConfig, state: CEMState, candidates, scores) -> CEMState:
     """Elite refit and smoothing. ``candidates [K,H,A]``, ``scores [K]`` (higher is better;
     NaN / inf count as the worst score)."""
-    return _update_hak(config, state, jnp.transpose(candidates, (1, 2, 0)), scores)
+    return update_hak(config, state, jnp.transpose(candidates, (1, 2, 0)), scores)
 
 
 def as_pytree(model_fn):
@@ -223,14 +241,12 @@ def as_pytree(model_fn):
 
 
 def iteration(config: CEMConfig, model_fn, state: CEMState, s0, sharding=None) -> CEMState:
+    """One CEM iteration (sample, score, :func:`update_hak`), traceable: what :func:`plan`
+    loops over and the real-time driver compiles."""
     key, sub = jax.random.split(state.key)
-    cand = _sample_hak(config, state, sub)
+    cand = sample_hak(config, state, sub)
     if sharding is None:
-        return _update_hak(config, state.replace(key=key), cand, scores_hak(model_fn, s0, cand))
-    return _update_sharded(config, state.replace(key=key), model_fn, s0, cand, sharding)
-
-
-def _update_sharded(config, state, model_fn, s0, cand, sharding):
+        return update_hak(config, state.replace(key=key), cand, scores_hak(model_fn, s0, cand))
     # The population split over the devices of sharding's mesh: each device draws (threefry
     # is partitionable, so the numbers are the unsharded ones) and rolls out its own K / n
     # candidates; only the K scores are gathered for the top-k, and the refit reduces each
@@ -241,11 +257,7 @@ def _update_sharded(config, state, model_fn, s0, cand, sharding):
     scores = jax.shard_map(lambda m, s, c: scores_hak(m, s, c), mesh=sharding.mesh,
                            in_specs=(P_(), P_(), P_(None, None, axis)), out_specs=P_(axis),
                            check_vma=False)(model_fn, s0, cand)
-    scores = jnp.where(jnp.isfinite(scores), scores, -jnp.inf)
-    _, idx = jax.lax.top_k(scores, config.num_elites)
-    w = jnp.zeros_like(scores).at[idx].set(1.0)
-    w = jax.lax.with_sharding_constraint(w, jax.sharding.NamedSharding(sharding.mesh, P_(axis)))
-    return _update_masked(config, state, cand, scores, w, sharded=True)
+    return update_hak(config, state.replace(key=key), cand, scores, sharding=sharding)
 
 
 def population_sharding(config: CEMConfig, devices) -> jax.sharding.NamedSharding | None:
@@ -326,6 +338,14 @@ def plan_and_act(config: CEMConfig, model_fn, s0, state: CEMState | None = None,
     m, state, s0, n = _plan_args(config, model_fn, s0, state, iterations, key)
     state, action = _plan_act_jit(config, m, state, s0, n, _sharding_of(config, devices))
     return state, np.asarray(jax.device_get(action))
+
+
+def lower_plan(config: CEMConfig, model_fn, s0, state: CEMState | None = None, iterations: int | None = None,
+               key=None, devices=None) -> jax.stages.Lowered:
+    """The program :func:`plan` runs for these arguments, lowered (``.compile().as_text()``
+    is its optimised HLO): how tests and benchmarks inspect what a plan compiles to."""
+    m, state, s0, n = _plan_args(config, model_fn, s0, state, iterations, key)
+    return _plan_jit.lower(config, m, state, s0, n, _sharding_of(config, devices))
 
 
 def _sharding_of(config, devices):
