@@ -61,6 +61,10 @@ VARIANTS = {
     "kf_c2500_xlatanh": dict(layout="kf", chunk=2500, tanh="xla"),
     "fk_c2500_xlatanh": dict(layout="fk", chunk=2500, tanh="xla"),
     "fk_xlatanh": dict(layout="fk", chunk=0, tanh="xla"),
+    "fk_c2500": dict(layout="fk", chunk=2500),
+    "kf_c2500_nocenter": dict(layout="kf", chunk=2500, center=False),  # LayerNorm's mean reduced in the loop
+    "fk_nocenter": dict(layout="fk", chunk=0, center=False),
+    "kf_c2500_bf16": dict(layout="kf", chunk=2500, dtype="bfloat16"),
     "kf_bf16": dict(layout="kf", chunk=0, dtype="bfloat16"),
     "fk_bf16": dict(layout="fk", chunk=0, dtype="bfloat16"),
     # one Pallas kernel per iteration for the whole horizon (mqvae_jax/pallas_rollout.py)
@@ -75,7 +79,8 @@ VARIANTS = {
     "pallas_bf16": dict(impl="pallas", dtype="bfloat16"),
     "pallas_nofuse": dict(impl="pallas", fuse="no"),
 }
-DEFAULT_VARIANTS = "base,kf,fk,kf_c500,kf_c1000,kf_c2500,fk_c1000,kf_c1000_nofuse,kf_c1000_xlatanh"
+DEFAULT_VARIANTS = ("base,default,generic,kf,fk,kf_c1000,kf_c2500,fk_c2500,kf_c2500_nocenter,fk_nocenter,"
+                    "kf_c2500_bf16,fk_bf16")
 GPU_VARIANTS = ("base,kf,fk,kf_xlatanh,fk_xlatanh,kf_bf16,fk_bf16,kf_c2500,pallas,pallas_b32,pallas_b32_w2,"
                 "pallas_b16_w1,pallas_b128,pallas_b128_w8,pallas_xlatanh,pallas_approx,pallas_bf16,pallas_nofuse")
 
@@ -86,6 +91,87 @@ def nominal_flops(S, dyn, rew, K, H, iters):
         sizes = [S + A_DIM, *hidden, out]
         return sum(sizes[i] * sizes[i + 1] for i in range(len(sizes) - 1))
     return 2.0 * (macs(dyn, S) + macs(rew, 1)) * K * H * iters
+
+
+def computed_flops(S, dyn, rew, K, H, iters, fused):
+    """2 * MACs the hand-written rollout (``WorldModelFn.score_hak``) does over a full plan:
+    the action part of the shared first layer as ``A`` FMAs per unit, the state part as
+    ``S x F`` (or, ``fused``, the mean head folded into it: one ``h_L x F`` matmul instead of
+    ``h_L x S + S x F``), and no dynamics on the last step. The FLOP-proportional ideal of
+    the masked / unmasked ratio is the ratio of these, not of the nominal FLOPs."""
+    F = dyn[0] + rew[0]
+
+    def chain(hidden):
+        return sum(hidden[i] * hidden[i + 1] for i in range(len(hidden) - 1))
+
+    rew_tail = chain(rew) + rew[-1]
+    dyn_tail = chain(dyn) + (dyn[-1] * F if fused else dyn[-1] * S)
+    first = A_DIM * F + (0 if fused else S * F)
+    last = A_DIM * rew[0] + (0 if fused else S * rew[0]) + rew_tail  # reward only
+    return 2.0 * ((H - 1) * (first + dyn_tail + rew_tail) + last) * K * iters
+
+
+# Masked / unmasked pairs of the paper: the same networks, |Z| before and after masking.
+PAIRS = {"highway nets": ("sim50", "sim8"), "stretch-reach nets": ("exp30", "exp6")}
+BUDGETS = (0.1, 0.56)  # the paper's control periods (highway 10 Hz; stretch-reach after encoding)
+
+
+def default_check(res, tolerance):
+    """The rule the defaults are held to: on every setting the ``default`` variant is within
+    ``tolerance`` of ``base`` or faster. The ratio is the median over rounds of
+    ``default / base`` timed in the same round (the rounds interleave the variants), so load
+    that comes and goes on a shared machine falls on both sides of each ratio. ``None`` if
+    either variant is missing."""
+    j = res["jax"]
+    if "median_s" not in j.get("default", {}) or "median_s" not in j.get("base", {}):
+        return None
+    ratio = statistics.median(d / b for d, b in zip(j["default"]["times_s"], j["base"]["times_s"]))
+    return {"default_over_base": ratio, "ok": ratio <= 1.0 + tolerance, "tolerance": tolerance,
+            "fastest": res["best_variant"]}
+
+
+def summary(results):
+    """Masked vs unmasked per network size: plan times, ratios, iterations per budget, mbrl-lib."""
+    out = {}
+    for label, (un, ma) in PAIRS.items():
+        if un not in results["settings"] or ma not in results["settings"]:
+            continue
+        ru, rm = results["settings"][un], results["settings"][ma]
+        row = {"unmasked": un, "masked": ma, "ideal_ratio_nominal_flops": ru["nominal_gflop"] / rm["nominal_gflop"]}
+        if "computed_gflop" in ru and "computed_gflop" in rm:
+            row["ideal_ratio_computed_flops"] = ru["computed_gflop"] / rm["computed_gflop"]
+        for key in ("default", "best"):
+            vu = "default" if key == "default" else ru["best_variant"]
+            vm = "default" if key == "default" else rm["best_variant"]
+            if "median_s" in ru["jax"].get(vu, {}) and "median_s" in rm["jax"].get(vm, {}):
+                tu, tm = ru["jax"][vu]["median_s"], rm["jax"][vm]["median_s"]
+                row[key] = {"variants": [vu, vm], "unmasked_s": tu, "masked_s": tm, "ratio": tu / tm}
+        row["iterations"] = {s: r.get("realtime_iterations", {}) for s, r in ((un, ru), (ma, rm))}
+        if "median_s" in ru.get("mbrl", {}) and "median_s" in rm.get("mbrl", {}):
+            row["mbrl"] = {"unmasked_s": ru["mbrl"]["median_s"], "masked_s": rm["mbrl"]["median_s"],
+                           "ratio": ru["mbrl"]["median_s"] / rm["mbrl"]["median_s"], "threads": ru["mbrl"]["threads"],
+                           "mbrl_over_ours_best": [ru["ratio_mbrl_over_jax_best"], rm["ratio_mbrl_over_jax_best"]]}
+        out[label] = row
+    return out
+
+
+def print_summary(summ):
+    for label, row in summ.items():
+        print(f"{label}: |Z| {row['unmasked']} vs {row['masked']}  ideal ratio {row['ideal_ratio_nominal_flops']:.2f} "
+              f"(nominal FLOPs) / {row.get('ideal_ratio_computed_flops', float('nan')):.2f} (FLOPs computed)")
+        for key in ("default", "best"):
+            if key in row:
+                r = row[key]
+                print(f"  {key:7s} ({r['variants'][0]} / {r['variants'][1]}): unmasked {r['unmasked_s'] * 1e3:.1f} ms, "
+                      f"masked {r['masked_s'] * 1e3:.1f} ms, unmasked / masked {r['ratio']:.2f}")
+        for s, it in row["iterations"].items():
+            print("  " + s + " iterations (" + str(it.get("variant")) + f", budgets x {it.get('budget_scale', 1.0)}): " +
+                  ", ".join(f"{b} s: {v['iterations']}" for b, v in it.items() if isinstance(v, dict)))
+        if "mbrl" in row:
+            m = row["mbrl"]
+            print(f"  mbrl-lib ({m['threads']} torch threads): unmasked {m['unmasked_s'] * 1e3:.1f} ms, "
+                  f"masked {m['masked_s'] * 1e3:.1f} ms, unmasked / masked {m['ratio']:.2f}; mbrl-lib / ours (best) "
+                  f"{m['mbrl_over_ours_best'][0]:.2f}x, {m['mbrl_over_ours_best'][1]:.2f}x")
 
 
 # ----------------------------------------------------------------------------- torch worker
@@ -246,8 +332,17 @@ def main(argv=None):
                     help="also plan with the K candidates split over this many devices (issue: multi-GPU)")
     ap.add_argument("--selection", default="top_k", choices=["top_k", "pallas"],
                     help="CEM elite selection (CEMConfig.selection) of the JAX planner")
+    ap.add_argument("--budget-scale", type=float, default=1.0,
+                    help="real-time budgets are the paper's 0.1 / 0.56 s times this (evaluate.budget_scale: "
+                         "below 1 emulates a slower controller)")
+    ap.add_argument("--default-tolerance", type=float, default=0.05,
+                    help="the default variant may be this fraction slower than base before the check fails")
+    ap.add_argument("--check-default", action="store_true",
+                    help="exit 1 if on some setting the default variant is slower than base (beyond the tolerance)")
     ap.add_argument("--torch-worker", nargs=2, metavar=("NPZ", "CFG_JSON"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if not args.budget_scale > 0:
+        ap.error(f"--budget-scale: must be > 0, got {args.budget_scale}")
     if args.torch_worker:
         return torch_worker(*args.torch_worker)
 
@@ -289,12 +384,26 @@ def main(argv=None):
         devs = jax.devices()[: args.devices] if args.devices > 1 else None
         if devs is not None and len(devs) < args.devices:
             raise SystemExit(f"--devices {args.devices}: only {len(devs)} devices present")
+        # Elite-set agreement: one population of K candidates from the initial proposal,
+        # scored by the float32 reference; a variant must rank the same elites and score them
+        # alike (bfloat16 operands are the case this guards).
+        pop = P.sample_hak(cfg, P.init_state(cfg, 0), jax.random.PRNGKey(11))
+        score_pop = jax.jit(lambda m, c: P.scores_hak(m, s0, c))
+        ref_pop = np.asarray(score_pop(base_model, pop))
+        n_el = cfg.num_elites
+        ref_elites = np.argsort(-ref_pop, kind="stable")[:n_el]
+        fused = W.model_fn(wm).use_fused()
+        res["computed_gflop"] = computed_flops(S, st_cfg["dyn"], st_cfg["rew"], args.K, H, iters, fused) / 1e9
+        res["default_layout"] = dict(zip(("layout", "chunk"), W.default_rollout_layout(wm, jax.default_backend())),
+                                     fused=fused)
+        runs = []  # (label, variant, placement, model)
         for v, placement in [(v, p) for v in variants for p in ([None] + ([devs] if devs else []))]:
             model = base_model if VARIANTS[v] is None else W.model_fn(wm, **VARIANTS[v])
             state = P.init_state(cfg, 0)
             label = v if placement is None else f"{v}@{len(placement)}dev"
             try:  # a variant that does not compile on this backend is reported, not fatal
                 err = float(np.max(np.abs(np.asarray(score(model, check)) - ref_scores)))
+                sc = np.asarray(score_pop(model, pop))
                 t = time.perf_counter()
                 P.plan_and_act(cfg, model, s0, state, iters, devices=placement)
                 compile_s = time.perf_counter() - t
@@ -302,35 +411,53 @@ def main(argv=None):
                 res["jax"][label] = {"error": f"{type(e).__name__}: {str(e)[:400]}"}
                 print(f"  {name:6s} {label:11s} FAILED: {res['jax'][label]['error']}", flush=True)
                 continue
-            ts = []
-            for _ in range(args.repeats):
+            elites = np.argsort(-sc, kind="stable")[:n_el]
+            res["jax"][label] = {"max_abs_score_err_vs_base": err, "first_call_s": compile_s, "times_s": [],
+                                 "elite_overlap": len(set(elites.tolist()) & set(ref_elites.tolist())) / n_el,
+                                 "max_abs_elite_score_err": float(np.max(np.abs(sc[ref_elites] - ref_pop[ref_elites])))}
+            runs.append((label, v, placement, model, state))
+        # Interleaved: round r times every variant once, so load from other jobs on the
+        # machine falls on all variants alike rather than on whichever ran during it.
+        for _ in range(args.repeats):
+            for label, v, placement, model, state in runs:
                 t = time.perf_counter()
                 P.plan_and_act(cfg, model, s0, state, iters, devices=placement)
-                ts.append(time.perf_counter() - t)
+                res["jax"][label]["times_s"].append(time.perf_counter() - t)
+        for label, v, placement, model, state in runs:
+            r = res["jax"][label]
+            ts = r["times_s"]
             med = statistics.median(ts)
-            res["jax"][label] = {"median_s": med, "min_s": min(ts), "gflops": flops / med / 1e9,
-                                 "max_abs_score_err_vs_base": err, "first_call_s": compile_s}
+            r.update(median_s=med, min_s=min(ts), gflops=flops / med / 1e9)
             extra = ""
             if placement is not None and "median_s" in res["jax"].get(v, {}):
-                res["jax"][label]["speedup_vs_1_device"] = res["jax"][v]["median_s"] / med
+                r["speedup_vs_1_device"] = res["jax"][v]["median_s"] / med
                 extra = f"  {res['jax'][v]['median_s'] / med:.2f}x one device"
             print(f"  {name:6s} {label:11s} plan {med * 1e3:8.2f} ms (min {min(ts) * 1e3:.2f})  "
-                  f"{flops / med / 1e9:7.1f} GFLOP/s  score err {err:.1e}{extra}", flush=True)
+                  f"{flops / med / 1e9:7.1f} GFLOP/s  score err {r['max_abs_score_err_vs_base']:.1e}  "
+                  f"elites {r['elite_overlap']:.2f} (err {r['max_abs_elite_score_err']:.1e}){extra}", flush=True)
         best = min((v for v in res["jax"] if "median_s" in res["jax"][v] and "@" not in v),
                    key=lambda v: res["jax"][v]["median_s"])
         res["best_variant"] = best
-        model = base_model if VARIANTS[best] is None else W.model_fn(wm, **VARIANTS[best])
-        res["realtime_iterations"] = {}
-        for budget in (0.1, 0.56):
+        res["default_check"] = default_check(res, args.default_tolerance)
+        if res["default_check"] is not None:
+            dc = res["default_check"]
+            print(f"  {name:6s} default / base {dc['default_over_base']:.3f} -> {'ok' if dc['ok'] else 'SLOWER'}"
+                  f" (fastest measured: {best})", flush=True)
+        # Iterations in the paper's budgets with the planner a user gets (the default rollout,
+        # when measured), else the fastest variant.
+        rt_v = "default" if "median_s" in res["jax"].get("default", {}) else best
+        model = base_model if VARIANTS[rt_v] is None else W.model_fn(wm, **VARIANTS[rt_v])
+        res["realtime_iterations"] = {"variant": rt_v, "budget_scale": args.budget_scale}
+        for budget in BUDGETS:
             rt = RealtimeCEM(model, P.CEMConfig(horizon=H, max_iterations=10_000, num_candidates=args.K,
-                                                    selection=args.selection), budget)
+                                                  selection=args.selection), budget * args.budget_scale)
             counts, elapsed = [], []
             for _ in range(5):
                 _, info = rt.act(s0)
                 counts.append(info["iterations"])
                 elapsed.append(info["elapsed_s"])
             res["realtime_iterations"][str(budget)] = {"iterations": counts, "elapsed_s": elapsed}
-        print(f"  {name:6s} best {best}: iterations in 0.1 s {res['realtime_iterations']['0.1']['iterations']}, "
+        print(f"  {name:6s} {rt_v}: iterations in 0.1 s {res['realtime_iterations']['0.1']['iterations']}, "
               f"in 0.56 s {res['realtime_iterations']['0.56']['iterations']}", flush=True)
 
         if not args.device_only:
@@ -355,16 +482,25 @@ def main(argv=None):
                                "max_abs_score_err_vs_jax": err}
                 jbest = res["jax"][best]["median_s"]
                 res["ratio_mbrl_over_jax_best"] = med / jbest
-                if "base" in res["jax"]:
-                    res["ratio_mbrl_over_jax_base"] = med / res["jax"]["base"]["median_s"]
+                for v in ("base", "default"):
+                    if "median_s" in res["jax"].get(v, {}):
+                        res[f"ratio_mbrl_over_jax_{v}"] = med / res["jax"][v]["median_s"]
                 print(f"  {name:6s} mbrl-lib ({tr['impl']}, {tr['device']}) plan {med * 1e3:8.2f} ms  "
                       f"{flops / med / 1e9:7.1f} GFLOP/s  score err vs JAX {err:.1e}  "
                       f"ratio mbrl/jax-best {med / jbest:.2f}x", flush=True)
         results["settings"][name] = res
 
+    results["summary"] = summary(results)
+    print_summary(results["summary"])
     Path(args.out).write_text(json.dumps(results, indent=2))
     print(f"wrote {args.out}")
+    failed = [n for n, r in results["settings"].items() if r.get("default_check") and not r["default_check"]["ok"]]
+    if failed:
+        print(f"default check: the default rollout is slower than base on {failed}")
+        if args.check_default:
+            return 1
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -87,6 +87,8 @@ def test_bad_override_names_the_key(item, key):
 @pytest.mark.parametrize("item, key", [
     ("evaluate.budget_s=-0.1", "evaluate.budget_s"),
     ("evaluate.budget_s=0", "evaluate.budget_s"),
+    ("evaluate.budget_scale=0", "evaluate.budget_scale"),
+    ("evaluate.budget_scale=-0.5", "evaluate.budget_scale"),
     ("train.num_seeds=0", "train.num_seeds"),
     ("world.epochs=-2", "world.epochs"),
     ("evaluate.elite_ratio=1.5", "evaluate.elite_ratio"),
@@ -138,6 +140,7 @@ def test_stage_hash_changes_only_for_the_stages_that_read_the_key():
         "methods.qvae.gamma=2": {"train-vae", "report"},
         "methods.vae.gamma=2": {"report"},  # vae is not trained in tiny
         "report.dpi=50": {"report"},
+        "evaluate.budget_scale=0.25": {"evaluate", "report"},
         "seed=3": set(C.STAGES),
     }
     for item, changed in cases.items():
@@ -145,6 +148,8 @@ def test_stage_hash_changes_only_for_the_stages_that_read_the_key():
         got = {s for s in C.STAGES if C.stage_hash(cfg, s) != h0[s]}
         assert got == changed, item
     assert C.stage_hash(PR.make_config("stretch-reach", "tiny"), "train-vae") == h0["train-vae"]
+    # a field added later stays out of the hash at its default, so earlier runs are not redone
+    assert "budget_scale" not in C.stage_config(base, "evaluate")["evaluate"]
 
 
 def test_resolved_config_round_trips_through_json(tmp_path):

@@ -168,6 +168,18 @@ def test_normalize_record_fills_the_pipeline_vocabulary():
     assert sr["total_reward"] == pytest.approx(-0.6) and sr["success"] is True
 
 
+def test_budget_scale_sets_the_planners_budget_and_iterations_per_step_are_summarised():
+    cfg = C.apply_overrides(PR.make_config("stretch-reach", "tiny"), ["evaluate.budget_s=0.56",
+                                                                      "evaluate.budget_scale=0.25"])
+    assert S.planner_budget_s(cfg) == pytest.approx(0.14)
+    recs = [S.normalize_record({"steps": 2, "rewards": [0.0, 0.0], "success": True, "iterations": [3, 5]}),
+            S.normalize_record({"steps": 1, "rewards": [0.0], "success": False, "iterations": [2]})]
+    summ = S.episode_summary(recs)
+    # per step over all episodes (mean of 3, 5, 2), not the mean of the per-episode means
+    assert summ["iterations_per_step"] == {"mean": pytest.approx(10 / 3), "min": 2.0, "max": 5.0, "steps": 3}
+    assert summ["mean_iterations"] == pytest.approx(3.0)
+
+
 # --------------------------------------------------------------------------- end to end
 
 

@@ -8,6 +8,7 @@ import pytest
 from mqvae_jax.plan import cem as planning
 from mqvae_jax import world as W
 from mqvae_jax.experiment.presets import world_config
+from mqvae_jax.world import layers as L
 
 
 def _linear_system(n, s_dim=4, a_dim=2, seed=0, noise=0.05):
@@ -87,6 +88,7 @@ def test_fused_score_equals_step_by_step_rollout(predict_delta):
     # The planner's layout ([H, A, K]) in both hidden layouts, in blocks that need padding.
     hak = jnp.transpose(acts, (1, 2, 0))
     for kw in (dict(layout="kf", chunk=4, fuse="yes"), dict(layout="fk", chunk=0, fuse="no"),
+               dict(layout="kf", chunk=4, fuse="yes", center=False), dict(layout="fk", fuse="no", center=False),
                dict(layout="generic")):
         score = jax.jit(lambda m, s, a: m.score_hak(s, a))(W.model_fn(wm, **kw), s0, hak)
         np.testing.assert_allclose(score, ref, rtol=1e-4, atol=1e-4, err_msg=str(kw))
@@ -146,3 +148,57 @@ def test_config_rejects_bad_values():
     with pytest.raises(ValueError, match="rew_hidden"):
         W.WorldModelConfig(rew_hidden=())
     assert world_config("stretch-reach").dyn_hidden == (10, 10)
+
+
+def _perturbed(S, cfg, seed=0, scale=0.1):
+    wm = W.init_world_model(S, 2, cfg, jax.random.PRNGKey(seed))
+    leaves, tdef = jax.tree.flatten(wm)
+    rng = np.random.default_rng(seed)
+    return jax.tree.unflatten(tdef, [x + scale * rng.normal(size=x.shape).astype(np.float32) for x in leaves])
+
+
+@pytest.mark.parametrize("S", [8, 50])
+def test_faster_rollouts_score_the_float32_elite_set_like_the_reference(S):
+    """Every rollout variant the planner can be given ranks and scores the float32 reference's
+    elites (flax means, step by step) alike: float32 variants (centred or not, folded or not,
+    either layout, in blocks) to float rounding, bfloat16 operands within a few percent of the
+    elites' score spread."""
+    wm = _perturbed(S, world_config("highway"))
+    ccfg = planning.CEMConfig(horizon=4, num_candidates=2000, elite_ratio=0.01)
+    pop = planning.sample_hak(ccfg, planning.init_state(ccfg, 0), jax.random.PRNGKey(1))
+    s0 = jax.random.normal(jax.random.PRNGKey(2), (S,))
+    score = jax.jit(lambda m, c: planning.scores_hak(m, s0, c))
+    ref = np.asarray(score(jax.tree_util.Partial(lambda m, s, a: (m.dynamics(s, a)[0], m.reward(s, a)[0]), wm), pop))
+    n = ccfg.num_elites
+    elites = np.argsort(-ref, kind="stable")[:n]
+    spread = float(ref[elites].max() - ref[elites].min())
+    assert spread > 0
+    variants = [dict(), dict(layout="kf", chunk=0), dict(layout="kf", chunk=300), dict(layout="fk", chunk=0),
+                dict(layout="fk", chunk=700), dict(layout="kf", center=False), dict(layout="fk", center=False),
+                dict(layout="kf", fuse="yes"), dict(layout="fk", fuse="no"), dict(layout="generic"),
+                dict(layout="kf", dtype="bfloat16"), dict(layout="fk", dtype="bfloat16")]
+    for kw in variants:
+        sc = np.asarray(score(W.model_fn(wm, **kw), pop))
+        err = float(np.max(np.abs(sc[elites] - ref[elites])))
+        overlap = len(set(np.argsort(-sc, kind="stable")[:n].tolist()) & set(elites.tolist())) / n
+        if kw.get("dtype") == "bfloat16":
+            assert err < 0.1 * spread and overlap >= 0.8, (kw, err, spread, overlap)
+        else:
+            assert err < 1e-4 * (1 + float(np.max(np.abs(ref)))) and overlap >= 0.95, (kw, err, overlap)
+
+
+def test_centred_layers_give_zero_mean_pre_activations_and_the_same_layer_norm():
+    """Centring a layer's weight columns and bias over its units leaves LayerNorm's output
+    unchanged (it subtracts the feature mean anyway), and the centred pre-activations have
+    mean zero, which is why the rollout may skip that reduction."""
+    rng = np.random.default_rng(0)
+    w, b = jnp.asarray(rng.normal(size=(7, 12)), jnp.float32), jnp.asarray(rng.normal(size=12) + 3.0, jnp.float32)
+    g, be = jnp.asarray(rng.normal(size=12), jnp.float32), jnp.asarray(rng.normal(size=12), jnp.float32)
+    x = jnp.asarray(rng.normal(size=(5, 7)), jnp.float32)
+    ((wc, bc, _, _),) = L.centred([(w, b, g, be)])
+    pre = x @ wc + bc
+    np.testing.assert_allclose(np.asarray(jnp.mean(pre, axis=-1)), 0.0, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(L.ln_tanh_centred(pre, g, be, jnp.tanh, -1)),
+                               np.asarray(L.ln_tanh(x @ w + b, g, be)), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(L.ln_tanh_centred(pre.T, g, be, jnp.tanh, 0)).T,
+                               np.asarray(L.ln_tanh(x @ w + b, g, be)), rtol=1e-5, atol=1e-5)

@@ -65,7 +65,7 @@ def evaluate(policy, target_heights=(0.2, 0.3, 0.4), trials: int = 5, seed: int 
             "target_z": h, "trial": trial, "steps": int(state.info["steps"]),
             "success": bool(float(state.info["success"]) > 0), "mean_reward": float(np.mean(rewards)),
             "total_reward": float(np.sum(rewards)), "rewards": rewards,
-            "mean_iterations": float(np.mean(iters)) if iters else None,
+            "mean_iterations": float(np.mean(iters)) if iters else None, "iterations": iters,
             "final_distance": float(state.metrics["distance"]), "seconds": time.time() - t0,
         })
     return records

@@ -161,7 +161,11 @@ class EvalConfig:
     param_stretch).
 
     ``combos``: ``method:masking`` pairs to evaluate. ``budget_s``: the real-time budget per
-    control step (0.56 s stretch-reach, 0.1 s highway). ``cpu_constrained``: plan on the CPU
+    control step (0.56 s stretch-reach, 0.1 s highway). ``budget_scale``: the planner gets
+    ``budget_s * budget_scale`` of wall time per step, so ``budget_scale = 1 / n`` emulates a
+    controller ``n`` times slower than this machine (on a CPU where ``budget_s`` fits every
+    iteration for every model, a scale below 1 makes the evaluation budget-bound, so the
+    iterations per step can separate the methods). ``cpu_constrained``: plan on the CPU
     even when an accelerator is present (the paper's situation). stretch-reach runs
     ``trials`` episodes at each of ``target_heights``; highway runs ``episodes`` episodes of
     at most ``max_steps`` steps.
@@ -169,6 +173,7 @@ class EvalConfig:
 
     combos: tuple[str, ...] = ("beta_vae:unmasked", "qvae:masked")
     budget_s: float = 0.56
+    budget_scale: float = 1.0
     cpu_constrained: bool = False
     num_candidates: int = 10000
     horizon: int = 5
@@ -499,6 +504,7 @@ def _validate_evaluate(cfg: RunConfig) -> None:
         _require(k in w.maskings, "evaluate.combos", f"{c!r}: masking {k!r} has no world model (world.maskings = {list(w.maskings)})")
     _require(len(set(e.combos)) == len(e.combos), "evaluate.combos", "duplicates")
     _finite_pos(e.budget_s, "evaluate.budget_s")
+    _finite_pos(e.budget_scale, "evaluate.budget_scale")
     _require(e.num_candidates >= 2, "evaluate.num_candidates", f"must be >= 2, got {e.num_candidates}")
     _require(0.0 < e.elite_ratio <= 1.0, "evaluate.elite_ratio", f"must be in (0, 1], got {e.elite_ratio}")
     _require(0.0 <= e.smoothing < 1.0, "evaluate.smoothing", f"must be in [0, 1), got {e.smoothing}")
@@ -524,6 +530,9 @@ def _digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:16]
 
 
+_DEFAULTS_OUT_OF_HASH = {"train": {"compute_dtype": "float32"}, "evaluate": {"budget_scale": 1.0}}
+
+
 def stage_config(cfg: RunConfig, stage: str) -> dict:
     """The part of ``cfg`` that ``stage`` reads (what its hash covers)."""
     if stage not in STAGE_SECTIONS:
@@ -532,9 +541,10 @@ def stage_config(cfg: RunConfig, stage: str) -> dict:
     out = {"task": d["task"], "seed": d["seed"]}
     for sec in STAGE_SECTIONS[stage]:
         out[sec] = d[sec]
-    if isinstance(out.get("train"), dict) and out["train"].get("compute_dtype") == "float32":
-        # the default: stages run before the field existed keep their hash
-        out["train"] = {k: v for k, v in out["train"].items() if k != "compute_dtype"}
+    for sec, fields in _DEFAULTS_OUT_OF_HASH.items():
+        # a field added later, at its default: stages run before it existed keep their hash
+        if isinstance(out.get(sec), dict):
+            out[sec] = {k: v for k, v in out[sec].items() if not (k in fields and v == fields[k])}
     if isinstance(out.get("collect"), dict):
         # how many processes collect does not change the data (tested), so a collection
         # resumes across calls with any value

@@ -233,7 +233,11 @@ def write_report(root, out_dir, cfg, progress: bool = True) -> dict:
         md.append("## Control\n")
         md.append(f"Real-time CEM: K = {cfg.evaluate.num_candidates:,}, H = {cfg.evaluate.horizon}, at most "
                   f"{cfg.evaluate.max_iterations} iterations, budget {ev['budget_s']} s per step "
-                  f"(paper {paper['budget_s']} s). Planning mode: **{ev['mode']}**"
+                  f"(paper {paper['budget_s']} s)"
+                  + (f", scaled by {ev['budget_scale']} to {ev['planner_budget_s']:.4g} s of planning per step "
+                     f"(a controller {1 / ev['budget_scale']:.3g}x slower than this machine)"
+                     if ev.get("budget_scale", 1.0) != 1.0 else "")
+                  + f". Planning mode: **{ev['mode']}**"
                   + (" — planning on the host CPU even if an accelerator is present, as in the paper."
                      if cfg.evaluate.cpu_constrained else
                      " — planning on this machine's CPU, as in the paper." if ev.get("backend") == "cpu" else
@@ -262,12 +266,18 @@ def write_report(root, out_dir, cfg, progress: bool = True) -> dict:
             if p:
                 md.append(f"Fig. sim_ctrl — {cfg.evaluate.episodes} episode(s) per policy (paper: 300), at most "
                           f"{cfg.evaluate.max_steps} steps:\n\n![control]({p})\n")
+        it_rows = [[combo_label(n), s["iterations_per_step"]["mean"], s["iterations_per_step"]["min"],
+                    s["iterations_per_step"]["max"], s["iterations_per_step"]["steps"]]
+                   for n, s in ev["combos"].items() if s.get("iterations_per_step")]
+        if it_rows:
+            md.append(f"CEM iterations per control step (planner budget {ev.get('planner_budget_s', ev['budget_s']):.4g} s):"
+                      "\n\n" + _table(["policy", "mean", "min", "max", "steps"], it_rows) + "\n")
         its = [s.get("mean_iterations") for s in ev["combos"].values() if s.get("mean_iterations") is not None]
         if its and min(its) >= 0.95 * cfg.evaluate.max_iterations:
             md.append(f"Every policy ran (nearly) all {cfg.evaluate.max_iterations} CEM iterations within the "
                       f"{ev['budget_s']} s budget on this machine, so the budget did not bind and the iteration "
-                      f"counts cannot show what masking saves. The paper's controller was slower; a smaller "
-                      f"`--set evaluate.budget_s=...` emulates a slower one.\n")
+                      f"counts cannot show what masking saves. The paper's controller was slower; "
+                      f"`--set evaluate.budget_scale=...` (below 1) emulates a slower one.\n")
         def per_seed(s, key):  # "a / b / c" over world-model seeds
             vals = [p.get(key) for p in s.get("per_world_seed") or []]
             return " / ".join(_fmt(v) for v in vals) if len(vals) > 1 else "–"

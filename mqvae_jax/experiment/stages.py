@@ -326,6 +326,11 @@ def world_seeds(root, method: str, masking: str) -> list[dict]:
     return summ.get("world_seeds") or [{"seed_index": 0, "dir": "."}]
 
 
+def planner_budget_s(cfg: RunConfig) -> float:
+    """Wall time the planner gets per control step: ``budget_s * budget_scale``."""
+    return cfg.evaluate.budget_s * cfg.evaluate.budget_scale
+
+
 def make_policy(cfg: RunConfig, root, method: str, masking: str, world_seed: int = 0):
     """The closed-loop policy of ``method`` / ``masking``: encoder -> (mask) -> real-time CEM
     on the learned world model (world-model seed ``world_seed``)."""
@@ -337,7 +342,7 @@ def make_policy(cfg: RunConfig, root, method: str, masking: str, world_seed: int
     model, params = train_mod.load_vae(root / "train-vae" / method)
     folder = world_seed_dir(root / "train-world" / world_name(method, masking), world_seed)
     wm = load_world_model(folder / "world_model.npz")  # carries the mask it was trained with
-    return LatentCEMPolicy(model, params, wm, cem_config_for(cfg), budget_s=cfg.evaluate.budget_s,
+    return LatentCEMPolicy(model, params, wm, cem_config_for(cfg), budget_s=planner_budget_s(cfg),
                            cpu_constrained=cfg.evaluate.cpu_constrained)
 
 
@@ -374,6 +379,10 @@ def episode_summary(records: Sequence[Mapping]) -> dict:
 
     out = {"episodes": len(records), "mean_steps": mean_of("steps"), "mean_total_reward": mean_of("total_reward"),
            "mean_reward": mean_of("mean_reward"), "mean_iterations": mean_of("mean_iterations")}
+    steps_it = [float(i) for r in records for i in (r.get("iterations") or [])]
+    if steps_it:  # CEM iterations at each control step, over every step of every episode
+        out["iterations_per_step"] = {"mean": float(np.mean(steps_it)), "min": float(np.min(steps_it)),
+                                      "max": float(np.max(steps_it)), "steps": len(steps_it)}
     if records and "success" in records[0]:
         out["success_rate"] = float(np.mean([bool(r["success"]) for r in records]))
         ok = [float(r["steps"]) for r in records if r["success"]]
@@ -390,7 +399,8 @@ def stage_evaluate(ctx: StageContext) -> dict:
     # One env for every combo (its jitted step compiles once).
     sim = env.StretchReach(max_steps=e.max_steps) if cfg.task == "stretch-reach" else None
     out = {"mode": "cpu-constrained" if e.cpu_constrained else f"native ({jax.default_backend()})",
-           "budget_s": e.budget_s, "backend": jax.default_backend(), "combos": {}}
+           "budget_s": e.budget_s, "budget_scale": e.budget_scale, "planner_budget_s": planner_budget_s(cfg),
+           "backend": jax.default_backend(), "combos": {}}
     for j, (m, k) in enumerate(cfg.combos()):
         name = world_name(m, k)
         if name not in done_worlds:

@@ -68,6 +68,24 @@ def ln_tanh_fk(x, g, b, tanh):
 
 
 
+def centred(layers):
+    """Hidden layers ``[(W, b, g, beta)]`` with every column of ``W`` and ``b`` shifted by its
+    row mean, so each pre-activation ``h W + b`` already has mean zero over the units:
+    LayerNorm subtracts that mean anyway, so its outputs are unchanged, and the mean
+    reduction and the subtraction leave the rollout's loop (only ``mean(x^2)`` is left to
+    reduce). Linear in ``W``, so it carries through the shared first layer and the mean head
+    folded into it."""
+    return [(w - jnp.mean(w, axis=1, keepdims=True), b - jnp.mean(b), g, be) for w, b, g, be in layers]
+
+
+def ln_tanh_centred(x, g, b, tanh, axis):
+    """LayerNorm + tanh over ``axis`` (the units) of pre-activations whose mean over the units
+    is already zero (:func:`centred`)."""
+    r = jax.lax.rsqrt(jnp.mean(x * x, axis=axis, keepdims=True) + LN_EPS)
+    gg, bb = (g[:, None], b[:, None]) if axis == 0 else (g, b)
+    return tanh(x * r * gg + bb)
+
+
 def check_pallas_options(block_k: int, num_warps: int, tanh: str) -> None:
     """The Pallas rollout's options (:func:`mqvae_jax.world.pallas_rollout.score_hak_pallas`): a
     ``ValueError`` naming the option and the rule."""

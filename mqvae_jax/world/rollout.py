@@ -15,7 +15,8 @@ import flax.struct as struct
 import jax
 import jax.numpy as jnp
 
-from mqvae_jax.world.layers import check_pallas_options, layer_norm, ln_tanh, ln_tanh_fk, mlp_layers, rational_tanh
+from mqvae_jax.world.layers import (centred, check_pallas_options, layer_norm, ln_tanh, ln_tanh_centred, ln_tanh_fk,
+                                    mlp_layers, rational_tanh)
 from mqvae_jax.world.model import WorldModel
 
 def rollout_scores(model_fn, s0, candidates) -> jax.Array:
@@ -78,6 +79,7 @@ class WorldModelFn:
     impl: str = struct.field(pytree_node=False, default="xla")  # "xla" | "pallas" (score_hak)
     block_k: int = struct.field(pytree_node=False, default=64)  # candidates per Pallas program
     num_warps: int = struct.field(pytree_node=False, default=4)  # Triton warps per Pallas program
+    center: bool = struct.field(pytree_node=False, default=True)  # centred pre-activations (score_hak, XLA)
 
     def score_hak(self, s0, actions):
         """Same as :meth:`score` with ``actions [H, A, K]`` (candidates minor, the planner's
@@ -113,9 +115,12 @@ class WorldModelFn:
         dh, (wmean, bmean) = mlp_layers(wm.dyn_params, len(wm.dyn_hidden))
         rh, (wr, br) = mlp_layers(wm.rew_params, len(wm.rew_hidden))
         d1 = wm.dyn_hidden[0]
+        if self.center:  # once per call, outside the loops: only mean(x^2) is left to reduce
+            dh, rh = centred(dh), centred(rh)
         w1 = jnp.concatenate([dh[0][0], rh[0][0]], axis=1)  # shared first layer [S+A, F]
         b1 = jnp.concatenate([dh[0][1], rh[0][1]])
         w1s, w1a = w1[:S], w1[S:]
+        center = self.center
 
         # Everything below is written for one layout through these four helpers.
         def lin(x, w, b=None):  # x @ w (+ b), f32 accumulation
@@ -126,6 +131,8 @@ class WorldModelFn:
             return y if b is None else y + b
 
         def ln(x, g, b):
+            if center:
+                return ln_tanh_centred(x, g, b, tanh, 0 if fk else -1)
             return ln_tanh_fk(x, g, b, tanh) if fk else tanh(layer_norm(x, g, b))
 
         def feat(x, lo, hi):
@@ -284,7 +291,7 @@ def default_rollout_layout(wm: WorldModel, backend: str) -> tuple[str, int]:
 
 def model_fn(wm: WorldModel, fuse: str = "auto", unroll: bool = True, tanh: str = "rational",
              dtype: str = "float32", layout: str | None = None, chunk: int | None = None,
-             impl: str = "xla", block_k: int = 64, num_warps: int = 4) -> WorldModelFn:
+             impl: str = "xla", block_k: int = 64, num_warps: int = 4, center: bool = True) -> WorldModelFn:
     """Pure ``(state [S], action [A]) -> (next_state [S], reward [])`` on predicted means, as a
     pytree-callable with batched ``score`` / ``score_hak`` rollouts for :mod:`mqvae_jax.plan.cem`.
     ``tanh`` / ``dtype`` select the tanh implementation and matmul operand dtype of
@@ -295,7 +302,10 @@ def model_fn(wm: WorldModel, fuse: str = "auto", unroll: bool = True, tanh: str 
     ``fk`` in one block for the experiment-size ones; elsewhere ``kf`` in one block).
     ``impl="pallas"`` rolls each block of ``block_k`` candidates out over the whole horizon in
     one Pallas kernel (``num_warps`` Triton warps a block; ``tanh="approx"``, the GPU's
-    ``tanh.approx.f32``, only there; ``fuse="auto"`` then decides at padded widths)."""
+    ``tanh.approx.f32``, only there; ``fuse="auto"`` then decides at padded widths).
+    ``center`` (XLA rollout): the hidden layers' weights and biases are centred over their
+    units once per call (:func:`~mqvae_jax.world.layers.centred`), so LayerNorm inside the
+    loop reduces only ``mean(x^2)``; the same function up to float rounding."""
     if fuse not in ("auto", "yes", "no"):
         raise ValueError(f"fuse: must be 'auto', 'yes' or 'no', got {fuse!r}")
     if impl not in ("xla", "pallas"):
@@ -315,7 +325,7 @@ def model_fn(wm: WorldModel, fuse: str = "auto", unroll: bool = True, tanh: str 
     if chunk < 0:
         raise ValueError(f"chunk: must be >= 0, got {chunk}")
     return WorldModelFn(wm, fuse=fuse, unroll=unroll, tanh=tanh, dtype=dtype, layout=layout, chunk=int(chunk),
-                        impl=impl, block_k=int(block_k), num_warps=int(num_warps))
+                        impl=impl, block_k=int(block_k), num_warps=int(num_warps), center=bool(center))
 
 
 # --------------------------------------------------------------------------- prediction
