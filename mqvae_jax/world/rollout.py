@@ -275,18 +275,17 @@ class WorldModelFn:
 def default_rollout_layout(wm: WorldModel, backend: str) -> tuple[str, int]:
     """``(layout, chunk)`` of the fastest measured rollout for ``wm`` on ``backend``.
 
-    From the quiet 2-core CPU runs of scripts/bench_cem.py (docs/performance.md): for the
-    simulation-size networks (hidden width >= 50) ``kf`` in blocks of 2500 candidates when
-    the mean head folds into the next first layer (|Z| = 50; blocks keep a block's
-    activations in cache over the horizon) and the generic ``vmap`` rollout otherwise
-    (|Z| = 8: 0.21 s against 0.25-0.29 s); ``fk`` in one block for the experiment-size ones.
-    On accelerators one ``kf`` block (a block loop only adds launches)."""
+    The rule (``scripts/bench_cem.py`` checks it on every setting: the default must not be
+    slower than ``base``; measurements in docs/performance.md): on the CPU, for the
+    simulation-size networks (hidden width >= 50) ``kf`` in blocks of 2500 candidates,
+    folded mean head or not (a block's activations stay in cache over the horizon; with the
+    centred layers the ``generic`` vmap rollout the |Z| = 8 model used before is 2x slower),
+    and ``fk`` in one block for the experiment-size ones (width 10: the candidates fill the
+    vector lanes). On accelerators one ``kf`` block (a block loop only adds launches)."""
     if backend != "cpu":
         return "kf", 0
     wide = max(tuple(wm.dyn_hidden) + tuple(wm.rew_hidden)) >= 50
-    if not wide:
-        return "fk", 0
-    return ("kf", 2500) if WorldModelFn(wm).use_fused() else ("generic", 0)
+    return ("kf", 2500) if wide else ("fk", 0)
 
 
 def model_fn(wm: WorldModel, fuse: str = "auto", unroll: bool = True, tanh: str = "rational",
