@@ -58,7 +58,10 @@ def main(argv=None) -> int:
     from mqvae_jax import world as W
 
     cfg = P.CEMConfig(horizon=args.H, max_iterations=args.iters, num_candidates=args.K)
-    wm = W.init_world_model(args.S, 2, getattr(W.WorldModelConfig, args.net)(), jax.random.PRNGKey(0))
+    from mqvae_jax.experiment.presets import world_config
+
+    net_task = {"simulation": "highway", "experiment": "stretch-reach"}[args.net]
+    wm = W.init_world_model(args.S, 2, world_config(net_task), jax.random.PRNGKey(0))
     s0 = jnp.asarray(np.random.default_rng(1).normal(size=args.S).astype(np.float32))
     state = P.init_state(cfg, 0)
     cand0 = P.sample_hak(cfg, state, jax.random.PRNGKey(2))
