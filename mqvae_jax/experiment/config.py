@@ -178,7 +178,11 @@ class EvalConfig:
     param_stretch).
 
     ``combos``: ``method:masking`` pairs to evaluate. ``budget_s``: the real-time budget per
-    control step (0.56 s stretch-reach, 0.1 s highway). ``cpu_constrained``: plan on the CPU
+    control step (0.56 s stretch-reach, 0.1 s highway). ``budget_scale``: the planner gets
+    ``budget_s * budget_scale`` of wall time per step, so ``budget_scale = 1 / n`` emulates a
+    controller ``n`` times slower than this machine (on a CPU where ``budget_s`` fits every
+    iteration for every model, a scale below 1 makes the evaluation budget-bound, so the
+    iterations per step can separate the methods). ``cpu_constrained``: plan on the CPU
     even when an accelerator is present (the paper's situation). stretch-reach runs
     ``trials`` episodes at each of ``target_heights``; highway runs ``episodes`` episodes of
     at most ``max_steps`` steps.
@@ -186,6 +190,7 @@ class EvalConfig:
 
     combos: tuple[str, ...] = ("beta_vae:unmasked", "qvae:masked")
     budget_s: float = 0.56
+    budget_scale: float = 1.0
     cpu_constrained: bool = False
     num_candidates: int = 10000
     horizon: int = 5
@@ -524,6 +529,7 @@ def _validate_evaluate(cfg: RunConfig) -> None:
         _require(k in w.maskings, "evaluate.combos", f"{c!r}: masking {k!r} has no world model (world.maskings = {list(w.maskings)})")
     _require(len(set(e.combos)) == len(e.combos), "evaluate.combos", "duplicates")
     _finite_pos(e.budget_s, "evaluate.budget_s")
+    _finite_pos(e.budget_scale, "evaluate.budget_scale")
     _require(e.num_candidates >= 2, "evaluate.num_candidates", f"must be >= 2, got {e.num_candidates}")
     _require(0.0 < e.elite_ratio <= 1.0, "evaluate.elite_ratio", f"must be in (0, 1], got {e.elite_ratio}")
     _require(0.0 <= e.smoothing < 1.0, "evaluate.smoothing", f"must be in [0, 1), got {e.smoothing}")
@@ -547,6 +553,7 @@ def _finite_pos(v: float, key: str):
 _LATER_FIELDS = {
     "train": {"compute_dtype": "float32", "vec_standardize": False},
     "collect": {"camera_exposure": 1.0, "camera_light_jitter": 0.0, "camera_sensor_noise": 0.0},
+    "evaluate": {"budget_scale": 1.0},
 }
 
 
