@@ -33,8 +33,7 @@ def term_balance(model, params, qc, img_u8, vec, seed: int = 0) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from mqvae_jax.core.distributions import continuous_bernoulli_log_prob, gaussian_log_prob, standard_normal_log_prob
-    from mqvae_jax.core.losses import mqvae_terms
+    from mqvae_jax.core.losses import mqvae_terms, vae_log_densities
     from mqvae_jax.core.networks import image_to_unit
 
     img = image_to_unit(jnp.asarray(img_u8))
@@ -42,11 +41,8 @@ def term_balance(model, params, qc, img_u8, vec, seed: int = 0) -> dict:
     key = jax.random.PRNGKey(seed)
 
     def parts(p):
-        out = model.apply(p, img, vec, key)
-        ll = {"img": continuous_bernoulli_log_prob(img, out["img_logits"], event_ndim=3),
-              "vec": gaussian_log_prob(vec, out["vec_mean"], out["vec_log_std"], event_ndim=1)}
-        t = mqvae_terms([ll[c] for c in qc.class_names], standard_normal_log_prob(out["z"]),
-                        gaussian_log_prob(out["z"], out["z_mean"], out["z_log_std"]), qc)
+        out, ll, log_pz, log_pz_x = vae_log_densities(p, img, vec, key, model=model, config=qc)
+        t = mqvae_terms([ll[c] for c in qc.class_names], log_pz, log_pz_x, qc)
         return {"recon": jnp.mean(t["prior_factor"] * t["recon"]), "reg": qc.beta * jnp.mean(t["reg"]),
                 "entropy": qc.gamma * jnp.mean(t["entropy"]), "log_px_img": jnp.mean(ll["img"]),
                 "log_px_vec": jnp.mean(ll["vec"]), "prior_factor": jnp.mean(t["prior_factor"]),
@@ -86,7 +82,10 @@ def scale_response(model, params, img_u8, vec, factors=(0.5, 0.8, 1.25)) -> dict
 
 
 def probe_run(vae_dir, data_dir, threshold: float = 0.15, split: str = "train", balance_n: int = 256,
-              mlp_steps: int = 1500, seed: int = 0) -> dict:
+              mlp_steps: int = 1500, seed: int = 0, score: str = "test") -> dict:
+    """``score``: where the probes are scored -- ``"test"`` (fit on train), or ``"holdout"`` (fit on
+    the first 80 % of the training split's rows, scored on its last 20 %: whole episodes, and
+    many more target heights than the 10-episode test split)."""
     from mqvae_jax.core import latent
     from mqvae_jax.vae import io as train_mod
     from mqvae_jax.core.data import load_dataset, state_names
@@ -104,13 +103,18 @@ def probe_run(vae_dir, data_dir, threshold: float = 0.15, split: str = "train", 
         z[split] = train_mod.encode_dataset(model, params, splits[split]["img"], splits[split]["vec"])[0]
     std = np.asarray(latent.dimension_std(z[split]))
     mask = std > threshold
-    st_tr, st_te = splits["train"]["state"], splits["test"]["state"]
+    if score == "test":
+        z_fit, st_fit, z_sc, st_sc = z["train"], splits["train"]["state"], z["test"], splits["test"]["state"]
+    else:  # the training split's last episodes (rows are whole episodes in order): many more targets
+        cut = int(0.8 * z["train"].shape[0])
+        z_fit, z_sc = z["train"][:cut], z["train"][cut:]
+        st_fit, st_sc = splits["train"]["state"][:cut], splits["train"]["state"][cut:]
     mk = {"steps": mlp_steps, "seed": seed}
     probes = {}
     for label, dims in (("active", mask), ("all", None)):
-        probes[label] = {"linear": latent.probe_r2(z["train"], st_tr, z["test"], st_te, dims, kind="linear").tolist(),
-                         "mlp": latent.probe_r2(z["train"], st_tr, z["test"], st_te, dims, kind="mlp", **mk).tolist()}
-    sweep = latent.threshold_sweep(z["train"], st_tr, z["test"], st_te, z_for_std=z[split], mlp_kwargs=mk)
+        probes[label] = {"linear": latent.probe_r2(z_fit, st_fit, z_sc, st_sc, dims, kind="linear").tolist(),
+                         "mlp": latent.probe_r2(z_fit, st_fit, z_sc, st_sc, dims, kind="mlp", **mk).tolist()}
+    sweep = latent.threshold_sweep(z_fit, st_fit, z_sc, st_sc, z_for_std=z[split], mlp_kwargs=mk)
     rimg, rvec = train_mod.reconstruct(model, params, splits["test"]["img"], splits["test"]["vec"])
     test = splits["test"]
     n = min(balance_n, test["img"].shape[0])
@@ -119,7 +123,7 @@ def probe_run(vae_dir, data_dir, threshold: float = 0.15, split: str = "train", 
     zs, zls = train_mod.encode_dataset(model, params, splits[split]["img"], splits[split]["vec"])
     snr = np.std(zs, axis=0, ddof=1) / np.mean(np.exp(zls), axis=0)
     scale = scale_response(model, params, test["img"][:n], test["vec"][:n])
-    return {"vae": str(vae_dir), "data": str(data_dir), "qvae": qc.to_dict(), "state_names": names,
+    return {"vae": str(vae_dir), "data": str(data_dir), "qvae": qc.to_dict(), "state_names": names, "score": score,
             "split": split, "threshold": threshold, "std_sorted": np.sort(std)[::-1].tolist(),
             "n_active": int(mask.sum()), "active_dims": np.flatnonzero(mask).tolist(),
             "hoyer": float(latent.hoyer_sparsity(z[split])),
@@ -162,11 +166,13 @@ def main(argv=None) -> int:
     p.add_argument("--split", default="train")
     p.add_argument("--balance-n", type=int, default=256)
     p.add_argument("--mlp-steps", type=int, default=1500)
+    p.add_argument("--score", choices=("test", "holdout"), default="test",
+                   help="score the probes on the test split, or on the training split's last 20 %% of episodes")
     p.add_argument("--out", help="JSON file (a list, one entry per --vae)")
     a = p.parse_args(argv)
     res = []
     for v in a.vae:
-        r = probe_run(v, a.data, a.threshold, a.split, a.balance_n, a.mlp_steps)
+        r = probe_run(v, a.data, a.threshold, a.split, a.balance_n, a.mlp_steps, score=a.score)
         print(summary_line(r), flush=True)
         res.append(r)
     if a.out:

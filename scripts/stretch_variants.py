@@ -1,0 +1,72 @@
+"""Which change gives the q-VAE a minimal realization on stretch-reach? Train each variant at the
+paper's settings (300 epochs, t-Adam lr 1e-4, batch 256, the paper's 2,983 tuples) with fewer
+seeds, then probe what the median model's latent dims hold.
+
+Variants (docs/stretch_reach.md, "Minimal realization: measurements"): ``paper`` (nothing
+changed), ``vecstd`` (standardised vector observation, ``train.vec_standardize``), ``camera`` (a
+real camera's exposure, lighting jitter and sensor noise, ``collect.camera_*``) and
+``camera_vecstd`` (both). Per variant and method: the std spectrum, active dims, Hoyer, probe
+R^2 of every true factor from the active dims and from all dims (scored on held-out training
+episodes), the terms of eq. ``mqvae`` and their gradient norms (scripts/probe_latents.py).
+
+    python scripts/stretch_variants.py --out variants.json [--seeds 5] [--variants paper,vecstd]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+CAMERA = ("collect.camera_exposure=0.55", "collect.camera_sensor_noise=0.02", "collect.camera_light_jitter=0.1")
+VARIANTS = {
+    "paper": (),
+    "vecstd": ("train.vec_standardize=true",),
+    "camera": CAMERA,
+    "camera_vecstd": CAMERA + ("train.vec_standardize=true",),
+}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", required=True, help="JSON file with every variant's probes")
+    p.add_argument("--root", default="runs/variants", help="folder of the variants' run folders")
+    p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--methods", default="qvae", help="comma-separated train.methods")
+    p.add_argument("--seeds", type=int, default=5, help="train.num_seeds (the paper: 25)")
+    p.add_argument("--epochs", type=int, default=300)
+    p.add_argument("--mlp-steps", type=int, default=1500)
+    a = p.parse_args(argv)
+
+    from probe_latents import probe_run, summary_line
+
+    from mqvae_jax.experiment import pipeline, presets
+
+    results = {}
+    for name in a.variants.split(","):
+        if name not in VARIANTS:
+            p.error(f"--variants: unknown {name!r}; known {sorted(VARIANTS)}")
+        combos = ",".join(f"{m}:{k}" for m in a.methods.split(",") for k in ("masked", "unmasked"))
+        sets = [*VARIANTS[name], f"train.methods={a.methods}", f"train.num_seeds={a.seeds}", f"train.epochs={a.epochs}",
+                f"evaluate.combos={combos}"]  # (evaluate does not run here; the combos must name trained methods)
+        cfg = presets.config_from_args("stretch-reach", "paper", sets)
+        root = Path(a.root) / name
+        t0 = time.perf_counter()
+        pipeline.run_pipeline(cfg, root, stages=["collect", "train-vae", "analyze"], progress=False)
+        train_s = time.perf_counter() - t0
+        results[name] = {"overrides": sets, "pipeline_s": train_s, "methods": {}}
+        for m in cfg.train.methods:
+            r = probe_run(root / "train-vae" / m, root / "collect" / "dataset", mlp_steps=a.mlp_steps,
+                          score="holdout")
+            results[name]["methods"][m] = r
+            print(f"[{name}] {summary_line(r)}", flush=True)
+        Path(a.out).write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
