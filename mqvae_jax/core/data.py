@@ -142,14 +142,40 @@ def check_state_names(meta: Mapping, splits: Mapping[str, Mapping[str, np.ndarra
                            f"{sorted(set(splits) - set(with_state))}; all splits or none")
 
 
+def _umask() -> int:
+    """The process umask (read without changing it where /proc allows)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0)  # no /proc: the classic read-and-restore
+    os.umask(mask)
+    return mask
+
+
+def _tmp_prefix(name: str) -> str:
+    return f".{name}.{os.getpid()}."
+
+
 def atomic_write(path, write_fn) -> None:
     """Write ``path`` through ``write_fn(tmp_path)`` into a temporary file beside it, then
     rename: a killed writer leaves the old file (or none), never a partial one. The one
-    atomic-write helper of the project (datasets, configs, metrics, world models)."""
+    atomic-write helper of the project (datasets, configs, metrics, world models).
+
+    The file gets the mode a plain ``open(path, "w")`` would give it (the old file's mode, or
+    0666 less the umask; ``mkstemp`` alone would make it 0600). The temporary file's name
+    carries the writer's pid, so :func:`remove_stale_temp_files` can tell a dead writer's
+    leftover from a live one's."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=_tmp_prefix(path.name), suffix=".tmp")
+    try:
+        mode = os.stat(path).st_mode & 0o7777 if path.exists() else 0o666 & ~_umask()
+        os.fchmod(fd, mode)
+    finally:
+        os.close(fd)
     try:
         write_fn(tmp)
         with open(tmp, "rb") as f:
@@ -159,6 +185,40 @@ def atomic_write(path, write_fn) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def remove_stale_temp_files(folder) -> list[Path]:
+    """Delete the temporary files :func:`atomic_write` left in ``folder`` when its process was
+    killed (SIGKILL leaves no chance to clean up); files of a writer that is still running are
+    kept. Returns the deleted paths."""
+    folder = Path(folder)
+    removed = []
+    if not folder.is_dir():
+        return removed
+    for p in folder.glob(".*.tmp"):
+        parts = p.name.split(".")  # ['', name..., pid, random, 'tmp']
+        try:
+            pid = int(parts[-3])
+        except (ValueError, IndexError):
+            pid = None  # not written by atomic_write's naming: nobody can be writing it
+        if pid is not None and (pid == os.getpid() or _pid_alive(pid)):
+            continue
+        try:
+            p.unlink()
+            removed.append(p)
+        except FileNotFoundError:
+            pass
+    return removed
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    return True
 
 
 def atomic_write_text(path, text: str) -> None:
@@ -222,6 +282,7 @@ def save_dataset(folder, splits: Mapping[str, Mapping[str, np.ndarray]], meta: M
         if s not in splits:
             raise DatasetError(f"splits: missing split {s!r}")
     check_state_names(meta, {s: splits[s] for s in SPLITS})
+    remove_stale_temp_files(folder)  # a killed earlier writer's leftovers
     sizes = {}
     for s in SPLITS:
         save_split(folder / f"{s}.npz", splits[s])

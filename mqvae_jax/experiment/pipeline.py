@@ -38,7 +38,11 @@ from typing import Mapping, Sequence
 
 
 from mqvae_jax.experiment.presets import make_config
-from mqvae_jax.experiment.stages import STAGE_FUNCS, StageContext, StageError, task_module  # noqa: F401
+from mqvae_jax.experiment.errors import CLIExit, cli_errors
+from mqvae_jax.experiment.lock import run_folder_lock
+from mqvae_jax.experiment.stages import (  # noqa: F401
+    STAGE_CHECKS, STAGE_FUNCS, StageContext, StageError, preflight, task_module,
+)
 from mqvae_jax.experiment.layout import (
     STAGE_FILE, read_json, read_stage, write_json,
 )
@@ -58,6 +62,7 @@ from mqvae_jax.experiment.config import (
 
 ATTEMPT_FILE = "attempt.json"
 CONFIG_FILE = "config.json"
+BOOKKEEPING = (STAGE_FILE, ATTEMPT_FILE)
 
 #: Upstream stages each stage reads (its inputs). ``report`` reads whichever are complete.
 STAGE_DEPS: dict[str, tuple[str, ...]] = {
@@ -125,27 +130,127 @@ def _sha256_file(path: Path) -> str:
 
 def output_manifest(folder: Path) -> dict:
     """``{relative path: {size, sha256}}`` of every file under ``folder`` but the stage's own
-    bookkeeping files."""
+    bookkeeping files (what is checked for integrity)."""
     out = {}
     for p in sorted(folder.rglob("*")):
-        if p.is_file() and p.name not in (STAGE_FILE, ATTEMPT_FILE) and not p.name.endswith(".tmp"):
+        if p.is_file() and p.name not in BOOKKEEPING and not p.name.endswith(".tmp"):
             rel = p.relative_to(folder).as_posix()
             out[rel] = {"size": p.stat().st_size, "sha256": _sha256_file(p)}
     return out
 
 
-def _fingerprint(config_hash: str, inputs: Mapping, outputs: Mapping) -> str:
-    blob = json.dumps({"config": config_hash, "inputs": dict(inputs),
-                       "outputs": {k: v["sha256"] for k, v in outputs.items()}}, sort_keys=True)
+#: JSON keys whose values are measurements of the run, not results: left out of the content
+#: fingerprint so that an identical rerun fingerprints identically (train-vae ``summary.json``:
+#: timings and how much this call trained; collect ``meta.json``: ``seconds``).
+VOLATILE_KEYS = frozenset({"train_wall_s", "images_per_s", "first_epoch_s_incl_compile", "epochs_run_this_call",
+                           "resumed_from_epoch", "seconds", "wall_s", "started", "finished"})
+
+
+def _drop_volatile(obj):
+    if isinstance(obj, dict):
+        return {k: _drop_volatile(v) for k, v in obj.items() if k not in VOLATILE_KEYS}
+    if isinstance(obj, list):
+        return [_drop_volatile(v) for v in obj]
+    return obj
+
+
+def _orbax_dirs(folder: Path) -> list[Path]:
+    """Orbax checkpoint folders under ``folder`` (they hold ``_CHECKPOINT_METADATA``)."""
+    return sorted({p.parent for p in folder.rglob("_CHECKPOINT_METADATA")}, key=lambda p: len(p.parts))
+
+
+def _orbax_digest(d: Path) -> str:
+    """Content of an orbax folder by the checksums the training engine saved with it
+    (:mod:`mqvae_jax.vae.checkpoints`): a checkpoint step's ``meta`` item, a median model's
+    ``params_checksum`` in ``model.json``. Orbax's own bytes carry timestamps and random file
+    names, so they are hashed only for folders written before the checksums existed."""
+    meta = d / "meta" / "metadata"
+    if meta.is_file():
+        try:
+            m = json.loads(meta.read_text())
+            if m.get("checksums"):
+                return _digest_json({k: m.get(k) for k in ("epoch", "fingerprint", "num_seeds", "checksums")})
+        except json.JSONDecodeError:
+            pass
+    model = d.parent / "model.json"
+    if d.name == "params" and model.is_file():
+        try:
+            c = json.loads(model.read_text()).get("params_checksum")
+            if c:
+                return c
+        except json.JSONDecodeError:
+            pass
+    h = hashlib.sha256()
+    for p in sorted(d.rglob("*")):
+        if p.is_file():
+            h.update(p.relative_to(d).as_posix().encode())
+            h.update(_sha256_file(p).encode())
+    return h.hexdigest()
+
+
+def _digest_json(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def _content_digest(p: Path) -> str:
+    """What a file holds, independent of how it was serialised: the arrays of an ``.npz``
+    (zip entries carry timestamps), the values of ``.json`` / ``.jsonl`` without
+    :data:`VOLATILE_KEYS`, the bytes of anything else."""
+    if p.suffix == ".npz":
+        import numpy as np
+
+        h = hashlib.sha256()
+        try:
+            with np.load(p, allow_pickle=False) as f:
+                for k in sorted(f.files):
+                    a = np.ascontiguousarray(f[k])
+                    h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
+                    h.update(a.tobytes())
+            return h.hexdigest()
+        except Exception:  # noqa: BLE001 -- unreadable: fall back to the bytes
+            return _sha256_file(p)
+    if p.suffix in (".json", ".jsonl"):
+        try:
+            text = p.read_text()
+            vals = json.loads(text) if p.suffix == ".json" else [json.loads(x) for x in text.splitlines() if x.strip()]
+            return _digest_json(_drop_volatile(vals))
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            return _sha256_file(p)
+    return _sha256_file(p)
+
+
+def content_manifest(folder: Path) -> dict:
+    """``{relative path: content digest}`` of a stage's outputs; an orbax folder is one entry
+    (see :func:`_orbax_digest`). What the stage's fingerprint is made of."""
+    orbax = _orbax_dirs(folder)
+    out = {d.relative_to(folder).as_posix() + "/": _orbax_digest(d) for d in orbax}
+    for p in sorted(folder.rglob("*")):
+        if not p.is_file() or p.name in BOOKKEEPING or p.name.endswith(".tmp"):
+            continue
+        if any(d in p.parents for d in orbax):
+            continue
+        out[p.relative_to(folder).as_posix()] = _content_digest(p)
+    return out
+
+
+def _fingerprint(config_hash: str, inputs: Mapping, content: Mapping) -> str:
+    blob = json.dumps({"config": config_hash, "inputs": dict(inputs), "content": dict(content)}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def _outputs_present(folder: Path, manifest: Mapping) -> bool:
+def _outputs_intact(folder: Path, manifest: Mapping) -> str | None:
+    """``None`` when every recorded output is there with its size and (outside orbax folders,
+    which are verified by their own checksums when read) its sha256; else what is wrong."""
+    orbax = {d.relative_to(folder).as_posix() + "/" for d in _orbax_dirs(folder)} if folder.is_dir() else set()
     for rel, info in manifest.items():
         p = folder / rel
-        if not p.is_file() or p.stat().st_size != info["size"]:
-            return False
-    return True
+        if not p.is_file():
+            return f"{p} is missing"
+        if p.stat().st_size != info["size"]:
+            return f"{p} changed size"
+        if not any(rel.startswith(o) for o in orbax) and _sha256_file(p) != info["sha256"]:
+            return f"{p} changed content (sha256)"
+    return None
 
 
 def _environment() -> dict:
@@ -158,8 +263,9 @@ def _environment() -> dict:
 
 def stage_status(root, cfg: RunConfig, stage: str) -> tuple[str, dict]:
     """``(status, inputs)``: status ``"done"`` (skippable), ``"stale"`` (config or an input
-    changed, or outputs missing), ``"new"`` (never completed) or ``"blocked"`` (an upstream
-    stage is not complete). ``inputs`` maps upstream stage -> fingerprint."""
+    changed, or an output is missing or altered), ``"new"`` (never completed) or ``"blocked"``
+    (an upstream stage is not complete). ``inputs`` maps upstream stage -> fingerprint; a
+    ``"stale"`` status carries the reason under ``"why"``."""
     root = Path(root)
     inputs = {}
     for dep in STAGE_DEPS[stage]:
@@ -174,19 +280,71 @@ def stage_status(root, cfg: RunConfig, stage: str) -> tuple[str, dict]:
     rec = read_stage(root, stage)
     if rec is None:
         return "new", inputs
-    if rec.get("config_hash") != stage_hash(cfg, stage) or rec.get("inputs") != inputs:
-        return "stale", inputs
-    if not _outputs_present(root / stage, rec.get("outputs", {})):
-        return "stale", inputs
+    if rec.get("config_hash") != stage_hash(cfg, stage):
+        return "stale", {**inputs, "why": "its config changed"}
+    if rec.get("inputs") != inputs:
+        return "stale", {**inputs, "why": "an upstream stage changed"}
+    why = _outputs_intact(root / stage, rec.get("outputs", {}))
+    if why:
+        return "stale", {**inputs, "why": why}
     return "done", inputs
 
 
+def partial_dir(root, stage: str) -> Path:
+    """Where ``stage`` works until its outputs are valid: ``ROOT/.<stage>.partial``."""
+    return Path(root) / f".{stage}.partial"
+
+
+def _old_dir(root, stage: str) -> Path:
+    return Path(root) / f".{stage}.old"
+
+
+def _swap_in(root: Path, stage: str) -> None:
+    """Replace ``ROOT/<stage>`` by the finished partial folder: two renames, the old outputs
+    deleted only after the new ones are in place (:func:`_recover` completes a swap that a
+    kill interrupted)."""
+    final, partial, old = root / stage, partial_dir(root, stage), _old_dir(root, stage)
+    if old.exists():
+        shutil.rmtree(old)
+    if final.exists():
+        os.replace(final, old)
+    os.replace(partial, final)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def _recover(root: Path, stage: str) -> None:
+    """Finish or undo a swap that was killed half-way (see :func:`_swap_in`)."""
+    final, partial, old = root / stage, partial_dir(root, stage), _old_dir(root, stage)
+    if (partial / STAGE_FILE).exists():  # complete and valid, killed before or during the swap
+        _swap_in(root, stage)
+    elif old.exists():
+        if final.exists():
+            shutil.rmtree(old)  # the swap finished; only the clean-up was cut
+        else:
+            os.replace(old, final)
+
+
 def run_stage(name: str, cfg: RunConfig, root, force: bool = False, progress: bool = True) -> StageResult:
-    """Run (or skip) one stage. Raises :class:`StageError` when an upstream stage is missing."""
+    """Run (or skip) one stage, holding the run folder's lock.
+
+    The stage works in ``ROOT/.<stage>.partial`` and replaces ``ROOT/<stage>`` only once its
+    outputs pass the stage's check (:data:`mqvae_jax.experiment.stages.STAGE_CHECKS`): a failed,
+    invalid or interrupted attempt never deletes or alters the last complete outputs. An
+    interrupted attempt with the same config and inputs is resumed in its partial folder.
+
+    Raises :class:`StageError` when an upstream stage is missing or the outputs are invalid,
+    :class:`ConfigError` when the config breaks a rule that depends on upstream outputs.
+    """
     if name not in STAGE_FUNCS:
         raise ConfigError("stage", f"unknown stage {name!r}; expected one of {list(STAGES)}")
     root = Path(root)
-    enable_compilation_cache()
+    with run_folder_lock(root):
+        return _run_stage_locked(name, cfg, root, force, progress)
+
+
+def _run_stage_locked(name: str, cfg: RunConfig, root: Path, force: bool, progress: bool) -> StageResult:
+    _recover(root, name)
     status, inputs = stage_status(root, cfg, name)
     if status == "blocked":
         dep = inputs["missing"]
@@ -198,32 +356,44 @@ def run_stage(name: str, cfg: RunConfig, root, force: bool = False, progress: bo
             print(f"[{name}] up to date (config {rec['config_hash']}), skipped; --force {name} reruns",
                   file=sys.stderr, flush=True)
         return StageResult(name, True, rec)
+    why = inputs.pop("why", None)
+    preflight(cfg, root, name)  # before anything is written
 
-    folder = root / name
+    enable_compilation_cache()
+    folder = partial_dir(root, name)
     h = stage_hash(cfg, name)
     attempt = folder / ATTEMPT_FILE
-    keep = (not force and attempt.exists() and read_json(attempt).get("config_hash") == h
-            and read_json(attempt).get("inputs") == inputs and not (folder / STAGE_FILE).exists())
+    prev = _read_attempt(attempt)
+    keep = not force and prev is not None and prev.get("config_hash") == h and prev.get("inputs") == inputs
     if folder.exists() and not keep:
-        shutil.rmtree(folder)
+        shutil.rmtree(folder)  # an abandoned attempt of another config: never a complete output
     folder.mkdir(parents=True, exist_ok=True)
-    if (folder / STAGE_FILE).exists():
-        (folder / STAGE_FILE).unlink()
-    write_json(attempt, {"config_hash": h, "inputs": inputs, "started": time.time()})
+    write_json(attempt, {"config_hash": h, "inputs": inputs, "started": time.time(),
+                         "failed_before": (prev or {}).get("failed")})
 
-    ctx = StageContext(cfg=cfg, root=root, stage=name, progress=progress)
-    ctx.log("resuming in the existing folder (same config)" if keep else "running")
+    ctx = StageContext(cfg=cfg, root=root, stage=name, progress=progress, workdir=folder)
+    if keep:
+        ctx.log("resuming the interrupted attempt (same config)" + (" after a failure" if prev.get("failed") else ""))
+    else:
+        ctx.log("running" + (f" ({why})" if why else ""))
     t0 = time.time()
     summary = STAGE_FUNCS[name](ctx) or {}
     wall = time.time() - t0
+    problems = STAGE_CHECKS[name](ctx) if name in STAGE_CHECKS else []
+    if problems:
+        write_json(attempt, {"config_hash": h, "inputs": inputs, "started": t0, "failed": problems})
+        raise StageError(f"stage {name!r} failed, not marked done: " + "; ".join(problems)
+                         + (f" (the previous complete outputs in {root / name} are kept)" if (root / name).exists() else ""))
     outputs = output_manifest(folder)
+    content = content_manifest(folder)
     rec = {
         "stage": name,
         "config_hash": h,
         "config": stage_config(cfg, name),
         "inputs": inputs,
         "outputs": outputs,
-        "fingerprint": _fingerprint(h, inputs, outputs),
+        "content": content,
+        "fingerprint": _fingerprint(h, inputs, content),
         "started": t0,
         "finished": time.time(),
         "wall_s": wall,
@@ -231,10 +401,18 @@ def run_stage(name: str, cfg: RunConfig, root, force: bool = False, progress: bo
         "environment": _environment(),
         "command": " ".join(sys.argv),
     }
-    write_json(folder / STAGE_FILE, rec)
     attempt.unlink(missing_ok=True)
+    write_json(folder / STAGE_FILE, rec)
+    _swap_in(root, name)
     ctx.log(f"done in {wall:.1f} s")
     return StageResult(name, False, rec)
+
+
+def _read_attempt(path: Path) -> dict | None:
+    try:
+        return read_json(path)
+    except (OSError, json.JSONDecodeError):
+        return None
 
 
 def run_pipeline(cfg: RunConfig, root, stages: Sequence[str] | None = None, force: Sequence[str] | bool = (),
@@ -255,14 +433,15 @@ def run_pipeline(cfg: RunConfig, root, stages: Sequence[str] | None = None, forc
     for s in forced:
         if s not in STAGES:
             raise ConfigError("force", f"unknown stage {s!r}; expected some of {list(STAGES)}")
-    root.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, root / CONFIG_FILE, task=cfg.task, preset=cfg.preset, overrides=list(overrides))
-    results = {}
-    t0 = time.time()
-    for i, s in enumerate(stages):
-        if progress:
-            print(f"== stage {i + 1}/{len(stages)}: {s} ({time.time() - t0:.0f} s elapsed)", file=sys.stderr, flush=True)
-        results[s] = run_stage(s, cfg, root, force=s in forced, progress=progress)
+    with run_folder_lock(root):
+        save_config(cfg, root / CONFIG_FILE, task=cfg.task, preset=cfg.preset, overrides=list(overrides))
+        results = {}
+        t0 = time.time()
+        for i, s in enumerate(stages):
+            if progress:
+                print(f"== stage {i + 1}/{len(stages)}: {s} ({time.time() - t0:.0f} s elapsed)", file=sys.stderr,
+                      flush=True)
+            results[s] = run_stage(s, cfg, root, force=s in forced, progress=progress)
     if progress:
         print(f"== pipeline finished in {time.time() - t0:.0f} s; report: {root / 'report' / 'report.md'}",
               file=sys.stderr, flush=True)
@@ -290,6 +469,7 @@ def _parser(prog: str, stage: str | None) -> argparse.ArgumentParser:
         p.add_argument("--force", action="store_true", help="rerun even if up to date")
     p.add_argument("--no-progress", action="store_true", help="no progress bars / stage messages")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an error instead of one line")
     return p
 
 
@@ -300,15 +480,22 @@ def resolve_config(task: str | None, preset: str | None, overrides: Sequence[str
         if out is None:
             raise ConfigError("task", "give TASK, or --out of an existing run to reuse its config")
         saved = Path(out) / CONFIG_FILE
+        if Path(out).exists() and not Path(out).is_dir():
+            raise ConfigError("--out", f"{out} is a file, not a run folder")
         if not saved.exists():
             raise ConfigError("task", f"no TASK given and {saved} does not exist")
-        d = read_json(saved)
+        try:
+            d = read_json(saved)
+        except json.JSONDecodeError as e:
+            raise ConfigError("--out", f"{saved}: not valid JSON ({e})") from None
         task, preset = d["task"], preset or d["preset"]
         base_overrides = list(d.get("overrides", []))
         overrides = base_overrides + list(overrides) if preset == d["preset"] else list(overrides)
     preset = preset or "quick"
     cfg = validate(apply_overrides(make_config(task, preset), overrides))
     out_dir = Path(out) if out else Path("runs") / f"{task}-{preset}"
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError("--out", f"{out_dir} is a file, not a run folder")
     return cfg, out_dir, list(overrides)
 
 
@@ -316,22 +503,22 @@ def _main(argv, stage: str | None) -> int:
     prog = "mqvae run" if stage is None else f"mqvae {stage}"
     args = _parser(prog, stage).parse_args(argv)
     try:
-        cfg, out, overrides = resolve_config(args.task, args.preset, args.overrides, args.out)
-        if args.print_config:
-            print(json.dumps(to_dict(cfg), indent=2))
-            return 0
-        progress = not args.no_progress
-        if stage is None:
-            stages = None if args.stages is None else [s.strip() for s in args.stages.split(",") if s.strip()]
-            force = True if "all" in args.force else list(args.force)
-            run_pipeline(cfg, out, stages=stages, force=force, progress=progress, overrides=overrides)
-        else:
-            out.mkdir(parents=True, exist_ok=True)
-            save_config(cfg, out / CONFIG_FILE, task=cfg.task, preset=cfg.preset, overrides=overrides)
-            run_stage(stage, cfg, out, force=args.force, progress=progress)
-    except (ConfigError, StageError) as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return 2
+        with cli_errors(prog, debug=args.debug):
+            cfg, out, overrides = resolve_config(args.task, args.preset, args.overrides, args.out)
+            if args.print_config:
+                print(json.dumps(to_dict(cfg), indent=2))
+                return 0
+            progress = not args.no_progress
+            with run_folder_lock(out, command=" ".join([prog, *argv])):  # before anything is written
+                if stage is None:
+                    stages = None if args.stages is None else [s.strip() for s in args.stages.split(",") if s.strip()]
+                    force = True if "all" in args.force else list(args.force)
+                    run_pipeline(cfg, out, stages=stages, force=force, progress=progress, overrides=overrides)
+                else:
+                    save_config(cfg, out / CONFIG_FILE, task=cfg.task, preset=cfg.preset, overrides=overrides)
+                    run_stage(stage, cfg, out, force=args.force, progress=progress)
+    except CLIExit as e:
+        return e.code
     return 0
 
 

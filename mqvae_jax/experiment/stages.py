@@ -30,16 +30,22 @@ class StageError(RuntimeError):
 
 @dataclasses.dataclass
 class StageContext:
-    """What a stage function gets: the config, the run folder and its own folder."""
+    """What a stage function gets: the config, the run folder and its own folder.
+
+    ``dir`` is where the stage writes: ``workdir`` when given (the pipeline passes the
+    stage's temporary folder ``ROOT/.<stage>.partial``, swapped in for ``ROOT/<stage>`` once the
+    outputs are valid), else ``ROOT/<stage>``. Other stages' outputs are read through
+    :meth:`path`."""
 
     cfg: RunConfig
     root: Path
     stage: str
     progress: bool = True
+    workdir: Path | None = None
 
     @property
     def dir(self) -> Path:
-        return self.root / self.stage
+        return self.workdir if self.workdir is not None else self.root / self.stage
 
     def path(self, stage: str) -> Path:
         return self.root / stage
@@ -262,8 +268,11 @@ def stage_train_world(ctx: StageContext) -> dict:
             seeds.append({"seed_index": si, "seed": wcfg_i.seed, "dir": str(sdir.relative_to(folder)),
                           "test_nll_dyn_mean": float(np.mean(nll_i["dyn"])),
                           "test_nll_rew_mean": float(np.mean(nll_i["rew"])),
-                          "diverged_epoch": hist["diverged_epoch"]})
+                          "diverged_epoch": hist["diverged_epoch"], "nll_bound": wmod.divergence_bound(wm_i)})
             trained.append((wcfg_i, wm_i, nll_i))
+            if hist["diverged_epoch"] is not None:
+                ctx.log(f"{m}/{k} seed {si}: diverged at epoch {hist['diverged_epoch']} (non-finite loss, "
+                        f"gradient or update); it keeps its parameters from before")
         # The figures' data and the summary describe seed 0.
         wcfg, wm, nll = trained[0]
         # One-step reward prediction on the test split (Fig. exp_reward).
@@ -283,6 +292,81 @@ def stage_train_world(ctx: StageContext) -> dict:
         ctx.log(f"{m}/{k}: S={wm.state_dim}, params {rec['params']['total']}, test NLL dyn "
                 f"{rec['test_nll_dyn_mean']:.3f} rew {rec['test_nll_rew_mean']:.3f}")
     return out
+
+
+# --------------------------------------------------------------------------- output checks
+#
+# A stage is complete only when its outputs are valid: the pipeline runs the stage's check on
+# its folder before recording ``stage.json``; a non-empty list of problems fails the stage
+# (nothing is recorded, the previous complete outputs stay, a rerun retries it).
+
+
+def check_train_vae(ctx: StageContext) -> list[str]:
+    """Every method has a median model (not every seed diverged) and unique metrics rows."""
+    from mqvae_jax import vae as train_mod
+
+    problems = []
+    for m in ctx.cfg.train.methods:
+        folder = ctx.dir / m
+        summ = folder / "summary.json"
+        if not summ.exists():
+            problems.append(f"{m}: no summary.json")
+            continue
+        rec = read_json(summ)
+        if rec.get("median_seed") is None or not (folder / "median" / "model.json").exists():
+            where = "; ".join(d["message"] for d in rec.get("diverged", [])[:3])
+            problems.append(f"{m}: every seed diverged, no median model ({where})")
+        keys = [(r.get("epoch"), r.get("seed")) for r in train_mod.read_metrics(folder)]
+        if len(set(keys)) != len(keys):
+            problems.append(f"{m}: metrics.jsonl has {len(keys) - len(set(keys))} duplicate (epoch, seed) rows")
+    return problems
+
+
+def check_train_world(ctx: StageContext) -> list[str]:
+    """Every trained world-model seed finished without diverging, with a finite test NLL below
+    :func:`mqvae_jax.world.divergence_bound`."""
+    problems = []
+    for m in ctx.cfg.train.methods:
+        for k in ctx.cfg.world.maskings:
+            summ = ctx.dir / world_name(m, k) / "summary.json"
+            if not summ.exists():
+                continue  # skipped (no active latent dimension), recorded in the stage summary
+            for ws in read_json(summ).get("world_seeds", []):
+                name = f"{world_name(m, k)} seed {ws['seed_index']}"
+                if ws.get("diverged_epoch") is not None:
+                    problems.append(f"{name}: diverged at epoch {ws['diverged_epoch']} (non-finite loss, gradient "
+                                    f"or update; lower world.dyn_lr / world.rew_lr)")
+                    continue
+                bound = ws.get("nll_bound") or {}
+                for part in ("dyn", "rew"):
+                    v = ws[f"test_nll_{part}_mean"]
+                    b = bound.get(part, float("inf"))
+                    if not (np.isfinite(v) and v <= b):
+                        problems.append(f"{name}: test NLL ({part}) {v:.4g} is not finite or above the divergence "
+                                        f"bound {b:.4g} (lower world.{part}_lr)")
+    return problems
+
+
+STAGE_CHECKS: dict[str, Callable[[StageContext], list[str]]] = {
+    "train-vae": check_train_vae,
+    "train-world": check_train_world,
+}
+
+
+def preflight(cfg: RunConfig, root, stage: str) -> None:
+    """Config rules that depend on upstream outputs, checked before the stage's folder is
+    touched: raises :class:`ConfigError` naming the key."""
+    if stage == "train-vae":
+        from mqvae_jax.core.data import load_meta
+
+        sizes = load_meta(dataset_dir(root)).get("sizes") or {}
+        n = sizes.get("train")
+        if n is not None:
+            if cfg.train.max_train > 0:
+                n = min(n, cfg.train.max_train)
+            if cfg.train.batch_size > n:
+                raise ConfigError("train.batch_size", f"{cfg.train.batch_size} exceeds the {n} training tuples "
+                                                      f"({dataset_dir(root) / 'meta.json'}); at most {n}")
 
 
 def _open_loop_predictions(wmod, wm, model, params, test, lat, mask, starts, horizon) -> dict:

@@ -6,13 +6,16 @@ import argparse
 import dataclasses
 import json
 import sys
+from pathlib import Path
 from typing import Sequence
 
 from mqvae_jax.core.losses import QVAEConfig
 from mqvae_jax.experiment.config import ConfigError
+from mqvae_jax.experiment.errors import CLIExit, cli_errors
+from mqvae_jax.experiment.lock import run_folder_lock
 from mqvae_jax.experiment.config import apply_overrides as apply_overrides_tree
 from mqvae_jax.experiment.presets import TASK_LATENT_DIM, qvae_preset
-from mqvae_jax.vae.config import TrainConfig
+from mqvae_jax.vae.config import TrainConfig, TrainingError
 from mqvae_jax.vae.train import train_vae
 
 
@@ -33,7 +36,10 @@ def apply_overrides(qc: QVAEConfig, tc: TrainConfig, sets: Sequence[str]) -> tup
 
 
 def cli_main(argv=None) -> int:
-    """``mqvae train --data DIR --out DIR --task T --method M --seeds N --epochs E [--set k=v ...]``."""
+    """``mqvae train --data DIR --out DIR --task T --method M --seeds N --epochs E [--set k=v ...]``.
+
+    Exit codes as ``mqvae run`` (docs/pipeline.md): 2 config, 3 dataset, 4 checkpoint, 5 training
+    failed (every seed diverged), 7 ``--out`` locked by another command."""
     p = argparse.ArgumentParser(
         prog="mqvae train",
         description="Train VAE / beta-VAE / q-VAE over many seeds in one compiled program; keep the median model.",
@@ -49,18 +55,30 @@ def cli_main(argv=None) -> int:
                    help="override a QVAEConfig or TrainConfig field, e.g. --set beta=5 --set latent_dim=30")
     p.add_argument("--no-resume", action="store_true", help="start over, replacing an existing run in --out")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an error instead of one line")
     a = p.parse_args(argv)
-    qc = qvae_preset(a.task, a.method)
-    tc = TrainConfig(epochs=a.epochs, num_seeds=a.seeds, seed=a.seed, latent_dim=TASK_LATENT_DIM[a.task])
+    prog = "mqvae train"
     try:
-        qc, tc = apply_overrides(qc, tc, a.set)
-    except ConfigError as e:
-        p.error(str(e))
-    label = {"vae": "VAE", "beta_vae": "beta-VAE", "qvae": "q-VAE"}[a.method]
-    summary = train_vae(a.data, a.out, qc, tc, resume=not a.no_resume, progress=not a.no_progress, label=label)
-    brief = {k: summary[k] for k in ("median_seed", "diverged", "images_per_s", "train_wall_s")}
-    print(json.dumps(brief, indent=2))
-    return 0 if summary["median_seed"] is not None else 3
+        with cli_errors(prog, debug=a.debug):
+            qc = qvae_preset(a.task, a.method)
+            tc = TrainConfig(epochs=a.epochs, num_seeds=a.seeds, seed=a.seed, latent_dim=TASK_LATENT_DIM[a.task])
+            qc, tc = apply_overrides(qc, tc, a.set)
+            qc, tc = qc.validate(), tc.validate()  # before --out is touched
+            out = Path(a.out)
+            if out.exists() and not out.is_dir():
+                raise ConfigError("--out", f"{out} is a file, not a run folder")
+            label = {"vae": "VAE", "beta_vae": "beta-VAE", "qvae": "q-VAE"}[a.method]
+            with run_folder_lock(out, command=" ".join([prog, *(argv if argv is not None else sys.argv[1:])])):
+                summary = train_vae(a.data, out, qc, tc, resume=not a.no_resume, progress=not a.no_progress,
+                                    label=label)
+            brief = {k: summary[k] for k in ("median_seed", "diverged", "images_per_s", "train_wall_s")}
+            print(json.dumps(brief, indent=2))
+            if summary["median_seed"] is None:
+                raise TrainingError(f"{out}: every seed diverged, no median model (summary.json lists where); "
+                                    f"lower the learning rate")
+    except CLIExit as e:
+        return e.code
+    return 0
 
 
 if __name__ == "__main__":

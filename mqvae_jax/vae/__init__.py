@@ -5,7 +5,8 @@ a trained model (``io``). The public names are re-exported here:
 
 from mqvae_jax.vae.checkpoints import checkpoint_manager, run_fingerprint  # noqa: F401
 from mqvae_jax.vae.config import (  # noqa: F401
-    GUARD_TERMS, TRAIN_METRICS, VAL_METRICS, CheckpointError, TrainConfig, TrainingError, default_label,
+    GUARD_TERMS, TRAIN_METRICS, VAL_METRICS, CheckpointError, CorruptCheckpointError, TrainConfig, TrainingError,
+    default_label,
 )
 from mqvae_jax.vae.engine import (  # noqa: F401
     Programs, TrainState, build_programs, init_params, init_state, make_model, make_optimizer, seed_inputs,

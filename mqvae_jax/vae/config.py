@@ -40,6 +40,11 @@ class CheckpointError(TrainingError):
     """A checkpoint or saved model is missing, corrupt, or belongs to another run."""
 
 
+class CorruptCheckpointError(CheckpointError):
+    """A checkpoint's content is damaged (unreadable, or its checksum does not match): an older
+    intact checkpoint of the same run may be used instead."""
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Hyperparameters of a training run (defaults: paper, Table ``learn``).

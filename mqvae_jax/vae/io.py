@@ -50,12 +50,20 @@ def load_vae(out_dir, seed: int | None = None) -> tuple[VAE, Any]:
         jax.random.key(0),
     )
     template = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
+    from mqvae_jax.vae.checkpoints import quiet_orbax_event_loop_noise, tree_checksum
+
+    quiet_orbax_event_loop_noise()
     try:
         with ocp.StandardCheckpointer() as ckptr:
             params = ckptr.restore((mdir / "params").absolute(), template)
     except Exception as e:  # noqa: BLE001
+        first = (str(e).strip().splitlines() or [""])[0][:300]
         raise CheckpointError(f"{mdir / 'params'}: median parameters unreadable or not matching the "
-                              f"architecture in model.json ({type(e).__name__}: {e})") from e
+                              f"architecture in model.json ({type(e).__name__}: {first})") from e
+    params = jax.tree.map(np.asarray, params)
+    if mm.get("params_checksum") is not None and tree_checksum(params) != mm["params_checksum"]:
+        raise CheckpointError(f"{mdir / 'params'}: median parameters do not match the checksum in model.json "
+                              f"(corrupt file); retrain (mqvae run ... --force train-vae)")
     for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(params), jax.tree.leaves(template)):
         if tuple(np.shape(a)) != b.shape:
             raise CheckpointError(f"{mdir / 'params'}: {jax.tree_util.keystr(path)} has shape {np.shape(a)}, "

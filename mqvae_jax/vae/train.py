@@ -72,7 +72,8 @@ from mqvae_jax.vae.checkpoints import (
     save_median,
 )
 from mqvae_jax.vae.config import (
-    FORMAT_VERSION, GUARD_TERMS, RESUMABLE_FIELDS, VAL_METRICS, CheckpointError, TrainConfig, TrainingError,
+    FORMAT_VERSION, GUARD_TERMS, RESUMABLE_FIELDS, VAL_METRICS, CheckpointError, CorruptCheckpointError, TrainConfig,
+    TrainingError,
     default_label,
 )
 from mqvae_jax.vae.engine import (
@@ -247,12 +248,13 @@ def _prepare_out_dir(out_dir: Path, resolved: dict, resume: bool, is_main: bool)
         try:
             old = json.loads(config_path.read_text())
         except json.JSONDecodeError as e:
-            raise CheckpointError(f"{config_path}: not valid JSON ({e}); pass resume=False to start over")
+            raise CheckpointError(f"{config_path}: not valid JSON ({e}); start over (resume=False, "
+                                  f"`mqvae train --no-resume`, `mqvae run --force train-vae`)")
         if old.get("fingerprint") != resolved["fingerprint"]:
             diffs = diff_configs(_comparable(old), _comparable(resolved)) or ["fingerprint differs"]
             raise CheckpointError(
                 f"{out_dir}: holds a run with a different configuration, cannot resume: " + "; ".join(diffs)
-                + ". Use another out_dir or resume=False to overwrite."
+                + ". Use another folder, or start over (resume=False / `mqvae train --no-resume`)."
             )
     elif not resume and is_main:
         for p in (out_dir / "metrics.jsonl", out_dir / "summary.json", config_path):
@@ -275,8 +277,7 @@ def _init_or_restore(run: _Run, mngr, data: _Data, resume: bool):
             run.metrics_path.unlink()
         return progs.init(*seed_inputs(progs, S)), 0
     model = make_model(tc.latent_dim, data.vec_dim, data.img_shape, tc.conv_impl)
-    host_state = restore_checkpoint(mngr, latest, S, model, make_optimizer(tc), data.img_shape, data.vec_dim, tc,
-                                    run.fingerprint)
+    host_state, latest = _restore_newest_intact(run, mngr, model, make_optimizer(tc), data)
     state = jax.tree.map(
         lambda x: put_global(np.concatenate([x, np.zeros((S_pad - S,) + x.shape[1:], x.dtype)]) if S_pad > S else x,
                              progs.seed_sharding),
@@ -288,6 +289,33 @@ def _init_or_restore(run: _Run, mngr, data: _Data, resume: bool):
     if run.is_main:
         atomic_write_text(run.metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
     return state, int(latest)
+
+
+def _restore_newest_intact(run: _Run, mngr, model, tx, data: _Data):
+    """``(host_state, step)`` of the newest checkpoint that restores and matches its checksums.
+
+    A corrupt newer checkpoint is reported, deleted (so training can write that step again) and
+    the next older one tried; with none intact, one :class:`CheckpointError` line lists them."""
+    tc = run.tc
+    corrupt = []
+    for step in sorted(mngr.all_steps(), reverse=True):
+        try:
+            state = restore_checkpoint(mngr, step, tc.num_seeds, model, tx, data.img_shape, data.vec_dim, tc,
+                                       run.fingerprint)
+        except CorruptCheckpointError as e:
+            corrupt.append((step, str(e)))
+            continue
+        for bad, why in corrupt:
+            print(f"[train-vae] warning: {why}; deleted it and resumed from the intact checkpoint of epoch {step}",
+                  file=sys.stderr, flush=True)
+            if run.is_main:
+                mngr.delete(bad)
+        return state, int(step)
+    raise CheckpointError(
+        f"{run.out_dir / 'checkpoints'}: no intact checkpoint to resume from ("
+        + "; ".join(why for _, why in corrupt)
+        + "); start over: `mqvae train ... --no-resume`, or `mqvae run ... --force train-vae`"
+    )
 
 
 def _device_data(data: _Data, progs: Programs, tc: TrainConfig) -> dict:

@@ -5,7 +5,8 @@ here, so ``from mqvae_jax import world as W`` gives the whole world-model API.""
 
 from mqvae_jax.world.layers import check_pallas_options, mlp_layers, rational_tanh  # noqa: F401
 from mqvae_jax.world.model import (  # noqa: F401
-    FORMAT_VERSION, WorldModel, WorldModelConfig, WorldModelError, decode_states, init_world_model,
+    FORMAT_VERSION, WorldModel, WorldModelConfig, WorldModelError, decode_states,
+    divergence_bound, init_world_model,
     latent_transitions, layer_sizes, load_world_model, nll, param_count, save_world_model, train_world_model,
     train_world_models,
     unmask_latent,

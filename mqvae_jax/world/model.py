@@ -232,6 +232,17 @@ def nll(wm: WorldModel, data) -> dict:
     return {"dyn": dyn, "rew": rew}
 
 
+def divergence_bound(wm: WorldModel) -> dict:
+    """Largest mean test NLL (nats per sample) a world model that did not diverge can have:
+    per predicted dimension, the NLL of a one-unit error at the tightest allowed std
+    (``0.5 exp(-2 min_log_std)``, 6.0e5 nats at ``min_log_std = -7``). The encoder means are
+    ~N(0, 1), so a model above it predicts, on average, worse than one unit off with maximal
+    confidence: it has diverged (a learning rate of 1e12 gives ~1e31), it has not merely learnt
+    little. ``{"dyn": state_dim * b, "rew": b}``."""
+    b = 0.5 * math.exp(-2.0 * wm.min_log_std)
+    return {"dyn": wm.state_dim * b, "rew": b}
+
+
 def train_world_model(train: Mapping, val: Mapping | None, cfg: WorldModelConfig, key=None,
                       progress: bool = True, mask=None, latent_dim: int | None = None):
     """Fit dynamics and reward by NLL with Adam (one optimiser each, same minibatches).
