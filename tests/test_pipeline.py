@@ -32,6 +32,7 @@ def stubs(monkeypatch):
         return fn
 
     monkeypatch.setattr(P, "STAGE_FUNCS", {s: make(s) for s in C.STAGES})
+    monkeypatch.setattr(P, "STAGE_CHECKS", {})  # the stubs write none of the real outputs
     return calls
 
 

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs.stretch_reach import (MAX_STEPS, SUCCESS_REWARD, TARGET_OFFSET, Y_RANGE, Z_RANGE, StretchReach,
+from envs.stretch_reach import (MAX_STEPS, STEP_KEY, SUCCESS_REWARD, TARGET_OFFSET, Y_RANGE, Z_RANGE, StretchReach,
                                 StretchReachGym, collect, evaluate, feedback_action)
 from envs.stretch_reach.render import Camera, Renderer, pixel_rays
 
@@ -68,7 +68,7 @@ def test_failure_after_max_steps_without_success(env):
     for t in range(MAX_STEPS):
         assert float(s.done) == 0.0, f"ended early at step {t}"
         s = env.jit_step(s, jnp.zeros(2))  # never moves: never succeeds
-    assert int(s.info["steps"]) == MAX_STEPS
+    assert int(s.info[STEP_KEY]) == MAX_STEPS
     assert float(s.done) == 1.0 and float(s.info["success"]) == 0.0
 
 
@@ -104,7 +104,7 @@ def test_feedback_controller_reaches_low_and_high_targets(env):
         while float(s.done) == 0.0:
             s = env.jit_step(s, feedback_action(s))
         assert float(s.info["success"]) == 1.0, f"object at {h}: no success"
-        assert int(s.info["steps"]) <= 10, f"object at {h}: took {int(s.info['steps'])} steps"
+        assert int(s.info[STEP_KEY]) <= 10, f"object at {h}: took {int(s.info[STEP_KEY])} steps"
     with pytest.raises(ValueError, match="target"):
         feedback_action(jnp.zeros(4))
 

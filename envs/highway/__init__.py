@@ -21,6 +21,13 @@ from envs.highway.adapter import (
 from envs.highway.collect import PRESETS, collect, collect_main, resolve_options
 from envs.highway.evaluate import evaluate, evaluate_main, run_episode, summarize
 
+try:  # the gymnasium id (needs gymnasium; highway-env is imported only when the env is made)
+    from envs.highway.gym_wrapper import register as _register_gym
+except ImportError:  # pragma: no cover - depends on the installation
+    pass
+else:
+    _register_gym()
+
 
 def __getattr__(name):
     # the expert pulls in JAX and the planner; load it on first use

@@ -7,7 +7,7 @@ controller), :func:`collect` / :func:`collect_main` (dataset), :func:`evaluate` 
 
 from .collect import PRESETS, collect, collect_main
 from .env import (DEFAULT_OPTIONS, ENV_VERSION, HAS_BRAX, MAX_STEPS, SUCCESS_REWARD, TARGET_OFFSET,
-                  TARGET_Z_RANGE, XML_PATH, Y_RANGE, Z_RANGE, State, StretchReach, feedback_action, load_mj_model)
+                  TARGET_Z_RANGE, STEP_KEY, XML_PATH, Y_RANGE, Z_RANGE, State, StretchReach, feedback_action, load_mj_model)
 from .evaluate import FeedbackPolicy, evaluate
 from .render import Renderer
 
@@ -19,6 +19,14 @@ def register_brax(name: str = "stretch_reach") -> None:
     from brax import envs
 
     envs.register_environment(name, StretchReach)
+
+
+try:  # the gymnasium id; gymnasium is optional for the functional env
+    from .gym_wrapper import register as _register_gym
+except ImportError:  # pragma: no cover - depends on the installation
+    pass
+else:
+    _register_gym()
 
 
 def __getattr__(name):

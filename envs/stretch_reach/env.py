@@ -19,9 +19,10 @@ servos (0.25 s time constant), so the reached velocity is part of the state. Com
 carry the tip past the workspace within one control step are clipped (a software limit, as on the
 real robot); the MJCF's joint limits, 1 cm outside, catch the residual overshoot.
 
-State is a ``flax.struct`` dataclass with brax's field names (``pipeline_state``, ``obs``, ``reward``,
-``done``, ``metrics``, ``info``), so brax wrappers work on it; :class:`StretchReach` subclasses
-``brax.envs.base.Env`` when brax is installed and is plain MJX otherwise (brax is optional).
+State is brax's ``brax.envs.base.State`` when brax is installed (an identical ``flax.struct``
+dataclass otherwise), and :class:`StretchReach` subclasses ``brax.envs.base.Env``, so brax's
+wrappers work on it (brax is optional). The step count is ``info["task_steps"]``, a key brax's
+``EpisodeWrapper`` does not also increment.
 """
 
 from __future__ import annotations
@@ -40,10 +41,16 @@ XML_PATH = str(importlib.resources.files("envs.stretch_reach") / "stretch_reach.
 
 try:  # brax is optional: the env needs only MJX
     from brax.envs.base import Env as _BraxEnv
+    from brax.envs.base import State as _BraxState
 except Exception:  # pragma: no cover - depends on the installation
-    _BraxEnv = object
+    _BraxEnv, _BraxState = object, None
 
 HAS_BRAX = _BraxEnv is not object
+
+#: ``state.info`` key of the task's own step count. Not ``"steps"``: brax's ``EpisodeWrapper``
+#: adds its ``action_repeat`` to ``info["steps"]`` after every step, so sharing the key would
+#: count each step twice and end wrapped episodes at half their length.
+STEP_KEY = "task_steps"
 
 # paper numbers
 Y_RANGE = (0.87, 1.0)
@@ -77,8 +84,9 @@ DEFAULT_OPTIONS: dict[str, Any] = {
 
 
 @struct.dataclass
-class State:
-    """One environment's state (field-compatible with ``brax.envs.base.State``).
+class _State:
+    """One environment's state (the fields of ``brax.envs.base.State``; that class itself is
+    used when brax is installed, so brax's wrappers and training code accept it).
 
     pipeline_state: ``mjx.Data``.
     obs: ``{"img": uint8 [H, W, 3], "vec": float32 [4]}`` with vec = (y, z, vy, vz).
@@ -86,7 +94,7 @@ class State:
     done: float32 [] 1.0 once the episode has ended (success or ``max_steps``).
     metrics: ``{"distance": e, "speed": v}``.
     info: ``{"success": float32 [], "target_z": object height [], "target": (y, z) target point [2],
-      "object_x": object x [], "steps": int32 []}``.
+      "object_x": object x [], STEP_KEY: int32 [] control steps taken}``.
     """
 
     pipeline_state: Any
@@ -95,6 +103,9 @@ class State:
     done: jax.Array
     metrics: dict = struct.field(default_factory=dict)
     info: dict = struct.field(default_factory=dict)
+
+
+State = _BraxState if _BraxState is not None else _State
 
 
 def _check_options(opts: Mapping[str, Any]) -> dict:
@@ -205,6 +216,20 @@ class StretchReach(_BraxEnv):
     def action_size(self) -> int:
         return 2
 
+    def vec_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(low, high)`` of the observation vec (y, z, vy, vz): the MJCF's joint ranges for the
+        positions (hard limits, 1 cm outside the workspace) and twice the velocity servos'
+        command range for the velocities (a first-order servo tracking a command inside its
+        ctrlrange stays inside it; the factor 2 covers transients at the joint limits)."""
+        import mujoco
+
+        m = self.mj_model
+        jid = {n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in ("arm", "lift")}
+        pos = np.array([m.jnt_range[jid["arm"]], m.jnt_range[jid["lift"]]], np.float32)
+        vel = 2.0 * np.array([m.actuator_ctrlrange[self._act_arm], m.actuator_ctrlrange[self._act_lift]], np.float32)
+        return (np.concatenate([pos[:, 0], vel[:, 0]]).astype(np.float32),
+                np.concatenate([pos[:, 1], vel[:, 1]]).astype(np.float32))
+
     @property
     def backend(self) -> str:
         return "mjx"
@@ -264,7 +289,7 @@ class StretchReach(_BraxEnv):
         target = jnp.stack([jnp.float32(self.options["target_y"]), target_z + TARGET_OFFSET])
         reward, e, v = self._reward(d, target)
         info = {"success": jnp.float32(0.0), "target_z": target_z, "target": target,
-                "object_x": jnp.asarray(object_x, jnp.float32), "steps": jnp.int32(0)}
+                "object_x": jnp.asarray(object_x, jnp.float32), STEP_KEY: jnp.int32(0)}
         if self._camera_on:
             k = jax.random.PRNGKey(0) if camera_key is None else camera_key
             k_gain, k_noise = jax.random.split(k)
@@ -302,10 +327,10 @@ class StretchReach(_BraxEnv):
         # mjx.step leaves positions-derived fields at the pre-integration pose; refresh them for the camera
         d = mjx.kinematics(self.mjx_model, d)
         reward, e, v = self._reward(d, state.info["target"])
-        steps = state.info["steps"] + 1
+        steps = state.info[STEP_KEY] + 1
         success = (reward >= SUCCESS_REWARD).astype(jnp.float32)
         done = jnp.maximum(success, (steps >= o["max_steps"]).astype(jnp.float32))
-        info = {**state.info, "success": success, "steps": steps}
+        info = {**state.info, "success": success, STEP_KEY: steps}
         return state.replace(pipeline_state=d, obs=self._obs(d, info), reward=reward, done=done,
                              metrics={"distance": e, "speed": v}, info=info)
 
@@ -343,7 +368,7 @@ class StretchReach(_BraxEnv):
         img = self.renderer.render_float(d.geom_xpos, d.geom_xmat) * info["camera_gain"]
         sigma = self.options["sensor_noise"]
         if sigma > 0:
-            k = jax.random.fold_in(info["camera_key"], info["steps"])
+            k = jax.random.fold_in(info["camera_key"], info[STEP_KEY])
             img = img + sigma * jax.random.normal(k, img.shape, img.dtype)
         return jnp.round(jnp.clip(img, 0.0, 1.0) * 255.0).astype(jnp.uint8)
 

@@ -11,7 +11,7 @@ import time
 import jax
 import numpy as np
 
-from .env import StretchReach
+from .env import STEP_KEY, StretchReach
 
 
 def evaluate(policy, target_heights=(0.2, 0.3, 0.4), trials: int = 5, seed: int = 0, progress: bool = True,
@@ -62,7 +62,7 @@ def evaluate(policy, target_heights=(0.2, 0.3, 0.4), trials: int = 5, seed: int 
             if float(state.done) > 0:
                 break
         records.append({
-            "target_z": h, "trial": trial, "steps": int(state.info["steps"]),
+            "target_z": h, "trial": trial, "steps": int(state.info[STEP_KEY]),
             "success": bool(float(state.info["success"]) > 0), "mean_reward": float(np.mean(rewards)),
             "total_reward": float(np.sum(rewards)), "rewards": rewards,
             "mean_iterations": float(np.mean(iters)) if iters else None,

@@ -1,4 +1,9 @@
-"""A ``gymnasium.Env`` for one stretch-reach environment (wraps the jitted functional env)."""
+"""A ``gymnasium.Env`` for one stretch-reach environment (wraps the jitted functional env).
+
+Registered as ``mqvae/StretchReach-v0`` when :mod:`envs.stretch_reach` is imported:
+``gymnasium.make("mqvae/StretchReach-v0", target_z_range=(0.2, 0.3))`` passes its keyword
+arguments on to :class:`StretchReachGym` (and from there to :class:`StretchReach`).
+"""
 
 from __future__ import annotations
 
@@ -7,7 +12,7 @@ import jax
 import numpy as np
 from gymnasium import spaces
 
-from .env import StretchReach
+from .env import STEP_KEY, StretchReach
 
 
 class StretchReachGym(gym.Env):
@@ -20,6 +25,7 @@ class StretchReachGym(gym.Env):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 1}
+    GYM_ID = "mqvae/StretchReach-v0"
 
     def __init__(self, render_mode: str | None = "rgb_array", render_size: int | None = None,
                  env: StretchReach | None = None, **options):
@@ -33,7 +39,7 @@ class StretchReachGym(gym.Env):
         n = self.env.options["image_size"]
         self.observation_space = spaces.Dict({
             "img": spaces.Box(0, 255, (n, n, 3), np.uint8),
-            "vec": spaces.Box(-np.inf, np.inf, (4,), np.float32),
+            "vec": spaces.Box(*self.env.vec_bounds(), (4,), np.float32),
         })
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
         self._reset = self.env.jit_reset
@@ -50,7 +56,7 @@ class StretchReachGym(gym.Env):
     def _info(self):
         s = self._state
         return {"success": bool(float(s.info["success"]) > 0), "target_z": float(s.info["target_z"]),
-                "steps": int(s.info["steps"]), "distance": float(s.metrics["distance"]),
+                "steps": int(s.info[STEP_KEY]), "distance": float(s.metrics["distance"]),
                 "speed": float(s.metrics["speed"])}
 
     def reset(self, *, seed=None, options=None):
@@ -70,7 +76,7 @@ class StretchReachGym(gym.Env):
         a = np.asarray(action, np.float32).reshape(2)
         self._state = self._step(self._state, a)
         success = bool(float(self._state.info["success"]) > 0)
-        truncated = (not success) and int(self._state.info["steps"]) >= self.env.options["max_steps"]
+        truncated = (not success) and int(self._state.info[STEP_KEY]) >= self.env.options["max_steps"]
         return self._obs(), float(self._state.reward), success, truncated, self._info()
 
     def render(self):
@@ -85,3 +91,9 @@ class StretchReachGym(gym.Env):
             self._big = jax.jit(r.render)
         d = self._state.pipeline_state
         return np.asarray(self._big(d.geom_xpos, d.geom_xmat))
+
+
+def register() -> None:
+    """Register :data:`StretchReachGym.GYM_ID` with gymnasium (idempotent)."""
+    if StretchReachGym.GYM_ID not in gym.registry:
+        gym.register(id=StretchReachGym.GYM_ID, entry_point="envs.stretch_reach.gym_wrapper:StretchReachGym")

@@ -359,6 +359,8 @@ def preflight(cfg: RunConfig, root, stage: str) -> None:
     if stage == "train-vae":
         from mqvae_jax.core.data import load_meta
 
+        if not (dataset_dir(root) / "meta.json").exists():
+            return  # the stage itself reports the missing dataset
         sizes = load_meta(dataset_dir(root)).get("sizes") or {}
         n = sizes.get("train")
         if n is not None:
