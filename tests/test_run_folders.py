@@ -1,0 +1,443 @@
+"""Run folders that cannot be corrupted: the folder lock, atomic and verified outputs, stages that
+are complete only when their outputs are valid, and one-line errors with an exit code per kind.
+
+The fast tests use stub stages or no training at all; the module fixture ``vae_run`` trains the
+tiny preset's q-VAE once (real train-vae stage on a synthetic dataset) and the tests around it
+reuse that folder."""
+
+import json
+import os
+import shutil
+import signal
+import socket
+import stat
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mqvae_jax import vae
+from mqvae_jax.core import data
+from mqvae_jax.experiment import config as C
+from mqvae_jax.experiment import errors as E
+from mqvae_jax.experiment import lock as LK
+from mqvae_jax.experiment import pipeline as P
+from mqvae_jax.experiment import presets as PR
+from mqvae_jax.experiment import stages as S
+from mqvae_jax.experiment import train_cli
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
+ONE_METHOD = ["--set", "train.methods=qvae", "--set", "evaluate.combos=qvae:masked"]
+
+
+def _mqvae(*args, timeout=300):
+    """``python -m mqvae_jax ARGS`` in a fresh process: ``(rc, stdout, stderr)``."""
+    p = subprocess.run([sys.executable, "-m", "mqvae_jax", *args], env=ENV, capture_output=True, text=True,
+                       timeout=timeout)
+    return p.returncode, p.stdout, p.stderr
+
+
+def _synthetic_dataset(folder, n_train=64):
+    data.save_dataset(folder, {"train": data.synthetic_dataset(n_train, vec_dim=4, seed=0),
+                               "val": data.synthetic_dataset(16, vec_dim=4, seed=1),
+                               "test": data.synthetic_dataset(24, vec_dim=4, seed=2)}, {"task": "synthetic"})
+
+
+def _fake_collect(ctx):
+    _synthetic_dataset(ctx.dir / "dataset")
+    return {}
+
+
+def _cfg(*overrides):
+    return C.validate(C.apply_overrides(PR.make_config("stretch-reach", "tiny"), list(overrides)))
+
+
+def _tree_state(folder: Path) -> dict:
+    """``{relative path: (size, sha256)}`` of every file under ``folder``."""
+    return {p.relative_to(folder).as_posix(): (p.stat().st_size, P._sha256_file(p))
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+# --------------------------------------------------------------------------- the lock
+
+
+def test_lock_refuses_a_second_holder_naming_it_and_takes_over_a_dead_one(tmp_path):
+    with LK.run_folder_lock(tmp_path, command="mqvae run test"):
+        rec = LK.holder(tmp_path)
+        assert rec["pid"] == os.getpid() and rec["host"] == socket.gethostname()
+        with LK.run_folder_lock(tmp_path):  # re-entrant in the holding process
+            pass
+        assert LK.holder(tmp_path) == rec
+        code = f"from mqvae_jax.experiment import lock; lock.acquire({str(tmp_path)!r})"
+        p = subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, text=True, timeout=60)
+        assert p.returncode != 0 and f"in use by pid {os.getpid()} on {socket.gethostname()}" in p.stderr
+    assert LK.holder(tmp_path) is None  # released
+
+    # a lock whose process is gone (killed: it could not release) is stale and taken over
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    (tmp_path / LK.LOCK_NAME).write_text(json.dumps({"pid": child.pid, "host": socket.gethostname(),
+                                                     "started": time.time(), "pid_start": LK._pid_start(child.pid)}))
+    with pytest.raises(LK.LockError, match=f"pid {child.pid}"):
+        LK.acquire(tmp_path)  # alive: refused
+    child.kill()
+    child.wait()
+    LK.acquire(tmp_path)
+    assert LK.holder(tmp_path)["pid"] == os.getpid()
+    LK.release(tmp_path)
+    # a reused pid (same number, another start time) is not the holder either
+    (tmp_path / LK.LOCK_NAME).write_text(json.dumps({"pid": os.getppid(), "host": socket.gethostname(),
+                                                     "started": 0, "pid_start": "1"}))
+    LK.acquire(tmp_path)
+    LK.release(tmp_path)
+    # another host's lock cannot be checked from here: refused, naming the file to delete
+    (tmp_path / LK.LOCK_NAME).write_text(json.dumps({"pid": 1, "host": "elsewhere", "started": 0}))
+    with pytest.raises(LK.LockError, match="another host, delete"):
+        LK.acquire(tmp_path)
+
+
+# --------------------------------------------------------------------------- atomic writes
+
+
+def test_atomic_writes_respect_the_umask_and_keep_an_existing_mode(tmp_path):
+    old = os.umask(0o027)
+    try:
+        data.atomic_write_text(tmp_path / "a.json", "{}")
+        assert stat.S_IMODE((tmp_path / "a.json").stat().st_mode) == 0o640  # mkstemp alone: 0600
+        os.chmod(tmp_path / "a.json", 0o604)
+        data.atomic_write_text(tmp_path / "a.json", "[]")
+        assert stat.S_IMODE((tmp_path / "a.json").stat().st_mode) == 0o604
+    finally:
+        os.umask(old)
+
+
+def test_a_killed_writer_leaves_a_temp_file_that_the_next_dataset_write_removes(tmp_path):
+    folder = tmp_path / "dataset"
+    folder.mkdir()
+    # a writer SIGKILLed inside atomic_write (as a collect killed while saving a split)
+    code = textwrap.dedent(f"""
+        import time
+        from mqvae_jax.core import data
+        data.atomic_write({str(folder / 'train.npz')!r}, lambda tmp: time.sleep(60))
+    """)
+    child = subprocess.Popen([sys.executable, "-c", code], env=ENV)
+    for _ in range(600):
+        if list(folder.glob(".*.tmp")):
+            break
+        time.sleep(0.05)
+    (left,) = list(folder.glob(".*.tmp"))
+    assert left.stat().st_size == 0 and f".{child.pid}." in left.name
+    # a live writer's temporary file is not touched
+    assert data.remove_stale_temp_files(folder) == [] and left.exists()
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+    _synthetic_dataset(folder)  # the next run's save removes the dead writer's leftover
+    assert not left.exists() and not list(folder.glob(".*.tmp"))
+    data.load_dataset(folder)
+
+
+# --------------------------------------------------------------------------- one-line errors
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ds")
+    _synthetic_dataset(d, n_train=32)
+    return d
+
+
+def _bad_copy(src, dst, how):
+    shutil.copytree(src, dst)
+    if how == "missing meta.json":
+        (dst / "meta.json").unlink()
+        return dst
+    if how == "truncated":
+        raw = (dst / "train.npz").read_bytes()
+        (dst / "train.npz").write_bytes(raw[: len(raw) // 3])
+        return dst
+    arrays = dict(np.load(src / "train.npz"))
+    if how == "NaN":
+        arrays["vec"][3, 1] = np.nan
+    elif how == "dtype":
+        arrays["img"] = arrays["img"].astype(np.float32)
+    elif how == "shape":
+        arrays["img"] = arrays["img"][:, :32]
+    np.savez(dst / "train.npz", **arrays)  # bypasses save_split's validation on purpose
+    return dst
+
+
+@pytest.mark.parametrize("how, match", [("NaN", "train/vec: 1 NaN/inf"), ("dtype", "train/img: dtype must be uint8"),
+                                        ("shape", "train/img: shape"), ("truncated", "train.npz: not a readable"),
+                                        ("missing meta.json", "meta.json: file not found")])
+def test_each_bad_dataset_is_one_line_with_the_dataset_exit_code(dataset_dir, tmp_path, capsys, how, match):
+    bad = _bad_copy(dataset_dir, tmp_path / "bad", how)
+    argv = ["--data", str(bad), "--out", str(tmp_path / "run"), "--task", "highway", "--method", "qvae",
+            "--seeds", "2", "--epochs", "1", "--set", "batch_size=8", "--set", "latent_dim=4", "--no-progress"]
+    rc = train_cli.cli_main(argv)
+    err = capsys.readouterr().err.strip()
+    assert rc == E.EXIT_CODES["dataset"] == 3
+    assert len(err.splitlines()) == 1 and err.startswith("mqvae train: error: ") and match in err, err
+    assert "Traceback" not in err and not (tmp_path / "run" / "checkpoints").exists()
+    with pytest.raises(data.DatasetError, match=match):  # --debug: the exception itself
+        train_cli.cli_main(argv + ["--debug"])
+
+
+def test_config_errors_name_the_key_in_one_line(tmp_path, capsys):
+    base = ["--data", str(tmp_path), "--out", str(tmp_path / "run"), "--task", "highway", "--method", "qvae"]
+    assert train_cli.cli_main(base + ["--set", "learning_rate=1e-3,2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "mqvae train: error: learning_rate: expected a number, got '1e-3,2'"
+    assert train_cli.cli_main(base + ["--set", "q=1.5"]) == 2  # a sparsity-condition / range error
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("mqvae train: error: q")
+    assert not (tmp_path / "run").exists()
+
+    run = ["stretch-reach", "--preset", "tiny", "--no-progress"]
+    assert P.run_main(run + ["--out", str(tmp_path / "r"), "--set", "train.learning_rate=1e-3,2"]) == 2
+    assert "train.learning_rate: expected a number" in capsys.readouterr().err
+    assert P.run_main(run + ["--out", str(tmp_path / "r"), "--set", "methods.qvae.q_c=0.95"]) == 2
+    err = capsys.readouterr().err
+    assert "methods.qvae.q_c: needs one entry per observation class" in err and "zeta" not in err
+    (tmp_path / "afile").write_text("x")
+    assert P.run_main(run + ["--out", str(tmp_path / "afile")]) == 2
+    assert capsys.readouterr().err.strip() == f"mqvae run: error: --out: {tmp_path / 'afile'} is a file, not a run folder"
+    assert P.analyze_main(["--out", str(tmp_path / "afile")]) == 2
+    assert "is a file, not a run folder" in capsys.readouterr().err
+    assert train_cli.cli_main(["--data", str(tmp_path), "--out", str(tmp_path / "afile"), "--task", "highway",
+                               "--method", "qvae"]) == 2
+    assert "is a file, not a run folder" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_exit_codes_are_distinct_per_kind():
+    from mqvae_jax.core.losses import SparsityConditionError
+    from mqvae_jax.world import WorldModelError
+
+    kinds = {E.error_kind(e) for e in (C.ConfigError("a", "b"), SparsityConditionError("q: x"), ValueError("x"))}
+    assert kinds == {"config"}
+    cases = {data.DatasetError("x"): "dataset", vae.CheckpointError("x"): "checkpoint",
+             vae.CorruptCheckpointError("x"): "checkpoint", WorldModelError("x"): "checkpoint",
+             vae.TrainingError("x"): "training", S.StageError("x"): "stage", LK.LockError("x"): "locked"}
+    assert {E.error_kind(e) for e in cases} == set(cases.values())
+    assert all(E.error_kind(e) == k for e, k in cases.items())
+    assert len(set(E.EXIT_CODES.values())) == len(E.EXIT_CODES)
+    assert E.error_kind(KeyError("a bug")) is None  # not ours: the traceback stays
+
+
+# --------------------------------------------------------------------------- stages: swap, verify, fingerprint
+
+
+@pytest.fixture
+def stub_run(tmp_path, monkeypatch):
+    """A pipeline whose collect writes a real dataset and whose other stages are stubs."""
+    calls = {s: 0 for s in C.STAGES}
+
+    def make(stage):
+        def fn(ctx):
+            calls[stage] += 1
+            if stage == "collect":
+                return _fake_collect(ctx)
+            (ctx.dir / "out.json").write_text(json.dumps({"stage": stage, "cfg": C.stage_config(ctx.cfg, stage)}))
+            return {}
+        return fn
+
+    monkeypatch.setattr(P, "STAGE_FUNCS", {s: make(s) for s in C.STAGES})
+    monkeypatch.setattr(P, "STAGE_CHECKS", {})
+    P.run_pipeline(_cfg(), tmp_path, progress=False)
+    return tmp_path, calls
+
+
+def test_a_same_size_byte_flip_in_the_dataset_makes_collect_stale(stub_run):
+    root, calls = stub_run
+    f = root / "collect" / "dataset" / "train.npz"
+    raw = bytearray(f.read_bytes())
+    raw[len(raw) // 2] ^= 0x01
+    f.write_bytes(bytes(raw))
+    status, info = P.stage_status(root, _cfg(), "collect")
+    assert status == "stale" and "changed content" in info["why"]
+    res = P.run_pipeline(_cfg(), root, progress=False)
+    assert not res["collect"].skipped and calls["collect"] == 2
+    data.load_dataset(root / "collect" / "dataset")
+
+
+def test_a_bad_config_on_a_finished_run_deletes_nothing(stub_run, capsys):
+    root, calls = stub_run
+    before = _tree_state(root / "train-vae")
+    rc = P.run_main(["stretch-reach", "--preset", "tiny", "--out", str(root), "--no-progress", "--stages", "train-vae",
+                     "--set", "train.batch_size=100000"])
+    assert rc == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("mqvae run: error: train.batch_size: 100000 exceeds the 64 training tuples"), err
+    assert _tree_state(root / "train-vae") == before and calls["train-vae"] == 1
+    assert not P.partial_dir(root, "train-vae").exists()
+
+
+def test_a_failing_rerun_keeps_the_previous_complete_outputs(stub_run):
+    root, calls = stub_run
+    before = _tree_state(root / "analyze")
+
+    def crash(ctx):
+        (ctx.dir / "out.json").write_text("half")
+        raise RuntimeError("killed mid-stage")
+
+    P.STAGE_FUNCS["analyze"] = crash
+    with pytest.raises(RuntimeError, match="killed mid-stage"):
+        P.run_stage("analyze", _cfg("analyze.threshold=0.2"), root, progress=False)
+    assert _tree_state(root / "analyze") == before  # the complete outputs are untouched
+    assert (P.partial_dir(root, "analyze") / "out.json").read_text() == "half"
+    # a swap killed between its two renames is finished or undone on the next run
+    os.replace(root / "analyze", root / ".analyze.old")
+    P._recover(root, "analyze")
+    assert _tree_state(root / "analyze") == before and not (root / ".analyze.old").exists()
+
+
+def test_content_fingerprints_ignore_serialisation_and_timings(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d in (a, b):
+        d.mkdir()
+    np.savez(a / "x.npz", w=np.arange(5.0))
+    np.savez_compressed(b / "x.npz", w=np.arange(5.0))  # other bytes, the same array
+    assert P._sha256_file(a / "x.npz") != P._sha256_file(b / "x.npz")
+    (a / "summary.json").write_text(json.dumps({"median_seed": 1, "train_wall_s": 3.2, "images_per_s": 100}))
+    (b / "summary.json").write_text(json.dumps({"images_per_s": 7, "median_seed": 1, "train_wall_s": 9.9}, indent=2))
+    assert P.content_manifest(a) == P.content_manifest(b)
+    np.savez(b / "x.npz", w=np.arange(5.0) + 1e-7)
+    assert P.content_manifest(a)["x.npz"] != P.content_manifest(b)["x.npz"]
+    (b / "summary.json").write_text(json.dumps({"median_seed": 2}))
+    assert P.content_manifest(a)["summary.json"] != P.content_manifest(b)["summary.json"]
+
+
+# --------------------------------------------------------------------------- real training
+
+
+@pytest.fixture(scope="module")
+def vae_run(tmp_path_factory):
+    """The tiny preset's q-VAE (2 seeds, 2 epochs, a checkpoint per epoch) trained through the real
+    train-vae stage by ``mqvae run`` in this process, while a second ``mqvae run`` on the same
+    folder is started (in its own process) during epoch 1."""
+    root = tmp_path_factory.mktemp("vae_run")
+    mp = pytest.MonkeyPatch()
+    mp.setitem(P.STAGE_FUNCS, "collect", _fake_collect)
+    second = {}
+    real_train = vae.train_vae
+
+    def train_and_race(*args, **kw):
+        def on_event(name, epoch):
+            if name == "metrics_written" and epoch == 1 and not second:
+                second["result"] = _mqvae("run", "stretch-reach", "--preset", "tiny", "--out", str(root),
+                                          "--no-progress", "--stages", "collect,train-vae", *ONE_METHOD,
+                                          "--set", "train.epochs=2")
+                second["config"] = (root / "config.json").read_text()
+        return real_train(*args, on_event=on_event, **kw)
+
+    mp.setattr(vae, "train_vae", train_and_race)
+    argv = ["stretch-reach", "--preset", "tiny", "--out", str(root), "--no-progress", "--stages", "collect,train-vae",
+            *ONE_METHOD, "--set", "train.epochs=2"]
+    config_before = {}
+    real_save = P.save_config
+
+    def save_config(cfg, path, **kw):
+        real_save(cfg, path, **kw)
+        config_before.setdefault("text", Path(path).read_text())
+
+    mp.setattr(P, "save_config", save_config)
+    try:
+        rc = P.run_main(argv)
+    finally:
+        mp.undo()
+    return {"root": root, "rc": rc, "second": second, "config": config_before["text"], "argv": argv}
+
+
+def test_a_second_run_on_a_busy_folder_is_refused_and_the_first_is_intact(vae_run):
+    root = vae_run["root"]
+    rc2, _, err2 = vae_run["second"]["result"]
+    assert rc2 == E.EXIT_CODES["locked"], err2
+    (line,) = [x for x in err2.strip().splitlines() if not x.startswith("Failed to import")]  # mujoco's warp notice
+    assert line.startswith("mqvae run: error: ") and f"in use by pid {os.getpid()}" in line
+    assert vae_run["second"]["config"] == vae_run["config"]  # the refused run wrote nothing
+    assert vae_run["rc"] == 0
+    cfg = _cfg("train.methods=qvae", "evaluate.combos=qvae:masked", "train.epochs=2")
+    assert P.stage_status(root, cfg, "train-vae")[0] == "done"
+    rows = vae.read_metrics(root / "train-vae" / "qvae")
+    keys = [(r["epoch"], r["seed"]) for r in rows]
+    assert len(keys) == len(set(keys)) == cfg.train.epochs * cfg.train.num_seeds
+    assert not list(root.rglob("*.tmp")) and not P.partial_dir(root, "train-vae").exists()
+    assert not (root / LK.LOCK_NAME).exists()
+    vae.load_vae(root / "train-vae" / "qvae")
+
+
+def test_force_rerun_with_identical_outputs_does_not_rerun_downstream(vae_run, monkeypatch):
+    root = vae_run["root"]
+    cfg = _cfg("train.methods=qvae", "evaluate.combos=qvae:masked", "train.epochs=2")
+    calls = []
+
+    def analyze_stub(ctx):
+        calls.append(1)
+        (ctx.dir / "out.json").write_text("analysis")
+
+    monkeypatch.setitem(P.STAGE_FUNCS, "analyze", analyze_stub)
+    P.run_pipeline(cfg, root, stages=["train-vae", "analyze"], progress=False)
+    assert calls == [1]
+    first = P.read_stage(root, "train-vae")
+    res = P.run_pipeline(cfg, root, stages=["train-vae", "analyze"], force=["train-vae"], progress=False)
+    assert not res["train-vae"].skipped and res["train-vae"].record["finished"] > first["finished"]
+    # orbax wrote new files (new timestamps), the content is the same: analyze stays valid
+    assert res["train-vae"].record["fingerprint"] == first["fingerprint"]
+    assert res["analyze"].skipped and calls == [1]
+
+
+def test_every_seed_diverging_fails_the_stage_and_a_rerun_retries_it(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(P.STAGE_FUNCS, "collect", _fake_collect)
+    argv = ["stretch-reach", "--preset", "tiny", "--out", str(tmp_path), "--no-progress", *ONE_METHOD,
+            "--set", "train.learning_rate=1e8"]
+    assert P.run_main(argv + ["--stages", "collect,train-vae"]) == E.EXIT_CODES["stage"]
+    err = capsys.readouterr().err
+    assert "stage 'train-vae' failed, not marked done: qvae: every seed diverged, no median model" in err
+    assert P.read_stage(tmp_path, "train-vae") is None and not (tmp_path / "train-vae").exists()
+    assert P.run_main(argv + ["--stages", "collect,train-vae"]) == E.EXIT_CODES["stage"]  # retried, not skipped
+    assert "failed, not marked done" in capsys.readouterr().err
+    assert P.run_main(argv + ["--stages", "analyze"]) == E.EXIT_CODES["stage"]
+    assert "needs stage 'train-vae' first" in capsys.readouterr().err
+
+
+def test_world_model_divergence_guard_stops_training_and_fails_the_check(tmp_path):
+    from mqvae_jax import world as W
+
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(64, 3)).astype(np.float32)
+    a = rng.uniform(-1, 1, size=(64, 2)).astype(np.float32)
+    d = W.latent_transitions(z, np.tanh(z + 0.1 * a[:, :1]), a, -np.abs(z[:, 0]))
+    good, hist = W.train_world_model(d, d, W.WorldModelConfig(epochs=5, batch_size=16, dyn_hidden=(8,),
+                                                              rew_hidden=(8,)), progress=False)
+    assert hist["diverged"] is None and len(hist["val_dyn"]) == 5
+    bound = W.divergence_bound(good)
+    assert np.mean(W.nll(good, d)["dyn"]) < bound["dyn"] == pytest.approx(3 * 0.5 * np.exp(14.0))
+    cfg_of = lambda lr: W.WorldModelConfig(epochs=20, batch_size=16, dyn_lr=lr, dyn_hidden=(8,), rew_hidden=(8,))  # noqa: E731
+    # a learning rate of 1e12 stays finite but its NLL (~1e29 here) is far above the bound
+    huge, hist = W.train_world_model(d, d, cfg_of(1e12), progress=False)
+    assert hist["diverged"] is None and np.mean(W.nll(huge, d)["dyn"]) > bound["dyn"]
+    # 1e20 overflows: the guard stops at the first non-finite step and keeps finite parameters
+    bad, hist = W.train_world_model(d, d, cfg_of(1e20), progress=False)
+    div = hist["diverged"]
+    assert div is not None and div["epoch"] < 19 and len(hist["val_dyn"]) == div["epoch"]
+    assert div["term"] in W.WORLD_GUARD_TERMS + ("val_nll",) and "diverged" in div["message"]
+    import jax
+
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(bad.dyn_params))
+
+    # the stage check reads what train-world wrote: a diverged seed or an NLL above the bound fails it
+    cfg = _cfg("train.methods=qvae", "evaluate.combos=qvae:masked", "world.maskings=masked")
+    ctx = S.StageContext(cfg=cfg, root=tmp_path, stage="train-world", progress=False)
+    folder = tmp_path / "train-world" / "qvae_masked"
+    folder.mkdir(parents=True)
+    seed = {"seed_index": 0, "test_nll_dyn_mean": 2.0, "test_nll_rew_mean": 1.0, "nll_bound": bound, "diverged": None}
+    (folder / "summary.json").write_text(json.dumps({"world_seeds": [seed]}))
+    assert S.check_train_world(ctx) == []
+    (folder / "summary.json").write_text(json.dumps({"world_seeds": [{**seed, "test_nll_dyn_mean": 1e31}]}))
+    assert "above the divergence bound" in S.check_train_world(ctx)[0]
+    (folder / "summary.json").write_text(json.dumps({"world_seeds": [{**seed, "diverged": div}]}))
+    assert "diverged" in S.check_train_world(ctx)[0]
