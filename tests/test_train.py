@@ -180,12 +180,19 @@ def test_resume_after_interruption_reproduces_the_uninterrupted_run_bit_for_bit(
     # a different configuration in the same folder is refused, naming the field
     with pytest.raises(train.CheckpointError, match="beta"):
         train.train_vae(dataset_dir, out, QC.replace(beta=12.0), TC, progress=False)
-    # a damaged checkpoint is refused with its path
-    latest = out / "checkpoints" / "3" / "state"
-    for f in latest.rglob("*"):
+    # a damaged latest checkpoint: the intact older one is used (epoch 3 trained again, same result)
+    for f in (out / "checkpoints" / "3" / "state").rglob("*"):
         if f.is_file():
             f.write_bytes(b"garbage")
-    with pytest.raises(train.CheckpointError, match="checkpoints/3"):
+    again = train.train_vae(dataset_dir, out, QC, TC, progress=False)
+    assert again["resumed_from_epoch"] == 2 and again["final_val_loss"] == ref_summary["final_val_loss"]
+    assert (out / "metrics.jsonl").read_text() == (ref / "metrics.jsonl").read_text()
+    # with every checkpoint damaged: one CheckpointError naming them
+    for step in ("2", "3"):
+        for f in (out / "checkpoints" / step / "state").rglob("*"):
+            if f.is_file():
+                f.write_bytes(b"garbage")
+    with pytest.raises(train.CheckpointError, match="no intact checkpoint.*checkpoints/3.*checkpoints/2"):
         train.train_vae(dataset_dir, out, QC, TC, progress=False)
     # a damaged or missing median model too
     for f in (out / "median" / "params").rglob("*"):
@@ -224,6 +231,86 @@ def test_four_device_sharding_matches_one_device_and_survives_sigkill(reference,
         for m, v in rr[k].items():
             np.testing.assert_allclose(rb[k][m], v, rtol=2e-5, atol=1e-6, err_msg=f"{k} {m}")
     assert summary_b["median_seed"] == ref_summary["median_seed"]
+
+
+def _raw_state(run_dir, step):
+    """Checkpoint ``step`` as orbax reads it, without the engine's checks."""
+    import orbax.checkpoint as ocp
+
+    mngr = train.checkpoint_manager(run_dir / "checkpoints", TC.keep_checkpoints)
+    try:
+        return mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
+    finally:
+        mngr.close()
+
+
+def _silent_flip(ref, tmp_path, item):
+    """``(file, offset)``: a byte of checkpoint 3's data files whose flip orbax restores without
+    an error while changing the values of ``item`` only (the corruption nothing else notices)."""
+    truth = _raw_state(ref, 3)
+    probe = tmp_path / "probe"
+    files = sorted(p.relative_to(ref) for p in (ref / "checkpoints" / "3" / "state").rglob("d/*") if p.is_file())
+    for rel in files:
+        size = (ref / rel).stat().st_size
+        for frac in (0.5, 0.3, 0.7, 0.9):
+            shutil.rmtree(probe, ignore_errors=True)
+            shutil.copytree(ref, probe)
+            off = int(size * frac)
+            raw = bytearray((probe / rel).read_bytes())
+            raw[off] ^= 0x10
+            (probe / rel).write_bytes(bytes(raw))
+            try:
+                got = _raw_state(probe, 3)
+            except Exception:  # noqa: BLE001 -- a flip orbax does notice: not the case looked for
+                continue
+            changed = {k for k in truth if not all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in
+                                                   zip(jax.tree.leaves(truth[k]), jax.tree.leaves(got[k])))}
+            if changed == {item}:
+                return rel, off
+    pytest.fail(f"no byte of checkpoint 3 silently changes {item} alone")
+
+
+@pytest.mark.parametrize("item", ["params", "opt_state"])
+def test_a_flipped_byte_in_a_checkpoint_is_detected_and_the_older_checkpoint_used(reference, dataset_dir, tmp_path,
+                                                                                   capfd, item):
+    ref, ref_summary = reference
+    rel, off = _silent_flip(ref, tmp_path, item)
+    out = tmp_path / "run"
+    shutil.copytree(ref, out)
+    raw = bytearray((out / rel).read_bytes())
+    raw[off] ^= 0x10
+    (out / rel).write_bytes(bytes(raw))
+    capfd.readouterr()
+    summary = train.train_vae(dataset_dir, out, QC, TC, progress=False)
+    err = capfd.readouterr().err
+    assert f"checkpoints/3: {item} content does not match the checksum" in err
+    assert "resumed from the intact checkpoint of epoch 2" in err
+    # epoch 3 trained again from the intact epoch 2: the run ends as the uncorrupted one
+    assert summary["resumed_from_epoch"] == 2 and summary["final_val_loss"] == ref_summary["final_val_loss"]
+    assert (out / "metrics.jsonl").read_text() == (ref / "metrics.jsonl").read_text()
+    a, b = _raw_state(out, 3), _raw_state(ref, 3)
+    assert all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+def test_cli_reports_unusable_checkpoints_in_one_line_without_orbax_noise(reference, dataset_dir, tmp_path):
+    ref, _ = reference
+    out = tmp_path / "run"
+    shutil.copytree(ref, out)
+    for step in ("2", "3"):  # truncated data files: the case that made orbax print its event-loop errors
+        for f in (out / "checkpoints" / step / "state").rglob("d/*"):
+            f.write_bytes(f.read_bytes()[: f.stat().st_size // 3])
+    argv = ["--data", str(dataset_dir), "--out", str(out), "--task", "highway", "--method", "qvae", "--seeds", "4",
+            "--epochs", "3", "--seed", "7", "--no-progress"]
+    for k in ("batch_size=8", "latent_dim=4", "checkpoint_every=1", "keep_checkpoints=2", "eval_batch_size=8",
+              "plant_nan=1,2,1"):
+        argv += ["--set", k]
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    p = subprocess.run([sys.executable, "-m", "mqvae_jax", "train", *argv], env=env, capture_output=True, text=True,
+                       timeout=600)
+    lines = [x for x in p.stderr.strip().splitlines() if not x.startswith("Failed to import")]  # mujoco's warp notice
+    assert p.returncode == 4, p.stderr[-2000:]
+    assert len(lines) == 1 and lines[0].startswith("mqvae train: error: ") and "no intact checkpoint" in lines[0]
+    assert "Event loop is closed" not in p.stderr and "Traceback" not in p.stderr
 
 
 def _bad_dataset(src, dst, split, key, fn):
