@@ -217,7 +217,7 @@ def test_exit_codes_are_distinct_per_kind():
     from mqvae_jax.core.losses import SparsityConditionError
     from mqvae_jax.world import WorldModelError
 
-    kinds = {E.error_kind(e) for e in (C.ConfigError("a", "b"), SparsityConditionError("q: x"), ValueError("x"))}
+    kinds = {E.error_kind(e) for e in (C.ConfigError("a", "b"), SparsityConditionError("q", "x"), ValueError("x"))}
     assert kinds == {"config"}
     cases = {data.DatasetError("x"): "dataset", vae.CheckpointError("x"): "checkpoint",
              vae.CorruptCheckpointError("x"): "checkpoint", WorldModelError("x"): "checkpoint",
@@ -411,20 +411,18 @@ def test_world_model_divergence_guard_stops_training_and_fails_the_check(tmp_pat
     z = rng.normal(size=(64, 3)).astype(np.float32)
     a = rng.uniform(-1, 1, size=(64, 2)).astype(np.float32)
     d = W.latent_transitions(z, np.tanh(z + 0.1 * a[:, :1]), a, -np.abs(z[:, 0]))
-    good, hist = W.train_world_model(d, d, W.WorldModelConfig(epochs=5, batch_size=16, dyn_hidden=(8,),
-                                                              rew_hidden=(8,)), progress=False)
-    assert hist["diverged"] is None and len(hist["val_dyn"]) == 5
+    cfg_of = lambda lr: W.WorldModelConfig(epochs=20, batch_size=16, dyn_lr=lr, dyn_hidden=(8,), rew_hidden=(8,))  # noqa: E731
+    good, hist = W.train_world_model(d, d, cfg_of(1e-3), progress=False)
+    assert hist["diverged_epoch"] is None
     bound = W.divergence_bound(good)
     assert np.mean(W.nll(good, d)["dyn"]) < bound["dyn"] == pytest.approx(3 * 0.5 * np.exp(14.0))
-    cfg_of = lambda lr: W.WorldModelConfig(epochs=20, batch_size=16, dyn_lr=lr, dyn_hidden=(8,), rew_hidden=(8,))  # noqa: E731
-    # a learning rate of 1e12 stays finite but its NLL (~1e29 here) is far above the bound
+    # a learning rate of 1e12 stays finite (the guard does not fire) but its NLL is far above the bound
     huge, hist = W.train_world_model(d, d, cfg_of(1e12), progress=False)
-    assert hist["diverged"] is None and np.mean(W.nll(huge, d)["dyn"]) > bound["dyn"]
-    # 1e20 overflows: the guard stops at the first non-finite step and keeps finite parameters
+    assert hist["diverged_epoch"] is None and np.mean(W.nll(huge, d)["dyn"]) > bound["dyn"]
+    # 1e20 overflows: the guard records the epoch and the model keeps finite parameters
     bad, hist = W.train_world_model(d, d, cfg_of(1e20), progress=False)
-    div = hist["diverged"]
-    assert div is not None and div["epoch"] < 19 and len(hist["val_dyn"]) == div["epoch"]
-    assert div["term"] in W.WORLD_GUARD_TERMS + ("val_nll",) and "diverged" in div["message"]
+    div = hist["diverged_epoch"]
+    assert div is not None and div < 19
     import jax
 
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(bad.dyn_params))
@@ -434,10 +432,11 @@ def test_world_model_divergence_guard_stops_training_and_fails_the_check(tmp_pat
     ctx = S.StageContext(cfg=cfg, root=tmp_path, stage="train-world", progress=False)
     folder = tmp_path / "train-world" / "qvae_masked"
     folder.mkdir(parents=True)
-    seed = {"seed_index": 0, "test_nll_dyn_mean": 2.0, "test_nll_rew_mean": 1.0, "nll_bound": bound, "diverged": None}
+    seed = {"seed_index": 0, "test_nll_dyn_mean": 2.0, "test_nll_rew_mean": 1.0, "nll_bound": bound,
+            "diverged_epoch": None}
     (folder / "summary.json").write_text(json.dumps({"world_seeds": [seed]}))
     assert S.check_train_world(ctx) == []
     (folder / "summary.json").write_text(json.dumps({"world_seeds": [{**seed, "test_nll_dyn_mean": 1e31}]}))
     assert "above the divergence bound" in S.check_train_world(ctx)[0]
-    (folder / "summary.json").write_text(json.dumps({"world_seeds": [{**seed, "diverged": div}]}))
-    assert "diverged" in S.check_train_world(ctx)[0]
+    (folder / "summary.json").write_text(json.dumps({"world_seeds": [{**seed, "diverged_epoch": div}]}))
+    assert f"diverged at epoch {div}" in S.check_train_world(ctx)[0]

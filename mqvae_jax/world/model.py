@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import math
 from pathlib import Path
 from typing import Any, Mapping, NamedTuple
 
@@ -237,7 +238,8 @@ def divergence_bound(wm: WorldModel) -> dict:
     per predicted dimension, the NLL of a one-unit error at the tightest allowed std
     (``0.5 exp(-2 min_log_std)``, 6.0e5 nats at ``min_log_std = -7``). The encoder means are
     ~N(0, 1), so a model above it predicts, on average, worse than one unit off with maximal
-    confidence: it has diverged (a learning rate of 1e12 gives ~1e31), it has not merely learnt
+    confidence: it has diverged (a learning rate of 1e12 gives ~1e29 on the data of
+    tests/test_run_folders.py), it has not merely learnt
     little. ``{"dyn": state_dim * b, "rew": b}``."""
     b = 0.5 * math.exp(-2.0 * wm.min_log_std)
     return {"dyn": wm.state_dim * b, "rew": b}
