@@ -101,6 +101,10 @@ def default_env_config(vehicles_count: int = VEHICLES_COUNT, max_steps: int = MA
 def _env_class():
     """``HighwayEnv`` with the ego-velocity observation (imported lazily: GPU hosts lack highway-env)."""
     from gymnasium import spaces
+
+    from envs.quiet import ensure_sdl_runtime_dir
+
+    ensure_sdl_runtime_dir()  # else SDL prints "XDG_RUNTIME_DIR is invalid" (harmless, envs/quiet.py)
     from highway_env.envs.common.observation import ObservationType
     from highway_env.envs.highway_env import HighwayEnv
 

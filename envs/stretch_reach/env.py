@@ -38,10 +38,15 @@ from flax import struct
 ENV_VERSION = "stretch_reach-1.0"
 XML_PATH = str(importlib.resources.files("envs.stretch_reach") / "stretch_reach.xml")
 
-try:  # brax is optional: the env needs only MJX
-    from brax.envs.base import Env as _BraxEnv
-except Exception:  # pragma: no cover - depends on the installation
-    _BraxEnv = object
+from envs.quiet import quiet_imports
+
+with quiet_imports():  # MJX's "Failed to import warp" lines and jaxopt's deprecation warning (envs/quiet.py)
+    import mujoco.mjx  # noqa: F401  (imported here once, so later `from mujoco import mjx` is silent)
+
+    try:  # brax is optional: the env needs only MJX
+        from brax.envs.base import Env as _BraxEnv
+    except Exception:  # pragma: no cover - depends on the installation
+        _BraxEnv = object
 
 HAS_BRAX = _BraxEnv is not object
 
