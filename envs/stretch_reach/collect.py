@@ -169,7 +169,9 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
     if progress:
         from tqdm.auto import tqdm
 
-        pbar = tqdm(total=sum(sizes.values()), desc=f"collect stretch-reach ({preset})", unit="tuple")
+        # The sizes, not the preset's name: the quick run preset collects the paper's sizes.
+        counts = "/".join(f"{int(sizes[s]):,}" for s in ("train", "val", "test"))
+        pbar = tqdm(total=sum(sizes.values()), desc=f"collect stretch-reach, train/val/test {counts}", unit="tuple")
     splits, episodes = {}, {}
     try:
         for s in ("train", "val", "test"):

@@ -26,7 +26,9 @@ def evaluate(policy, target_heights=(0.2, 0.3, 0.4), trials: int = 5, seed: int 
       env / env_options: the env to use (default ``StretchReach(**env_options)``, home start).
     Returns:
       list of dicts: ``target_z, trial, steps, success, mean_reward, total_reward, rewards,
-      mean_iterations`` (None when the policy reports none), ``final_distance``, ``seconds``.
+      iterations`` (per step; empty when the policy reports none), ``mean_iterations`` (None
+      then), ``final_distance`` (m, tip to target point in the y-z plane, after the last step),
+      ``seconds``.
     """
     if trials < 1:
         raise ValueError(f"trials: must be >= 1, got {trials}")
@@ -56,7 +58,7 @@ def evaluate(policy, target_heights=(0.2, 0.3, 0.4), trials: int = 5, seed: int 
             img, vec = env.observation(state)
             action, info = policy(np.asarray(img), np.asarray(vec))
             if info and "iterations" in info:
-                iters.append(float(info["iterations"]))
+                iters.append(int(info["iterations"]))
             state = step(state, np.asarray(action, np.float32))
             rewards.append(float(state.reward))
             if float(state.done) > 0:
@@ -65,7 +67,7 @@ def evaluate(policy, target_heights=(0.2, 0.3, 0.4), trials: int = 5, seed: int 
             "target_z": h, "trial": trial, "steps": int(state.info["steps"]),
             "success": bool(float(state.info["success"]) > 0), "mean_reward": float(np.mean(rewards)),
             "total_reward": float(np.sum(rewards)), "rewards": rewards,
-            "mean_iterations": float(np.mean(iters)) if iters else None,
+            "mean_iterations": float(np.mean(iters)) if iters else None, "iterations": iters,
             "final_distance": float(state.metrics["distance"]), "seconds": time.time() - t0,
         })
     return records

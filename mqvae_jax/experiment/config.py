@@ -182,6 +182,13 @@ class EvalConfig:
     even when an accelerator is present (the paper's situation). stretch-reach runs
     ``trials`` episodes at each of ``target_heights``; highway runs ``episodes`` episodes of
     at most ``max_steps`` steps.
+
+    ``iterations_mode``: how many CEM iterations a control step runs. ``"budget"`` (default,
+    the paper's): as many as fit ``budget_s``, at most ``max_iterations``; the count depends
+    on the machine and its load. ``"fixed"``: exactly ``fixed_iterations`` every step.
+    ``"replay"``: at each step the count that run ``replay_from`` (a run folder) recorded at
+    the same step of the same episode, so a budgeted run's episodes are reproduced bit for
+    bit without its clock. The last two ignore ``budget_s``.
     """
 
     combos: tuple[str, ...] = ("beta_vae:unmasked", "qvae:masked")
@@ -197,6 +204,13 @@ class EvalConfig:
     trials: int = 5
     episodes: int = 300
     max_steps: int = 20
+    iterations_mode: str = "budget"
+    fixed_iterations: int = 0
+    replay_from: str = ""
+
+
+#: ``evaluate.iterations_mode`` values (EvalConfig).
+ITERATIONS_MODES = ("budget", "fixed", "replay")
 
 
 @dataclasses.dataclass
@@ -531,6 +545,21 @@ def _validate_evaluate(cfg: RunConfig) -> None:
     for name in ("horizon", "max_iterations", "trials", "episodes", "max_steps"):
         v = getattr(e, name)
         _require(v >= 1, f"evaluate.{name}", f"must be >= 1, got {v}")
+    _require(e.iterations_mode in ITERATIONS_MODES, "evaluate.iterations_mode",
+             f"must be one of {list(ITERATIONS_MODES)}, got {e.iterations_mode!r}")
+    if e.iterations_mode == "fixed":
+        _require(1 <= e.fixed_iterations <= e.max_iterations, "evaluate.fixed_iterations",
+                 f"must be in [1, evaluate.max_iterations = {e.max_iterations}] with iterations_mode=fixed, "
+                 f"got {e.fixed_iterations}")
+    else:
+        _require(e.fixed_iterations == 0, "evaluate.fixed_iterations",
+                 f"applies to iterations_mode=fixed only; must be 0 with {e.iterations_mode!r}, got {e.fixed_iterations}")
+    if e.iterations_mode == "replay":
+        _require((Path(e.replay_from) / "evaluate" / "summary.json").is_file(), "evaluate.replay_from",
+                 f"must be a run folder holding evaluate/summary.json (iterations_mode=replay), got {e.replay_from!r}")
+    else:
+        _require(e.replay_from == "", "evaluate.replay_from",
+                 f"applies to iterations_mode=replay only; must be empty with {e.iterations_mode!r}")
     if cfg.task == "stretch-reach":
         _require(len(e.target_heights) > 0, "evaluate.target_heights", "needs at least one height")
         for h in e.target_heights:
@@ -547,6 +576,7 @@ def _finite_pos(v: float, key: str):
 _LATER_FIELDS = {
     "train": {"compute_dtype": "float32", "vec_standardize": False},
     "collect": {"camera_exposure": 1.0, "camera_light_jitter": 0.0, "camera_sensor_noise": 0.0},
+    "evaluate": {"iterations_mode": "budget", "fixed_iterations": 0, "replay_from": ""},
 }
 
 

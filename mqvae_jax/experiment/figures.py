@@ -20,6 +20,9 @@ from mqvae_jax.vae.config import TrainingError
 from mqvae_jax.vae.train import read_metrics
 
 METHOD_LABEL = {"vae": "VAE", "beta_vae": "β-VAE", "qvae": "q-VAE"}
+#: Axis labels (with units) of metrics.jsonl keys.
+YLABELS = {"img_mse": "validation MSE per pixel (intensity in [0, 1])", "vec_mse": "validation MSE per component",
+           "img_nll": "validation CB NLL per image [nats]", "vec_nll": "validation NLL per vector [nats]"}
 MASK_LABEL = {"masked": "w/ mask", "unmasked": "w/o mask"}
 
 
@@ -52,41 +55,66 @@ def combo_label(name: str) -> str:
 
 def plot_latent_std(stds: Mapping[str, Sequence[float]], threshold: float, path, dpi: int = 110, title: str = ""):
     """Fig. sim_latent / exp_latent: per method, the per-dimension std of the encoder means
-    sorted in decreasing order, with the ``threshold`` line; the count above it in the title."""
+    sorted in decreasing order, on one y-scale shared by the methods, with the ``threshold``
+    line; the count above it in each title. A last panel overlays every method's spectrum on a
+    log scale, so a spectrum that declines smoothly (no clear cut) is told from one that
+    collapses past a few dimensions."""
     plt = _plt()
     n = len(stds)
-    fig, axes = plt.subplots(1, n, figsize=(5.0 * n, 3.4), squeeze=False)
+    fig, axes = plt.subplots(1, n + 1, figsize=(4.4 * (n + 1), 3.4), squeeze=False)
+    top = max(float(np.max(v)) for v in stds.values()) if stds else 1.0
     for ax, (m, std) in zip(axes[0], stds.items()):
         s = np.sort(np.asarray(std, float))[::-1]
         k = int(np.sum(s > threshold))
         ax.bar(np.arange(1, len(s) + 1), s, color=["tab:blue" if v > threshold else "tab:gray" for v in s])
         ax.axhline(threshold, color="tab:red", ls="--", lw=1, label=f"threshold {threshold}")
-        ax.set_title(f"{METHOD_LABEL.get(m, m)}: {k} of {len(s)} dims above {threshold}")
+        ax.set_ylim(0, 1.05 * max(top, threshold))  # shared: the methods' scales are comparable
+        ax.set_title(f"{METHOD_LABEL.get(m, m)}: {k} of {len(s)} dims above {threshold}", fontsize=9)
         ax.set_xlabel("latent dimension (sorted by std)")
         ax.set_ylabel("std of encoder mean")
-        ax.legend(loc="upper right")
+        ax.legend(loc="upper right", fontsize=7)
+    ax = axes[0, n]
+    for m, std in stds.items():
+        s = np.sort(np.asarray(std, float))[::-1]
+        ax.plot(np.arange(1, len(s) + 1), np.maximum(s, 1e-6), "o-", ms=3, label=METHOD_LABEL.get(m, m))
+    ax.axhline(threshold, color="tab:red", ls="--", lw=1, label=f"threshold {threshold}")
+    ax.set_yscale("log")
+    ax.set_xlabel("latent dimension (sorted by std)")
+    ax.set_ylabel("std of encoder mean (log)")
+    ax.set_title("all methods, log scale", fontsize=9)
+    ax.legend(fontsize=7)
     if title:
         fig.suptitle(title)
     return _save(fig, path, dpi)
 
 
 def plot_sparsity(per_seed: Mapping[str, Sequence[float]], median_model: Mapping[str, float], path, dpi: int = 110):
-    """Fig. sim_sparse: Hoyer sparsity per method, box over seeds (validation split, from
-    training) and the median model's value (analysis split) as a red dot."""
+    """Fig. sim_sparse: Hoyer sparsity per method, one dot per seed (validation split, from
+    training) with their mean, and the median model's value (analysis split) as a red diamond.
+    Dots, not boxes: the quick presets train two seeds."""
     plt = _plt()
     methods = list(per_seed)
     fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(methods), 3.4))
-    data = [np.asarray(per_seed[m], float) for m in methods]
-    ax.boxplot(data, showmeans=False)
-    ax.set_xticks(np.arange(1, len(methods) + 1), [METHOD_LABEL.get(m, m) for m in methods])
     for i, m in enumerate(methods):
+        v = np.asarray(per_seed[m], float)
+        ax.plot(i + _jitter(len(v)), v, "o", color="tab:blue", alpha=0.6, ms=4, label="seeds" if i == 0 else None)
+        if len(v):
+            ax.hlines(v.mean(), i - 0.25, i + 0.25, color="k", lw=1.5, label="mean over seeds" if i == 0 else None)
         if m in median_model:
-            ax.plot(i + 1, median_model[m], "o", color="tab:red", label="median model" if i == 0 else None)
-    ax.set_ylabel("Hoyer sparsity")
+            ax.plot(i, median_model[m], "D", color="tab:red", ms=6, label="median model" if i == 0 else None)
+    ax.set_xticks(np.arange(len(methods)), [METHOD_LABEL.get(m, m) for m in methods])
+    ax.set_xlim(-0.6, len(methods) - 0.4)
+    ax.set_ylabel("Hoyer sparsity (0 dense, 1 one-hot)")
     ax.set_ylim(0, 1)
-    ax.legend(loc="lower right")
-    ax.set_title("Sparsity of the latent space")
+    ax.legend(loc="upper left", fontsize=7)
+    ax.set_title(f"Sparsity of the latent space ({max((len(v) for v in per_seed.values()), default=0)} seeds)")
     return _save(fig, path, dpi)
+
+
+def _jitter(n: int, width: float = 0.18) -> np.ndarray:
+    """Deterministic horizontal offsets for ``n`` strip-plot dots (no random jitter: figures
+    are reproducible)."""
+    return np.zeros(n) if n <= 1 else np.linspace(-width, width, n)
 
 
 def plot_recon_images(originals, recons: Mapping[str, np.ndarray], path, dpi: int = 110):
@@ -122,6 +150,7 @@ def plot_recon_vectors(vec, recons: Mapping[str, np.ndarray], path, dpi: int = 1
             ax.bar(np.arange(d) - 0.4 + width * (i + 1.5), r[j], width, label=METHOD_LABEL.get(m, m))
         ax.set_xticks(np.arange(d), names[:d], fontsize=7)
         ax.set_title(f"sample {j + 1}", fontsize=9)
+    axes[0, 0].set_ylabel("vector observation (units on the axis)")
     axes[0, 0].legend(fontsize=7)
     return _save(fig, path, dpi)
 
@@ -135,7 +164,9 @@ def plot_learning(run_dirs: Mapping[str, Path], path, dpi: int = 110):
 
 
 def plot_world_nll(nll: Mapping[str, Mapping[str, np.ndarray]], path, dpi: int = 110):
-    """Fig. sim_world: test-set NLL of dynamics and reward, one box per method x masking."""
+    """Fig. sim_world: test-set NLL of dynamics and reward, one box per method x masking (over
+    hundreds of test tuples). The dynamics NLL sums over the state's dimensions, so a masked
+    model (fewer dims) and an unmasked one are not on the same footing; the reward NLL is."""
     plt = _plt()
     names = list(nll)
     fig, axes = plt.subplots(1, 2, figsize=(2.0 + 1.5 * len(names), 3.6), squeeze=False)
@@ -143,8 +174,8 @@ def plot_world_nll(nll: Mapping[str, Mapping[str, np.ndarray]], path, dpi: int =
         ax.boxplot([np.asarray(nll[n][key]) for n in names], showfliers=True)
         ax.set_xticks(np.arange(1, len(names) + 1), [combo_label(n) for n in names], rotation=30, ha="right",
                       fontsize=8)
-        ax.set_title(f"{title}: test NLL")
-        ax.set_ylabel("negative log-likelihood [nats]")
+        ax.set_title(f"{title}: test NLL" + (" (sum over state dims)" if key == "dyn" else ""), fontsize=9)
+        ax.set_ylabel("NLL per test tuple [nats]")
     return _save(fig, path, dpi)
 
 
@@ -190,6 +221,7 @@ def plot_predictions_vectors(preds: Mapping[str, Mapping[str, np.ndarray]], path
         for n in names:
             ax.plot(np.arange(T), preds[n]["pred_vec"][sample][:, j], "--o", ms=3, label=combo_label(n))
         ax.set_title(labels[j] if j < len(labels) else f"x{j}", fontsize=9)
+        ax.set_ylabel(labels[j] if j < len(labels) else f"x{j}", fontsize=8)
         ax.set_xlabel("steps ahead")
     axes[0, 0].legend(fontsize=7)
     return _save(fig, path, dpi)
@@ -212,43 +244,140 @@ def plot_reward_pred(rewards: Mapping[str, tuple], path, dpi: int = 110):
     return _save(fig, path, dpi)
 
 
-def plot_ctrl(episodes: Mapping[str, Sequence[Mapping]], path, dpi: int = 110, max_steps: int | None = None):
-    """Fig. sim_ctrl: per combo, CEM iterations per step (all steps pooled) and steps per
-    episode, as boxes."""
+def _mean_ci(ax, x, values, color, label=None):
+    """The mean of ``values`` at ``x`` with its t 95 % interval as an error bar (a dot alone
+    for a single value)."""
+    from mqvae_jax.experiment.claims import t_interval
+
+    v = np.asarray(values, float)
+    if v.size == 0:
+        return
+    iv = t_interval(v)
+    m, lo, hi = (float(v.mean()), float(v.mean()), float(v.mean())) if iv is None else iv
+    ax.errorbar([x], [m], yerr=[[m - lo], [hi - m]], fmt="s", color=color, ms=5, capsize=4, lw=1.5, label=label)
+
+
+def _rate_ci(ax, x, k, n, color, label=None):
+    """A success rate ``k / n`` at ``x`` with its Wilson 95 % interval."""
+    from mqvae_jax.experiment.claims import wilson
+
+    if n < 1:
+        return
+    lo, hi = wilson(k, n)
+    p = k / n
+    ax.errorbar([x], [p], yerr=[[p - lo], [hi - p]], fmt="o", color=color, ms=6, capsize=4, lw=1.5, label=label)
+    ax.annotate(f"{k}/{n}", (x, p), textcoords="offset points", xytext=(6, 4), fontsize=7)
+
+
+def _flat_note(ax, data, value, what):
+    """Say in the panel when every value sits at ``value`` (a limit): flat by construction."""
+    allv = np.concatenate([np.asarray(d, float) for d in data]) if data else np.zeros(0)
+    if allv.size and np.all(allv == value):
+        ax.text(0.5, 0.5, f"every {what} = {value:g}\n(flat by construction)", transform=ax.transAxes,
+                ha="center", va="center", fontsize=8, color="tab:red", alpha=0.9)
+
+
+def plot_ctrl(episodes: Mapping[str, Sequence[Mapping]], path, dpi: int = 110, max_steps: int | None = None,
+              max_iterations: int | None = None):
+    """Fig. sim_ctrl: per policy, the rate of episodes that survived every step (Wilson 95 %
+    interval), the steps survived per episode (one dot per episode, mean and t interval; the
+    axis spans 0 .. ``max_steps``) and the CEM iterations per control step (mean of each
+    episode, t interval; the axis spans 0 .. ``max_iterations``, the most a step may run)."""
     plt = _plt()
     names = list(episodes)
-    fig, axes = plt.subplots(1, 2, figsize=(2.0 + 1.6 * len(names), 3.6), squeeze=False)
-    iters = [np.concatenate([np.asarray(r.get("iterations") or [r["mean_iterations"]], float)
-                             for r in episodes[n]]) for n in names]
+    colors = [f"C{i}" for i in range(len(names))]
+    fig, axes = plt.subplots(1, 3, figsize=(3.0 + 2.4 * len(names) * 1.5, 3.8), squeeze=False)
+    ax_s, ax_st, ax_it = axes[0]
     steps = [np.asarray([r["steps"] for r in episodes[n]], float) for n in names]
-    for ax, data, title in ((axes[0, 0], iters, "#Iteration (per step)"), (axes[0, 1], steps, "#Step (per episode)")):
-        ax.boxplot(data)
-        ax.set_xticks(np.arange(1, len(names) + 1), [combo_label(n) for n in names], rotation=30, ha="right",
-                      fontsize=8)
-        ax.set_title(title)
+    iters = [np.asarray([r["mean_iterations"] for r in episodes[n] if r.get("mean_iterations") is not None], float)
+             for n in names]
+    for i, n in enumerate(names):
+        ok = sum(bool(r.get("success", r.get("survived"))) for r in episodes[n])
+        _rate_ci(ax_s, i, ok, len(episodes[n]), colors[i])
+        ax_st.plot(i + _jitter(len(steps[i])), steps[i], "o", color=colors[i], alpha=0.5, ms=3)
+        _mean_ci(ax_st, i + 0.3, steps[i], "k")
+        ax_it.plot(i + _jitter(len(iters[i])), iters[i], "o", color=colors[i], alpha=0.5, ms=3)
+        _mean_ci(ax_it, i + 0.3, iters[i], "k")
+    ax_s.set_ylim(-0.05, 1.05)
+    ax_s.set_ylabel("episodes surviving every step (rate)")
+    ax_s.set_title("Survived (Wilson 95 %)", fontsize=9)
+    ax_st.set_ylim(0, 1.05 * (max_steps or max((d.max() for d in steps if d.size), default=1)))
+    ax_st.set_ylabel("steps survived per episode")
+    ax_st.set_title("#Step (dots: episodes; square: mean, t 95 %)", fontsize=9)
     if max_steps:
-        axes[0, 1].axhline(max_steps, color="tab:green", ls=":", lw=1, label="episode limit")
-        axes[0, 1].legend(fontsize=7)
+        ax_st.axhline(max_steps, color="tab:green", ls=":", lw=1, label="episode limit")
+        ax_st.legend(fontsize=7)
+        _flat_note(ax_st, steps, max_steps, "episode")
+    ax_it.set_ylim(0, 1.05 * (max_iterations or max((d.max() for d in iters if d.size), default=1)))
+    ax_it.set_ylabel("CEM iterations per step (episode mean)")
+    ax_it.set_title("#Iteration (axis: 0 .. the most a step may run)", fontsize=9)
+    if max_iterations:
+        ax_it.axhline(max_iterations, color="tab:green", ls=":", lw=1, label="max_iterations")
+        ax_it.legend(fontsize=7)
+    for ax in axes[0]:
+        ax.set_xticks(np.arange(len(names)), [combo_label(n) for n in names], rotation=20, ha="right", fontsize=8)
+        ax.set_xlim(-0.6, len(names) - 0.2)
     return _save(fig, path, dpi)
 
 
-def plot_result(episodes: Mapping[str, Sequence[Mapping]], heights: Sequence[float], path, dpi: int = 110):
-    """Fig. exp_result: rows = target heights, columns = steps to termination, mean reward,
-    mean CEM iterations; one box per combo."""
+def plot_result(episodes: Mapping[str, Sequence[Mapping]], heights: Sequence[float], path, dpi: int = 110,
+                max_steps: int | None = None, max_iterations: int | None = None, success_distance: float | None = None):
+    """Fig. exp_result, per target height (x axis) and policy (colour): the success rate with its
+    Wilson 95 % interval; the final tip-target distance of every trial [m]; the steps until
+    success or the ``max_steps`` limit of every trial; the mean reward per step of every trial;
+    the CEM iterations per step (each trial's mean, and their mean with a t 95 % interval; the
+    axis spans 0 .. ``max_iterations``). Dots and intervals, no boxes: a few trials per height."""
     plt = _plt()
     names = list(episodes)
-    fig, axes = plt.subplots(len(heights), 3, figsize=(3.0 + 2.6 * len(names), 2.6 * len(heights)), squeeze=False)
-    for i, h in enumerate(heights):
-        for j, (key, title) in enumerate((("steps", "#Step"), ("mean_reward", "Reward"),
-                                          ("mean_iterations", "#Iteration"))):
-            ax = axes[i, j]
-            data = [np.asarray([r[key] for r in episodes[n] if abs(float(r["target_z"]) - h) < 1e-6
-                                and r.get(key) is not None], float) for n in names]
-            ax.boxplot(data)
-            for k, (n, d) in enumerate(zip(names, data)):
-                ax.plot(np.full(len(d), k + 1.0), d, "o", ms=3, alpha=0.6)
-            ax.set_xticks(np.arange(1, len(names) + 1), [combo_label(n) for n in names], fontsize=8)
-            ax.set_title(f"{title} for {h:.1f} m", fontsize=9)
+    colors = {n: f"C{i}" for i, n in enumerate(names)}
+    width = 0.7 / max(len(names), 1)
+    fig, axes = plt.subplots(1, 5, figsize=(4.0 * 5, 3.8), squeeze=False)
+    ax_sr, ax_d, ax_st, ax_rw, ax_it = axes[0]
+
+    def trials(n, h):
+        return [r for r in episodes[n] if abs(float(r["target_z"]) - h) < 1e-6]
+
+    steps_all = []
+    for j, n in enumerate(names):
+        for i, h in enumerate(heights):
+            x = i + (j - (len(names) - 1) / 2) * width
+            rs = trials(n, h)
+            lab = combo_label(n) if i == 0 else None
+            _rate_ci(ax_sr, x, sum(bool(r["success"]) for r in rs), len(rs), colors[n], lab)
+            for ax, key in ((ax_d, "final_distance"), (ax_st, "steps"), (ax_rw, "mean_reward"), (ax_it, "mean_iterations")):
+                v = np.asarray([r[key] for r in rs if r.get(key) is not None], float)
+                ax.plot(x + _jitter(len(v), 0.35 * width), v, "o", color=colors[n], alpha=0.6, ms=3, label=lab)
+                if key in ("mean_iterations", "steps"):
+                    _mean_ci(ax, x, v, "k")
+                if key == "steps":
+                    steps_all.append(v)
+    ax_sr.set_ylim(-0.05, 1.1)
+    ax_sr.set_ylabel("success rate")
+    ax_sr.set_title("Success (Wilson 95 %)", fontsize=9)
+    ax_d.set_ylim(0, None)
+    ax_d.set_ylabel("final tip-target distance [m]")
+    ax_d.set_title("Final distance per trial", fontsize=9)
+    if success_distance:
+        ax_d.axhline(success_distance, color="tab:green", ls=":", lw=1, label=f"{success_distance} m (success at rest)")
+    ax_st.set_ylim(0, 1.08 * (max_steps or max((v.max() for v in steps_all if v.size), default=1)))
+    ax_st.set_ylabel("steps to success (or the limit)")
+    ax_st.set_title("#Step per trial (square: mean, t 95 %)", fontsize=9)
+    if max_steps:
+        ax_st.axhline(max_steps, color="tab:green", ls=":", lw=1, label="step limit")
+        _flat_note(ax_st, steps_all, max_steps, "trial's steps")
+    ax_rw.set_ylabel("mean reward per step")
+    ax_rw.set_title("Reward per trial: -(distance + 0.3 speed)", fontsize=9)
+    ax_it.set_ylim(0, 1.05 * (max_iterations or 1))
+    ax_it.set_ylabel("CEM iterations per step (trial mean)")
+    ax_it.set_title("#Iteration (axis: 0 .. the most a step may run)", fontsize=9)
+    if max_iterations:
+        ax_it.axhline(max_iterations, color="tab:green", ls=":", lw=1, label="max_iterations")
+    for ax in axes[0]:
+        ax.set_xticks(np.arange(len(heights)), [f"{h:.2f}" for h in heights])
+        ax.set_xlabel("target height [m]")
+        ax.set_xlim(-0.6, len(heights) - 0.4)
+    ax_sr.legend(fontsize=7, loc="upper right")
+    ax_d.legend(fontsize=7, loc="upper left")
     return _save(fig, path, dpi)
 
 
@@ -285,7 +414,7 @@ def plot_learning_curves(run_dirs: Sequence, out_png, metrics: Sequence[str] = (
             ax.fill_between(epochs, q[:, 0], q[:, 2], color=line.get_color(), alpha=0.25, linewidth=0)
     for ax, m in zip(axes[0], metrics):
         ax.set_xlabel("epoch")
-        ax.set_ylabel(m)
+        ax.set_ylabel(YLABELS.get(m, m))
         ax.set_title(titles.get(m, m))
         if m.endswith("mse"):
             ax.set_yscale("log")

@@ -1,27 +1,34 @@
 """The run report: ``report.md`` and one PNG per table / figure of the paper.
 
-:func:`write_report` reads the artifacts of a run folder (docs/pipeline.md) and writes
-``DIR/report/report.md`` and ``DIR/report/figures/*.png`` (the figures are drawn by
-:mod:`mqvae_jax.experiment.figures`). A stage that has not run is reported as such; the
-report never invents a number. Table size is a markdown table.
+:func:`write_report` reads the artifacts of a run folder (docs/pipeline.md) once
+(:func:`load_run`) and writes ``DIR/report/report.md`` and ``DIR/report/figures/*.png`` (drawn
+by :mod:`mqvae_jax.experiment.figures`), one function per section. The report opens with the
+Claims table (:func:`claims`, verdicts computed in :mod:`mqvae_jax.experiment.claims`). A stage
+that has not run is reported as such; the report never invents a number.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
+from mqvae_jax.experiment import claims as CL
 from mqvae_jax.experiment.figures import (
     METHOD_LABEL, combo_label, plot_ctrl, plot_latent_std, plot_learning, plot_predictions_images,
     plot_predictions_vectors, plot_recon_images, plot_recon_vectors, plot_result, plot_reward_pred, plot_sparsity,
     plot_world_nll,
 )
 
+#: Vector-observation names with units, per task (figure axes).
+VEC_NAMES = {"stretch-reach": ["y [m]", "z [m]", "v_y [m/s]", "v_z [m/s]"], "highway": ["v_x [m/s]", "v_y [m/s]"]}
+#: Success on stretch-reach is reward -(e + 0.3 v) >= -0.02: at rest, a distance of 0.02 m.
+SUCCESS_DISTANCE_M = 0.02
 
 
 def _read(path) -> dict | None:
@@ -49,278 +56,543 @@ def _table(header: Sequence[str], rows: Sequence[Sequence]) -> str:
     return "\n".join(lines)
 
 
+@dataclasses.dataclass
+class Run:
+    """Everything the report reads from one run folder (missing parts are empty)."""
+
+    root: Path
+    cfg: object
+    stages: dict
+    analyses: dict  # method -> analysis.json
+    trained: dict  # method -> train-vae summary.json
+    worlds: dict  # combo -> train-world summary.json
+    test_eval: dict  # combo -> test_eval.npz arrays
+    ev: dict | None  # evaluate/summary.json
+    episodes: dict  # combo -> episode records
+
+
+def load_run(root, cfg) -> Run:
+    """Read every artifact the report uses, once."""
+    from mqvae_jax.experiment.layout import read_stage, world_name
+
+    root = Path(root)
+    stages = {s: read_stage(root, s) for s in ("collect", "train-vae", "analyze", "train-world", "evaluate")}
+    methods = list(cfg.train.methods)
+    analyses = {m: a for m in methods if (a := _read(root / "analyze" / m / "analysis.json"))}
+    trained = {m: t for m in methods if (t := _read(root / "train-vae" / m / "summary.json"))}
+    worlds, test_eval = {}, {}
+    for m in methods:
+        for k in cfg.world.maskings:
+            n = world_name(m, k)
+            if (s := _read(root / "train-world" / n / "summary.json")):
+                worlds[n] = s
+                with np.load(root / "train-world" / n / "test_eval.npz") as f:
+                    test_eval[n] = {key: f[key] for key in f.files}
+    ev = _read(root / "evaluate" / "summary.json")
+    episodes = {}
+    for n in (ev or {}).get("combos", {}):
+        if (rec := _read(root / "evaluate" / n / "episodes.json")):
+            episodes[n] = rec["records"]
+    return Run(root, cfg, stages, analyses, trained, worlds, test_eval, ev, episodes)
+
+
+class Figures:
+    """Draws figures into ``out_dir/figures``; a figure that cannot be drawn is listed, not fatal."""
+
+    def __init__(self, out_dir: Path, dpi: int):
+        self.dir, self.dpi = out_dir / "figures", dpi
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.drawn: list[str] = []
+        self.missing: list[str] = []
+
+    def __call__(self, name: str, fn: Callable, *args, **kw) -> str | None:
+        try:
+            p = fn(*args, path=self.dir / f"{name}.png", dpi=self.dpi, **kw)
+        except Exception as e:  # a figure that cannot be drawn is reported, not fatal
+            self.missing.append(f"{name}: {type(e).__name__}: {e}")
+            return None
+        self.drawn.append(Path(p).name)
+        return f"figures/{Path(p).name}"
+
+
 def write_report(root, out_dir, cfg, progress: bool = True) -> dict:
     """Write ``out_dir/report.md`` and ``out_dir/figures/*.png`` from the run in ``root``.
 
     Returns ``{"figures": [...], "missing": [...], "summary": {...}}``.
     """
-    from mqvae_jax.experiment.config import diff_from
-    from mqvae_jax.experiment.presets import PAPER, make_config
-    from mqvae_jax.experiment.layout import read_stage, world_name
-
-    root, out_dir = Path(root), Path(out_dir)
-    fig_dir = out_dir / "figures"
-    fig_dir.mkdir(parents=True, exist_ok=True)
-    dpi = cfg.report.dpi
-    task = cfg.task
-    paper = PAPER[task]
-    figures, missing = [], []
+    out_dir = Path(out_dir)
+    run = load_run(root, cfg)
+    figs = Figures(out_dir, cfg.report.dpi)
     summary: dict = {}
-    md: list[str] = []
-    stages = {s: read_stage(root, s) for s in ("collect", "train-vae", "analyze", "train-world", "evaluate")}
-    vec_names = ["y", "z", "v_y", "v_z"] if task == "stretch-reach" else ["v_x", "v_y"]
+    rows = claims(run)
+    summary["claims"] = [dataclasses.asdict(c) for c in rows]
+    md = [header(run), claims_section(rows), stages_section(run), settings_section(run), dataset_section(run, summary),
+          latent_section(run, figs, summary), world_section(run, figs, summary), control_section(run, figs, summary),
+          paper_section(run, summary)]
+    if figs.missing:
+        md.append("## Not produced\n\n" + "\n".join(f"- {m}" for m in figs.missing) + "\n")
+    text = "\n".join(x for x in md if x)
+    (out_dir / "report.md").write_text(text)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True, default=str))
+    return {"figures": figs.drawn, "missing": figs.missing, "summary": summary}
 
-    def fig(name, fn, *args, **kw):
-        try:
-            p = fn(*args, path=fig_dir / f"{name}.png", dpi=dpi, **kw)
-        except Exception as e:  # a figure that cannot be drawn is reported, not fatal
-            missing.append(f"{name}: {type(e).__name__}: {e}")
-            return None
-        figures.append(Path(p).name)
-        return f"figures/{Path(p).name}"
 
-    # ---- header
-    md.append(f"# mqvae-jax run report: {task}, preset `{cfg.preset}`\n")
-    md.append(f"**{cfg.label}**\n" if cfg.label else "")
-    env = next((s["environment"] for s in stages.values() if s), None)
+# --------------------------------------------------------------------------- claims
+
+
+def _active_per_seed(run: Run) -> dict:
+    return {m: [v["active_dims"] for v in (t.get("final_val") or {}).values() if "active_dims" in v]
+            for m, t in run.trained.items()}
+
+
+def _recon_claims(run: Run, paper_note: str) -> list[CL.Claim]:
+    """Reconstruction parity: the q-VAE's validation MSE vs the best other method's, per seed."""
+    out = []
+    for key, what in (("img_mse", "image"), ("vec_mse", "vector")):
+        per = {m: [v[key] for v in (t.get("final_val") or {}).values() if key in v] for m, t in run.trained.items()}
+        others = {m: v for m, v in per.items() if m != "qvae" and v}
+        name = f"reconstruction parity ({what}): the q-VAE's error at the level of the best other method"
+        if not per.get("qvae") or not others:
+            out.append(CL.unmeasured(name, paper_note, "needs the q-VAE and another method trained"))
+            continue
+        best = min(others, key=lambda m: float(np.mean(others[m])))
+        ratio = CL.geometric_ratio(per["qvae"], others[best]) if min(len(per["qvae"]), len(others[best])) >= 2 else None
+        out.append(CL.parity_claim(name, paper_note, ratio, f"q-VAE / {METHOD_LABEL[best]} validation MSE",
+                                   f"per seed (n = {len(per['qvae'])} / {len(others[best])}), geometric means, Welch on logs"))
+    return out
+
+
+def _prediction_claim(run: Run) -> CL.Claim:
+    """Prediction parity: masked vs unmasked q-VAE world model, one-step reward error, paired."""
+    name = "prediction parity: the masked q-VAE world model predicts the reward as well as the unmasked one"
+    paper_note = "the minimal world model keeps the prediction (Figs. sim_world, exp_pred, exp_reward)"
+    a, b = run.test_eval.get("qvae_masked"), run.test_eval.get("qvae_unmasked")
+    if a is None or b is None:
+        return CL.unmeasured(name, paper_note, "needs both q-VAE world models (world.maskings)")
+    ea = (np.asarray(a["reward_pred"]) - np.asarray(a["reward_true"])) ** 2
+    eb = (np.asarray(b["reward_pred"]) - np.asarray(b["reward_true"])) ** 2
+    ratio = CL.bootstrap_ratio(list(ea), list(eb), paired=True)
+    return CL.parity_claim(name, paper_note, ratio, "reward MSE w/ / w/o mask",
+                           f"paired over {ea.size} test tuples, bootstrap (the dynamics NLL is left out: it sums over "
+                           "a different number of state dims)")
+
+
+def _iters(run: Run, combo: str) -> list[list[int]]:
+    return [r.get("iterations") or [r["mean_iterations"]] for r in run.episodes.get(combo, [])
+            if r.get("iterations") or r.get("mean_iterations") is not None]
+
+
+def _iteration_claim(run: Run, a: str, b: str, bound: float, paper_note: str) -> CL.Claim:
+    """Iterations per step of combo ``a`` over combo ``b`` above ``bound``."""
+    cfg = run.cfg
+    name = f"iterations gained by masking: {combo_label(a)} runs more than {bound:g}x the CEM iterations of {combo_label(b)}"
+    mode = (run.ev or {}).get("iterations_mode", "budget")
+    ia, ib = _iters(run, a), _iters(run, b)
+    if not ia or not ib:
+        return CL.unmeasured(name, paper_note, f"needs {combo_label(a)} and {combo_label(b)} evaluated")
+    if mode == "fixed":
+        return CL.unmeasured(name, paper_note, "evaluate.iterations_mode = fixed: the count is set, not measured")
+    flat = [n for e in ia + ib for n in e]
+    if min(flat) >= cfg.evaluate.max_iterations:
+        return CL.unmeasured(name, paper_note, f"every step ran all {cfg.evaluate.max_iterations} iterations: the "
+                             f"{cfg.evaluate.budget_s} s budget never bound on this machine", "ratio 1 (capped)")
+    note = f"episodes resampled, n = {len(ia)} / {len(ib)} episodes" + (" (counts replayed from a budgeted run)"
+                                                                         if mode == "replay" else "")
+    return CL.ratio_claim(name, paper_note, CL.bootstrap_ratio(ia, ib), bound, "above", "iterations ratio",
+                          "needs >= 2 episodes per policy", note)
+
+
+def _outcomes(run: Run, combo: str, height: float | None = None) -> tuple[int, int]:
+    rs = [r for r in run.episodes.get(combo, []) if height is None or abs(float(r["target_z"]) - height) < 1e-6]
+    return sum(bool(r["success"]) for r in rs), len(rs)
+
+
+def _stretch_control_claims(run: Run, paper) -> list[CL.Claim]:
+    q, b = "qvae_masked", "beta_vae_unmasked"
+    lq, lb = combo_label(q), combo_label(b)
+    if q not in run.episodes or b not in run.episodes:
+        return [CL.unmeasured(f"control: {lq} vs {lb}", paper["success"], "needs both policies evaluated")]
+    out = [CL.rate_claim(f"control: {lq} reaches the target in most trials", paper["success"], *_outcomes(run, q), 0.5),
+           CL.rate_difference_claim(f"control: {lq} succeeds more often than {lb}", paper["success"],
+                                    _outcomes(run, q), _outcomes(run, b), (lq, lb))]
+    top = max(run.cfg.evaluate.target_heights)
+    out.append(CL.rate_difference_claim(f"control at {top:.2f} m: {lq} succeeds more often than {lb}",
+                                        f"at 0.4 m: {paper['success']}", _outcomes(run, q, top), _outcomes(run, b, top),
+                                        (lq, lb)))
+    steps = {c: [r["steps"] for r in run.episodes[c] if r["success"]] for c in (q, b)}
+    ratio = CL.bootstrap_ratio(steps[q], steps[b]) if min(map(len, steps.values())) >= 2 else None
+    out.append(CL.ratio_claim(f"speed: {lq} reaches the target in fewer steps than {lb}", "q-VAE ≈20 % sooner",
+                              ratio, 1.0, "below", "steps ratio (successful trials)",
+                              f"needs >= 2 successful trials per policy (have {len(steps[q])} / {len(steps[b])})",
+                              f"n = {len(steps[q])} / {len(steps[b])} successful trials"))
+    return out
+
+
+def _highway_control_claims(run: Run, paper) -> list[CL.Claim]:
+    max_steps = run.cfg.evaluate.max_steps
+    steps = {c: [float(r["steps"]) for r in rs] for c, rs in run.episodes.items()}
+    out = []
+    if "qvae_masked" in steps:
+        out.append(CL.mean_claim(f"control: {combo_label('qvae_masked')} survives most of the {max_steps} steps",
+                                 paper["success"], steps["qvae_masked"], max_steps / 2, "mean steps", "episodes"))
+    if "beta_vae_masked" in steps and "beta_vae_unmasked" in steps:
+        out.append(CL.difference_claim("control: the mask makes the β-VAE policy worse (fewer steps survived)",
+                                       paper["success"], steps["beta_vae_masked"], steps["beta_vae_unmasked"],
+                                       "steps w/ − w/o mask", "episodes"))
+    return out or [CL.unmeasured("control", paper["success"], "no evaluated policy")]
+
+
+def claims(run: Run) -> list[CL.Claim]:
+    """The Claims table's rows, in the paper's order: sparsity, reconstruction, prediction,
+    iterations, control success and speed."""
+    from mqvae_jax.experiment.presets import PAPER
+
+    task, paper = run.cfg.task, PAPER[run.cfg.task]
+    labels = {m: METHOD_LABEL[m] for m in run.trained}
+    ad = paper["active_dims"]
+    rows = [CL.sparsity_claim(_active_per_seed(run), run.cfg.train.latent_dim,
+                              "; ".join(f"{METHOD_LABEL[m]} {v}" for m, v in ad.items()) + f" (of {paper['latent_dim']})",
+                              labels)]
+    rows += _recon_claims(run, "the q-VAE reconstructs at the same level as the others (Fig. sim_recon)")
+    rows.append(_prediction_claim(run))
+    if task == "stretch-reach":
+        rows.append(_iteration_claim(run, "qvae_masked", "beta_vae_unmasked", 2.0, paper["iterations"]))
+        rows += _stretch_control_claims(run, paper)
+    else:
+        rows.append(_iteration_claim(run, "qvae_masked", "qvae_unmasked", 1.0, paper["iterations"]))
+        rows += _highway_control_claims(run, paper)
+    return rows
+
+
+def claims_section(rows: Sequence[CL.Claim]) -> str:
+    body = _table(["claim", "paper", "this run", "95 % interval", "verdict", "how"],
+                  [[c.claim, c.paper, c.ours, c.interval, f"**{c.verdict}**", c.why] for c in rows])
+    return ("## Claims\n\nEach of the paper's claims, this run's number and the verdict its interval gives "
+            "(holds / does not hold / not measured at this scale; `mqvae_jax/experiment/claims.py`):\n\n" + body + "\n")
+
+
+# --------------------------------------------------------------------------- sections
+
+
+def header(run: Run) -> str:
+    cfg = run.cfg
+    md = [f"# mqvae-jax run report: {cfg.task}, preset `{cfg.preset}`\n"]
+    if cfg.label:
+        md.append(f"**{cfg.label}**\n")
+    if run.ev:
+        md.append(f"Evaluation: CEM iterations per step **{_mode_words(run.ev)}**.\n")
+    return "\n".join(md)
+
+
+def _mode_words(ev: dict) -> str:
+    mode = ev.get("iterations_mode", "budget")
+    if mode == "fixed":
+        return f"fixed at {ev.get('fixed_iterations')} (`evaluate.iterations_mode=fixed`; reproducible, not the paper's)"
+    if mode == "replay":
+        return (f"replayed from the run `{ev.get('replay_from')}` (`evaluate.iterations_mode=replay`: that run's "
+                "budgeted counts, step by step, so its episodes are reproduced without its clock)")
+    return (f"as many as fit the {ev['budget_s']} s budget (`evaluate.iterations_mode=budget`, the paper's; the count "
+            "depends on the machine and its load, `evaluate.iterations_mode=fixed` or `replay` makes it reproducible)")
+
+
+def stages_section(run: Run) -> str:
+    md = []
+    env = next((s["environment"] for s in run.stages.values() if s), None)
     if env:
         md.append(f"Machine: {env['node']} ({env['machine']}, {env['cpus']} CPUs), JAX {env['jax']} backend "
                   f"`{env['backend']}` ({', '.join(env['devices'])}), Python {env['python']}.\n")
-    cmd = next((s.get("command") for s in stages.values() if s and s.get("command")), None)
+    cmd = next((s.get("command") for s in run.stages.values() if s and s.get("command")), None)
     if cmd:
         md.append(f"Command: `{cmd}`\n")
     md.append(f"Generated {time.strftime('%Y-%m-%d %H:%M:%S %Z')}.\n")
-    rows = []
-    for s, rec in stages.items():
-        rows.append([s, "done" if rec else "not run", _fmt(rec["wall_s"], 4) + " s" if rec else "–",
-                     rec["config_hash"] if rec else "–"])
+    rows = [[s, "done" if rec else "not run", _fmt(rec["wall_s"], 4) + " s" if rec else "–",
+             rec["config_hash"] if rec else "–"] for s, rec in run.stages.items()]
     md.append("## Stages\n\n" + _table(["stage", "status", "wall time", "config hash"], rows) + "\n")
+    return "\n".join(md)
 
-    diffs = [d for d in diff_from(cfg, make_config(task, "paper")) if d[0] not in ("preset", "label")]
-    if diffs:
-        md.append("## Settings that differ from the paper preset\n\n"
-                  "This run is **not** at the paper's scale or settings in these values:\n\n"
-                  + _table(["key", "this run", "paper preset"], [[k, json.dumps(a), json.dumps(b)] for k, a, b in diffs])
-                  + "\n")
+
+def unused_keys(cfg) -> set[str]:
+    """Config keys this run's task and settings never read (left out of the settings table)."""
+    from mqvae_jax.experiment.config import METHODS
+
+    out = {f"methods.{m}" for m in METHODS if m not in cfg.train.methods}
+    if cfg.task == "stretch-reach":
+        out |= {"evaluate.episodes"}
     else:
-        md.append("All settings are the paper preset's (docs/pipeline.md lists where the paper is silent and "
-                  "what the preset chose).\n")
+        out |= {"evaluate.target_heights", "evaluate.trials", "collect.explore_prob"}
+    e = cfg.evaluate
+    if e.iterations_mode != "fixed":
+        out.add("evaluate.fixed_iterations")
+    if e.iterations_mode != "replay":
+        out.add("evaluate.replay_from")
+    if e.iterations_mode != "budget":
+        out.add("evaluate.budget_s")
+    return out
 
-    # ---- dataset
-    if stages["collect"]:
-        sizes = stages["collect"]["summary"].get("sizes") or {}
-        md.append("## Dataset\n\n" + _table(["split", "tuples"], [[k, v] for k, v in sizes.items()]) + "\n")
-        summary["dataset"] = sizes
-        if cfg.task == "stretch-reach":
-            p_explore = cfg.collect.explore_prob
-            md.append("Collector: the paper's feedback controller + N(0, 0.025²) action noise"
-                      + (f", and in {p_explore:.0%} of the steps a uniform random action instead (`collect.explore_prob`, "
-                         "ours: without it the world model never sees the actions CEM tries; docs/stretch_reach.md)."
-                         if p_explore > 0 else " (the paper's collector, `collect.explore_prob = 0`).") + "\n")
 
-    # ---- VAEs: learning curves, reconstructions, sparsity, latent std
+def settings_section(run: Run) -> str:
+    from mqvae_jax.experiment.config import diff_from
+    from mqvae_jax.experiment.presets import make_config
+
+    cfg = run.cfg
+    skip = unused_keys(cfg)
+    diffs = [d for d in diff_from(cfg, make_config(cfg.task, "paper")) if d[0] not in ("preset", "label")
+             and not any(d[0] == k or d[0].startswith(k + ".") for k in skip)]
+    if not diffs:
+        return ("All settings are the paper preset's (docs/pipeline.md lists where the paper is silent and "
+                "what the preset chose).\n")
+    return ("## Settings that differ from the paper preset\n\n"
+            "This run is **not** at the paper's scale or settings in these values (keys the task does not "
+            "read are left out):\n\n"
+            + _table(["key", "this run", "paper preset"], [[k, json.dumps(a), json.dumps(b)] for k, a, b in diffs])
+            + "\n")
+
+
+def dataset_section(run: Run, summary: dict) -> str:
+    rec = run.stages["collect"]
+    if not rec:
+        return ""
+    sizes = rec["summary"].get("sizes") or {}
+    summary["dataset"] = sizes
+    md = ["## Dataset\n\n" + _table(["split", "tuples"], [[k, v] for k, v in sizes.items()]) + "\n"]
+    if run.cfg.task == "stretch-reach":
+        p = run.cfg.collect.explore_prob
+        md.append("Collector: the paper's feedback controller + N(0, 0.025²) action noise"
+                  + (f", and in {p:.0%} of the steps a uniform random action instead (`collect.explore_prob`, "
+                     "ours: without it the world model never sees the actions CEM tries; docs/stretch_reach.md)."
+                     if p > 0 else " (the paper's collector, `collect.explore_prob = 0`).") + "\n")
+    return "\n".join(md)
+
+
+def latent_section(run: Run, fig: Figures, summary: dict) -> str:
+    cfg, md = run.cfg, []
     methods = list(cfg.train.methods)
-    analyses = {m: _read(root / "analyze" / m / "analysis.json") for m in methods}
-    analyses = {m: a for m, a in analyses.items() if a}
-    if stages["train-vae"]:
+    if run.stages["train-vae"]:
         md.append("## Latent space\n")
-        run_dirs = {m: root / "train-vae" / m for m in methods if (root / "train-vae" / m / "metrics.jsonl").exists()}
-        p = fig("learn", plot_learning, run_dirs)
-        if p:
+        run_dirs = {m: run.root / "train-vae" / m for m in methods
+                    if (run.root / "train-vae" / m / "metrics.jsonl").exists()}
+        if (p := fig("learn", plot_learning, run_dirs)):
             md.append(f"Fig. sim_learn — validation reconstruction error during training (median and 25–75 % band "
                       f"over {cfg.train.num_seeds} seeds):\n\n![learning curves]({p})\n")
-        tr = {m: _read(root / "train-vae" / m / "summary.json") for m in methods}
-        rows = []
-        for m in methods:
-            t = tr.get(m) or {}
-            a = analyses.get(m) or {}
-            rows.append([METHOD_LABEL[m], len(t.get("seeds", [])), len(t.get("diverged", [])), str(t.get("median_seed")),
-                         a.get("recon_mse_img"), a.get("recon_mse_vec")])
+        rows = [[METHOD_LABEL[m], len(t.get("seeds", [])), len(t.get("diverged", [])), str(t.get("median_seed")),
+                 (run.analyses.get(m) or {}).get("recon_mse_img"), (run.analyses.get(m) or {}).get("recon_mse_vec")]
+                for m in methods for t in [run.trained.get(m) or {}]]
         md.append(_table(["method", "seeds", "diverged", "median seed", "test MSE image", "test MSE vector"], rows) + "\n")
-    if analyses:
-        recon = {}
-        for m in analyses:
-            with np.load(root / "analyze" / m / "recon.npz") as f:
-                recon[m] = {k: f[k] for k in f.files}
-        first = next(iter(recon.values()))
-        p = fig("recon_img", plot_recon_images, first["img"], {m: r["recon_img"] for m, r in recon.items()})
-        q = fig("recon_vec", plot_recon_vectors, first["vec"], {m: r["recon_vec"] for m, r in recon.items()},
-                names=vec_names)
+    if run.analyses:
+        md.append(_recon_figures(run, fig))
+        md.append(_sparsity_figures(run, fig, summary))
+    return "\n".join(md)
+
+
+def _recon_figures(run: Run, fig: Figures) -> str:
+    recon = {}
+    for m in run.analyses:
+        with np.load(run.root / "analyze" / m / "recon.npz") as f:
+            recon[m] = {k: f[k] for k in f.files}
+    first = next(iter(recon.values()))
+    md = []
+    p = fig("recon_img", plot_recon_images, first["img"], {m: r["recon_img"] for m, r in recon.items()})
+    q = fig("recon_vec", plot_recon_vectors, first["vec"], {m: r["recon_vec"] for m, r in recon.items()},
+            names=VEC_NAMES[run.cfg.task])
+    if p:
+        md.append(f"Fig. sim_recon — {first['img'].shape[0]} test observations and their reconstructions "
+                  f"(at z = E[z|x]):\n\n![reconstructed images]({p})\n")
+    if q:
+        md.append(f"![reconstructed vectors]({q})\n")
+    return "\n".join(md)
+
+
+def _sparsity_figures(run: Run, fig: Figures, summary: dict) -> str:
+    cfg, paper = run.cfg, _paper(run)
+    split, thr = cfg.analyze.split, cfg.analyze.threshold
+    per_seed = {m: [v["hoyer"] for v in ((run.trained.get(m) or {}).get("final_val") or {}).values() if "hoyer" in v]
+                for m in run.analyses}
+    md = []
+    if (p := fig("sparse", plot_sparsity, per_seed, {m: a["hoyer"][split] for m, a in run.analyses.items()})):
+        md.append(f"Fig. sim_sparse — Hoyer sparsity (dots: every seed on the validation split; diamond: the median "
+                  f"model on the {split} split):\n\n![sparsity]({p})\n")
+    label = "sim_latent" if cfg.task == "highway" else "exp_latent"
+    if (p := fig("latent", plot_latent_std, {m: a["std"] for m, a in run.analyses.items()}, thr)):
+        md.append(f"Fig. {label} — sorted per-dimension std of the encoder means ({split} split), one y-scale for "
+                  f"every method, threshold {thr} dashed; the last panel overlays them on a log scale:\n\n"
+                  f"![latent std]({p})\n")
+    rows = [[METHOD_LABEL[m], a["latent_dim"], a["n_active"], a["hoyer"][split],
+             f"{paper['active_dims'].get(m, '–')} of {paper['latent_dim']}"] for m, a in run.analyses.items()]
+    md.append(_table(["method", "latent dim", f"active dims (std > {thr})", "Hoyer", "paper: active dims"], rows) + "\n")
+    summary["active_dims"] = {m: a["n_active"] for m, a in run.analyses.items()}
+    summary["hoyer"] = {m: a["hoyer"][split] for m, a in run.analyses.items()}
+    return "\n".join(md)
+
+
+def _paper(run: Run) -> dict:
+    from mqvae_jax.experiment.presets import PAPER
+
+    return PAPER[run.cfg.task]
+
+
+def world_section(run: Run, fig: Figures, summary: dict) -> str:
+    if not run.worlds:
+        return ""
+    cfg, paper = run.cfg, _paper(run)
+    md = ["## World models\n"]
+    rows = [[combo_label(n), s["state_dim"], s["io"]["dynamics"]["io"], s["io"]["reward"]["io"],
+             s["params"]["dynamics"], s["params"]["reward"], s["params"]["total"]] for n, s in run.worlds.items()]
+    md.append("Table size — world-model size (inputs+outputs summed over all layers, and parameters):\n\n"
+              + _table(["model", "state dim", "dyn I/O", "rew I/O", "dyn params", "rew params", "total params"], rows)
+              + "\n")
+    skipped = {n: v["skipped"] for n, v in ((run.stages["train-world"] or {}).get("summary") or {}).items()
+               if isinstance(v, dict) and "skipped" in v}
+    if skipped:
+        md.append("Not trained: " + "; ".join(f"{combo_label(n)} ({why})" for n, why in skipped.items()) + ".\n")
+    if cfg.task == "highway":
+        sz = paper["size"]
+        md.append(f"Paper (highway, q-VAE, 50 → 8 dims): dynamics {sz['dynamics'][0]:,} → {sz['dynamics'][1]:,} "
+                  f"params, reward {sz['reward'][0]:,} → {sz['reward'][1]:,}, total {sz['total'][0]:,} → "
+                  f"{sz['total'][1]:,}.\n")
+    summary["world_params"] = {n: s["params"] for n, s in run.worlds.items()}
+    te = run.test_eval
+    if (p := fig("world_nll", plot_world_nll, {n: {"dyn": d["nll_dyn"], "rew": d["nll_rew"]} for n, d in te.items()})):
+        md.append(f"Fig. sim_world — test-split negative log-likelihood:\n\n![world-model NLL]({p})\n")
+    rows = [[combo_label(n), s["test_nll_dyn_mean"], s["test_nll_dyn_max"], s["test_nll_rew_mean"],
+             s["test_nll_rew_max"]] for n, s in run.worlds.items()]
+    md.append(_table(["model", "dyn NLL mean", "dyn NLL max", "rew NLL mean", "rew NLL max"], rows) + "\n")
+    preds = {n: d for n, d in te.items() if "pred_img" in d}
+    if preds:
+        p = fig("pred_img", plot_predictions_images, preds)
+        q = fig("pred_vec", plot_predictions_vectors, preds, names_vec=VEC_NAMES[cfg.task])
         if p:
-            md.append(f"Fig. sim_recon — {first['img'].shape[0]} test observations and their reconstructions "
-                      f"(at z = E[z|x]):\n\n![reconstructed images]({p})\n")
+            md.append(f"Fig. exp_pred — open-loop predictions H = {cfg.world.horizon} steps ahead from a test "
+                      f"window under the recorded actions, decoded by the VAE:\n\n![predicted images]({p})\n")
         if q:
-            md.append(f"![reconstructed vectors]({q})\n")
+            md.append(f"![predicted vectors]({q})\n")
+    else:
+        fig.missing.append("pred_img / pred_vec: no test window of H consecutive steps")
+    if (p := fig("reward", plot_reward_pred, {n: (d["reward_true"], d["reward_pred"]) for n, d in te.items()})):
+        md.append(f"Fig. exp_reward — one-step reward prediction on the test split:\n\n![reward prediction]({p})\n")
+    return "\n".join(md)
 
-        per_seed = {}
-        for m in analyses:
-            t = _read(root / "train-vae" / m / "summary.json") or {}
-            per_seed[m] = [v["hoyer"] for v in (t.get("final_val") or {}).values() if "hoyer" in v]
-        split = cfg.analyze.split
-        p = fig("sparse", plot_sparsity, per_seed, {m: a["hoyer"][split] for m, a in analyses.items()})
-        if p:
-            md.append(f"Fig. sim_sparse — Hoyer sparsity (boxes: every seed on the validation split; dot: the median "
-                      f"model on the {split} split):\n\n![sparsity]({p})\n")
-        p = fig("latent", plot_latent_std, {m: a["std"] for m, a in analyses.items()}, cfg.analyze.threshold)
-        label = "sim_latent" if task == "highway" else "exp_latent"
-        if p:
-            md.append(f"Fig. {label} — sorted per-dimension std of the encoder means ({split} split), threshold "
-                      f"{cfg.analyze.threshold}:\n\n![latent std]({p})\n")
-        rows = [[METHOD_LABEL[m], a["latent_dim"], a["n_active"], a["hoyer"][split],
-                 f"{paper['active_dims'].get(m, '–')} of {paper['latent_dim']}"] for m, a in analyses.items()]
-        md.append(_table(["method", "latent dim", f"active dims (std > {cfg.analyze.threshold})", "Hoyer",
-                          "paper: active dims"], rows) + "\n")
-        summary["active_dims"] = {m: a["n_active"] for m, a in analyses.items()}
-        summary["hoyer"] = {m: a["hoyer"][split] for m, a in analyses.items()}
 
-    # ---- world models
-    worlds = {}
-    for m in methods:
-        for k in cfg.world.maskings:
-            s = _read(root / "train-world" / world_name(m, k) / "summary.json")
-            if s:
-                worlds[world_name(m, k)] = s
-    if worlds:
-        md.append("## World models\n")
-        rows = []
-        for n, s in worlds.items():
-            rows.append([combo_label(n), s["state_dim"], s["io"]["dynamics"]["io"], s["io"]["reward"]["io"],
-                         s["params"]["dynamics"], s["params"]["reward"], s["params"]["total"]])
-        md.append("Table size — world-model size (inputs+outputs summed over all layers, and parameters):\n\n"
-                  + _table(["model", "state dim", "dyn I/O", "rew I/O", "dyn params", "rew params", "total params"], rows)
-                  + "\n")
-        skipped = {n: v["skipped"] for n, v in ((stages["train-world"] or {}).get("summary") or {}).items()
-                   if isinstance(v, dict) and "skipped" in v}
-        if skipped:
-            md.append("Not trained: " + "; ".join(f"{combo_label(n)} ({why})" for n, why in skipped.items()) + ".\n")
-        if task == "highway":
-            sz = paper["size"]
-            md.append(f"Paper (highway, q-VAE, 50 → 8 dims): dynamics {sz['dynamics'][0]:,} → {sz['dynamics'][1]:,} "
-                      f"params, reward {sz['reward'][0]:,} → {sz['reward'][1]:,}, total {sz['total'][0]:,} → "
-                      f"{sz['total'][1]:,}.\n")
-        summary["world_params"] = {n: s["params"] for n, s in worlds.items()}
-        nll, preds, rews = {}, {}, {}
-        for n in worlds:
-            with np.load(root / "train-world" / n / "test_eval.npz") as f:
-                d = {k: f[k] for k in f.files}
-            nll[n] = {"dyn": d["nll_dyn"], "rew": d["nll_rew"]}
-            rews[n] = (d["reward_true"], d["reward_pred"])
-            if "pred_img" in d:
-                preds[n] = d
-        p = fig("world_nll", plot_world_nll, nll)
-        if p:
-            md.append(f"Fig. sim_world — test-split negative log-likelihood:\n\n![world-model NLL]({p})\n")
-        rows = [[combo_label(n), s["test_nll_dyn_mean"], s["test_nll_dyn_max"], s["test_nll_rew_mean"],
-                 s["test_nll_rew_max"]] for n, s in worlds.items()]
-        md.append(_table(["model", "dyn NLL mean", "dyn NLL max", "rew NLL mean", "rew NLL max"], rows) + "\n")
-        if preds:
-            p = fig("pred_img", plot_predictions_images, preds)
-            q = fig("pred_vec", plot_predictions_vectors, preds, names_vec=vec_names)
-            if p:
-                md.append(f"Fig. exp_pred — open-loop predictions H = {cfg.world.horizon} steps ahead from a test "
-                          f"window under the recorded actions, decoded by the VAE:\n\n![predicted images]({p})\n")
-            if q:
-                md.append(f"![predicted vectors]({q})\n")
-        else:
-            missing.append("pred_img / pred_vec: no test window of H consecutive steps")
-        p = fig("reward", plot_reward_pred, rews)
-        if p:
-            md.append(f"Fig. exp_reward — one-step reward prediction on the test split:\n\n![reward prediction]({p})\n")
+def _per_seed(s: dict, key: str) -> str:  # "a / b / c" over world-model seeds
+    vals = [p.get(key) for p in s.get("per_world_seed") or []]
+    return " / ".join(_fmt(v) for v in vals) if len(vals) > 1 else "–"
 
-    # ---- control
-    ev = _read(root / "evaluate" / "summary.json")
-    if ev:
-        md.append("## Control\n")
-        md.append(f"Real-time CEM: K = {cfg.evaluate.num_candidates:,}, H = {cfg.evaluate.horizon}, at most "
-                  f"{cfg.evaluate.max_iterations} iterations, budget {ev['budget_s']} s per step "
-                  f"(paper {paper['budget_s']} s). Planning mode: **{ev['mode']}**"
-                  + (" — planning on the host CPU even if an accelerator is present, as in the paper."
-                     if cfg.evaluate.cpu_constrained else
-                     " — planning on this machine's CPU, as in the paper." if ev.get("backend") == "cpu" else
-                     " — an accelerator may finish every iteration within the budget, unlike the paper's CPU; "
-                     "`--set evaluate.cpu_constrained=true` plans on the host CPU.") + "\n")
-        episodes = {}
-        for n, s in ev["combos"].items():
-            rec = _read(root / "evaluate" / n / "episodes.json")
-            if rec:
-                episodes[n] = rec["records"]
-        if task == "stretch-reach":
-            p = fig("result", plot_result, episodes, list(cfg.evaluate.target_heights))
-            if p:
-                md.append(f"Fig. exp_result — {cfg.evaluate.trials} trial(s) per target height (paper: 5); steps until "
-                          f"success or the {cfg.evaluate.max_steps}-step limit, mean reward, mean CEM iterations:\n\n"
-                          f"![control results]({p})\n")
-            rows = []
-            for n, s in ev["combos"].items():
-                for h, hs in (s.get("per_height") or {}).items():
-                    rows.append([combo_label(n), h, hs["episodes"], hs.get("success_rate"), hs.get("mean_steps"),
-                                 hs.get("mean_reward"), hs.get("mean_iterations")])
-            md.append(_table(["policy", "target [m]", "trials", "success rate", "mean steps", "mean reward",
-                              "mean iterations"], rows) + "\n")
-        else:
-            p = fig("ctrl", plot_ctrl, episodes, max_steps=cfg.evaluate.max_steps)
-            if p:
-                md.append(f"Fig. sim_ctrl — {cfg.evaluate.episodes} episode(s) per policy (paper: 300), at most "
-                          f"{cfg.evaluate.max_steps} steps:\n\n![control]({p})\n")
-        its = [s.get("mean_iterations") for s in ev["combos"].values() if s.get("mean_iterations") is not None]
-        if its and min(its) >= 0.95 * cfg.evaluate.max_iterations:
-            md.append(f"Every policy ran (nearly) all {cfg.evaluate.max_iterations} CEM iterations within the "
-                      f"{ev['budget_s']} s budget on this machine, so the budget did not bind and the iteration "
-                      f"counts cannot show what masking saves. The paper's controller was slower; a smaller "
-                      f"`--set evaluate.budget_s=...` emulates a slower one.\n")
-        def per_seed(s, key):  # "a / b / c" over world-model seeds
-            vals = [p.get(key) for p in s.get("per_world_seed") or []]
-            return " / ".join(_fmt(v) for v in vals) if len(vals) > 1 else "–"
 
-        rows = [[combo_label(n), s.get("world_seeds", 1), s.get("episodes"), s.get("success_rate"),
-                 per_seed(s, "success_rate"), s.get("mean_steps"), s.get("mean_total_reward"), s.get("mean_iterations")]
-                for n, s in ev["combos"].items() if "episodes" in s]
-        md.append(_table(["policy", "world-model seeds", "episodes", "success rate", "success rate per world-model seed",
-                          "mean steps", "mean total reward", "mean CEM iterations"], rows) + "\n")
-        if any((s.get("world_seeds") or 1) > 1 for s in ev["combos"].values()):
-            md.append("Every policy ran with each of its world-model seeds (`world.num_seeds`) on the same "
-                      "targets; the success rate pools their episodes, the column beside it shows each seed's. "
-                      "A difference between policies smaller than the spread between one policy's world-model "
-                      "seeds does not rank them.\n")
-        summary["control"] = {n: {**{k: s.get(k) for k in ("success_rate", "mean_steps", "mean_iterations",
-                                                             "mean_total_reward", "world_seeds")},
-                                  "success_rate_per_world_seed": [p.get("success_rate")
-                                                                  for p in s.get("per_world_seed") or []]}
-                              for n, s in ev["combos"].items()}
-        summary["control_mode"] = ev["mode"]
+def _rate_ci(s: dict) -> str:
+    k, n = s.get("successes"), s.get("episodes")
+    if k is None or not n:
+        return "–"
+    lo, hi = CL.wilson(int(k), int(n))
+    return f"{k}/{n} [{lo:.2f}, {hi:.2f}]"
 
-    # ---- side by side with the paper
-    md.append("## This run beside the paper\n")
+
+def control_section(run: Run, fig: Figures, summary: dict) -> str:
+    ev, cfg = run.ev, run.cfg
+    if not ev:
+        return ""
+    e, paper = cfg.evaluate, _paper(run)
+    md = ["## Control\n",
+          f"Real-time CEM: K = {e.num_candidates:,}, H = {e.horizon}, at most {e.max_iterations} iterations, "
+          f"budget {ev['budget_s']} s per step (paper {paper['budget_s']} s). Planning mode: **{ev['mode']}**"
+          + (" — planning on the host CPU even if an accelerator is present, as in the paper." if e.cpu_constrained
+             else " — planning on this machine's CPU, as in the paper." if ev.get("backend") == "cpu" else
+             " — an accelerator may finish every iteration within the budget, unlike the paper's CPU; "
+             "`--set evaluate.cpu_constrained=true` plans on the host CPU.")
+          + f" Iterations per step: {_mode_words(ev)}.\n"]
+    if cfg.task == "stretch-reach":
+        md.append(_stretch_control(run, fig))
+    elif (p := fig("ctrl", plot_ctrl, run.episodes, max_steps=e.max_steps, max_iterations=e.max_iterations)):
+        md.append(f"Fig. sim_ctrl — {e.episodes} episode(s) per policy (paper: 300), at most {e.max_steps} steps:"
+                  f"\n\n![control]({p})\n")
+    md.append(_iteration_table(run))
+    rows = [[combo_label(n), s.get("world_seeds", 1), s.get("episodes"), _rate_ci(s), _per_seed(s, "success_rate"),
+             s.get("mean_steps"), s.get("mean_total_reward"), s.get("mean_iterations")]
+            for n, s in ev["combos"].items() if "episodes" in s]
+    md.append(_table(["policy", "world-model seeds", "episodes", "successes [Wilson 95 %]",
+                      "success rate per world-model seed", "mean steps", "mean total reward", "mean CEM iterations"],
+                     rows) + "\n")
+    if any((s.get("world_seeds") or 1) > 1 for s in ev["combos"].values()):
+        md.append("Every policy ran with each of its world-model seeds (`world.num_seeds`) on the same "
+                  "targets; the success rate pools their episodes, the column beside it shows each seed's. "
+                  "A difference between policies smaller than the spread between one policy's world-model "
+                  "seeds does not rank them.\n")
+    summary["control"] = {n: {**{k: s.get(k) for k in ("success_rate", "successes", "episodes", "mean_steps",
+                                                         "mean_iterations", "mean_total_reward", "world_seeds",
+                                                         "iterations_per_step")},
+                              "success_rate_per_world_seed": [p.get("success_rate") for p in s.get("per_world_seed") or []]}
+                          for n, s in ev["combos"].items()}
+    summary["control_mode"] = ev["mode"]
+    summary["iterations_mode"] = ev.get("iterations_mode", "budget")
+    return "\n".join(md)
+
+
+def _distances(rs: Sequence[dict]) -> str:
+    d = [r["final_distance"] for r in rs if r.get("final_distance") is not None]
+    if not d:
+        return "–"
+    if len(d) <= 12:
+        return ", ".join(f"{v:.3f}" for v in d)
+    return f"median {np.median(d):.3f} ({min(d):.3f}–{max(d):.3f}, {len(d)} trials in episodes.json)"
+
+
+def _stretch_control(run: Run, fig: Figures) -> str:
+    e, md = run.cfg.evaluate, []
+    if (p := fig("result", plot_result, run.episodes, list(e.target_heights), max_steps=e.max_steps,
+                 max_iterations=e.max_iterations, success_distance=SUCCESS_DISTANCE_M)):
+        md.append(f"Fig. exp_result — {e.trials} trial(s) per target height and world-model seed (paper: 5); success "
+                  f"rate, final distance, steps until success or the {e.max_steps}-step limit, mean reward and CEM "
+                  f"iterations of every trial:\n\n![control results]({p})\n")
+    rows = []
+    for n, rs in run.episodes.items():
+        for h in e.target_heights:
+            hs = [r for r in rs if abs(float(r["target_z"]) - h) < 1e-6]
+            k = sum(bool(r["success"]) for r in hs)
+            lo, hi = CL.wilson(k, len(hs)) if hs else (None, None)
+            rows.append([combo_label(n), f"{h:.2f}", f"{k}/{len(hs)}" + (f" [{lo:.2f}, {hi:.2f}]" if hs else ""),
+                         _distances(hs), float(np.mean([r["steps"] for r in hs])) if hs else None,
+                         float(np.mean([r["mean_reward"] for r in hs])) if hs else None])
+    md.append("Per target height (success: Wilson 95 % interval; final tip-target distance of each trial, "
+              f"success needs about {SUCCESS_DISTANCE_M} m at rest):\n\n"
+              + _table(["policy", "target [m]", "successes", "final distance per trial [m]", "mean steps",
+                        "mean reward"], rows) + "\n")
+    return "\n".join(md)
+
+
+def _iteration_table(run: Run) -> str:
+    rows = []
+    for n, s in run.ev["combos"].items():
+        it = s.get("iterations_per_step")
+        if it:
+            hist = ", ".join(f"{k}: {v}" for k, v in sorted(it["histogram"].items(), key=lambda kv: int(kv[0])))
+            rows.append([combo_label(n), it["steps"], it["min"], it["median"], it["max"], hist])
+    if not rows:
+        return ""
+    return ("CEM iterations per control step (distribution over every step; histogram `iterations: steps`):\n\n"
+            + _table(["policy", "steps", "min", "median", "max", "histogram"], rows) + "\n")
+
+
+def paper_section(run: Run, summary: dict) -> str:
+    cfg, paper, ev = run.cfg, _paper(run), run.ev
     rows = []
     ad = summary.get("active_dims", {})
     zdim = cfg.train.latent_dim
-    rows.append([f"active dims, q-VAE (this run of {zdim}, paper of {paper['latent_dim']})", _fmt(ad.get("qvae")),
-                 str(paper["active_dims"]["qvae"])])
-    rows.append([f"active dims, β-VAE (this run of {zdim}, paper of {paper['latent_dim']})", _fmt(ad.get("beta_vae")),
-                 str(paper["active_dims"]["beta_vae"])])
-    if task == "highway":
+    for m, label in (("qvae", "q-VAE"), ("beta_vae", "β-VAE")):
+        rows.append([f"active dims, {label} (this run of {zdim}, paper of {paper['latent_dim']})", _fmt(ad.get(m)),
+                     str(paper["active_dims"][m])])
+    if cfg.task == "highway":
         wp = summary.get("world_params", {})
         for k in ("dynamics", "reward", "total"):
             ours = (wp.get("qvae_unmasked", {}).get(k), wp.get("qvae_masked", {}).get(k))
             rows.append([f"q-VAE world model {k} params, w/o → w/ mask", f"{_fmt(ours[0])} → {_fmt(ours[1])}",
                          f"{paper['size'][k][0]:,} → {paper['size'][k][1]:,}"])
     ctrl = summary.get("control", {})
-    it = "; ".join(f"{combo_label(n)} {_fmt(c.get('mean_iterations'))}" for n, c in ctrl.items()) or "–"
-    rows.append(["mean CEM iterations per step", it, paper["iterations"]])
-    sr = "; ".join(f"{combo_label(n)} {_fmt(c.get('success_rate'))}" for n, c in ctrl.items()) or "–"
-    rows.append(["success rate" if task == "stretch-reach" else "survived all steps (rate)", sr, paper["success"]])
-    if task == "stretch-reach" and ev:
+    rows.append(["mean CEM iterations per step",
+                 "; ".join(f"{combo_label(n)} {_fmt(c.get('mean_iterations'))}" for n, c in ctrl.items()) or "–",
+                 paper["iterations"]])
+    rows.append(["success rate" if cfg.task == "stretch-reach" else "survived all steps (rate)",
+                 "; ".join(f"{combo_label(n)} {_fmt(c.get('success_rate'))}" for n, c in ctrl.items()) or "–",
+                 paper["success"]])
+    if cfg.task == "stretch-reach" and ev:
         rows.append(["mean steps of successful trials", "; ".join(
             f"{combo_label(n)} {_fmt(s.get('mean_steps_success'))}" for n, s in ev["combos"].items() if "episodes" in s),
             "q-VAE ≈20% fewer than β-VAE"])
-        rows.append(["success at 0.4 m", "; ".join(
-            f"{combo_label(n)} {_fmt(((s.get('per_height') or {}).get('0.40') or {}).get('success_rate'))}"
-            for n, s in ev["combos"].items() if "episodes" in s), "β-VAE 0/5, q-VAE most of 5"])
-    md.append(_table(["quantity", "this run", "paper"], rows) + "\n")
-
-    if missing:
-        md.append("## Not produced\n\n" + "\n".join(f"- {m}" for m in missing) + "\n")
-    text = "\n".join(x for x in md if x)
-    (out_dir / "report.md").write_text(text)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True, default=str))
-    return {"figures": figures, "missing": missing, "summary": summary}
+    return "## This run beside the paper\n\n" + _table(["quantity", "this run", "paper"], rows) + "\n"

@@ -227,6 +227,7 @@ def stage_train_world(ctx: StageContext) -> dict:
     from mqvae_jax import vae as train_mod
     from mqvae_jax import world as wmod
     from mqvae_jax.core.data import load_dataset
+    from mqvae_jax.core.events import write_curves
 
     cfg, w = ctx.cfg, ctx.cfg.world
     splits, _ = load_dataset(dataset_dir(ctx.root))
@@ -259,6 +260,8 @@ def stage_train_world(ctx: StageContext) -> dict:
             sdir.mkdir(parents=True, exist_ok=True)
             wmod.save_world_model(sdir / "world_model.npz", wm_i)
             write_json(sdir / "history.json", hist)
+            write_curves(sdir / "tensorboard", {f"{part}/nll_{net}": hist[f"{part}_{net}"]
+                                                for part in ("train", "val") for net in ("dyn", "rew")})
             nll_i = {key: np.asarray(v) for key, v in wmod.nll(wm_i, data["test"]).items()}
             seeds.append({"seed_index": si, "seed": wcfg_i.seed, "dir": str(sdir.relative_to(folder)),
                           "test_nll_dyn_mean": float(np.mean(nll_i["dyn"])),
@@ -345,6 +348,78 @@ def make_policy(cfg: RunConfig, root, method: str, masking: str, world_seed: int
                            cpu_constrained=cfg.evaluate.cpu_constrained)
 
 
+class StepIterations:
+    """A policy whose CEM runs a given number of iterations at each step, not the budget's:
+    ``counts[episode][step]`` for the ``episode``-th :meth:`reset` since construction (the
+    order the task's ``evaluate`` runs its episodes in). ``counts`` is a callable
+    ``(episode, step) -> int``."""
+
+    def __init__(self, policy, counts: Callable[[int, int], int]):
+        self.policy, self.counts = policy, counts
+        self.episode, self.step = -1, 0
+
+    def reset(self):
+        self.policy.reset()
+        self.episode, self.step = self.episode + 1, 0
+
+    def __call__(self, img, vec):
+        n = self.counts(self.episode, self.step)
+        self.step += 1
+        return self.policy(img, vec, iterations=n)
+
+
+def _episode_key(r: Mapping) -> tuple:
+    """What identifies one evaluation episode across runs: world seed and target + trial
+    (stretch-reach) or scene seed (highway)."""
+    if "target_z" in r:
+        return (int(r.get("world_seed", 0)), round(float(r["target_z"]), 6), int(r["trial"]))
+    return (int(r.get("world_seed", 0)), int(r["seed"]))
+
+
+def replay_counts(replay_from, name: str, world_seed: int) -> list[list[int]]:
+    """Per episode, the per-step CEM iteration counts that run ``replay_from`` recorded for
+    combo ``name`` and world-model seed ``world_seed``, in episode order."""
+    path = Path(replay_from) / "evaluate" / name / "episodes.json"
+    if not path.is_file():
+        raise StageError(f"evaluate.replay_from: {path} does not exist (combo {name} was not evaluated there)")
+    recs = [r for r in read_json(path)["records"] if int(r.get("world_seed", 0)) == world_seed]
+    if any(not r.get("iterations") for r in recs):
+        raise StageError(f"evaluate.replay_from: {path} holds episodes without per-step iterations "
+                         "(recorded before they were kept); rerun its evaluate stage")
+    return [[int(n) for n in r["iterations"]] for r in recs]
+
+
+def _iteration_policy(cfg: RunConfig, policy, name: str, world_seed: int):
+    """``policy`` as ``evaluate.iterations_mode`` asks: budgeted, fixed or replayed counts;
+    the replayed episodes (or None) come back too, for checking what was replayed."""
+    e = cfg.evaluate
+    if e.iterations_mode == "fixed":
+        return StepIterations(policy, lambda ep, t: e.fixed_iterations), None
+    if e.iterations_mode == "replay":
+        counts = replay_counts(e.replay_from, name, world_seed)
+
+        def at(ep, t):
+            if ep >= len(counts) or t >= len(counts[ep]):
+                raise StageError(f"evaluate.replay_from: {name} world seed {world_seed} episode {ep} step {t} "
+                                 f"was not recorded there; the replayed run differs from this one (its world model, "
+                                 f"seed, targets or platform)")
+            return counts[ep][t]
+
+        return StepIterations(policy, at), counts
+    return policy, None
+
+
+def iteration_stats(records: Sequence[Mapping]) -> dict | None:
+    """Distribution of the CEM iterations per control step over ``records``: min, median, max
+    and ``{count: steps}``; None when no record holds per-step iterations."""
+    its = [int(n) for r in records for n in (r.get("iterations") or [])]
+    if not its:
+        return None
+    vals, cnt = np.unique(its, return_counts=True)
+    return {"steps": len(its), "min": int(vals[0]), "median": float(np.median(its)), "max": int(vals[-1]),
+            "histogram": {str(int(v)): int(c) for v, c in zip(vals, cnt)}}
+
+
 def normalize_record(r: Mapping) -> dict:
     """One episode record in the pipeline's vocabulary, whatever the task module called it:
     ``steps``, ``total_reward``, ``mean_reward``, ``mean_iterations``, ``success`` (reached
@@ -379,9 +454,13 @@ def episode_summary(records: Sequence[Mapping]) -> dict:
     out = {"episodes": len(records), "mean_steps": mean_of("steps"), "mean_total_reward": mean_of("total_reward"),
            "mean_reward": mean_of("mean_reward"), "mean_iterations": mean_of("mean_iterations")}
     if records and "success" in records[0]:
+        out["successes"] = int(sum(bool(r["success"]) for r in records))
         out["success_rate"] = float(np.mean([bool(r["success"]) for r in records]))
         ok = [float(r["steps"]) for r in records if r["success"]]
         out["mean_steps_success"] = float(np.mean(ok)) if ok else None
+    if records and "final_distance" in records[0]:
+        out["mean_final_distance"] = mean_of("final_distance")
+    out["iterations_per_step"] = iteration_stats(records)
     return out
 
 
@@ -395,7 +474,10 @@ def stage_evaluate(ctx: StageContext) -> dict:
     # the evaluation renders with the collection's camera, so the policy sees the images it was trained on
     sim = env.StretchReach(max_steps=e.max_steps, **cfg.collect.env_options()) if cfg.task == "stretch-reach" else None
     out = {"mode": "cpu-constrained" if e.cpu_constrained else f"native ({jax.default_backend()})",
-           "budget_s": e.budget_s, "backend": jax.default_backend(), "combos": {}}
+           "budget_s": e.budget_s, "backend": jax.default_backend(), "iterations_mode": e.iterations_mode,
+           "fixed_iterations": e.fixed_iterations if e.iterations_mode == "fixed" else None,
+           "replay_from": str(Path(e.replay_from).resolve()) if e.iterations_mode == "replay" else None,
+           "combos": {}}
     for j, (m, k) in enumerate(cfg.combos()):
         name = world_name(m, k)
         if name not in done_worlds:
@@ -407,7 +489,8 @@ def stage_evaluate(ctx: StageContext) -> dict:
         seed = run_seed(cfg, "evaluate")
         records, per_seed = [], []
         for ws in world_seeds(ctx.root, m, k):
-            policy = make_policy(cfg, ctx.root, m, k, world_seed=int(ws["seed_index"]))
+            policy, replayed = _iteration_policy(cfg, make_policy(cfg, ctx.root, m, k, world_seed=int(ws["seed_index"])),
+                                                 name, int(ws["seed_index"]))
             if cfg.task == "stretch-reach":
                 recs = env.evaluate(policy, target_heights=tuple(e.target_heights), trials=e.trials, seed=seed,
                                     progress=ctx.progress, env=sim)
@@ -415,6 +498,8 @@ def stage_evaluate(ctx: StageContext) -> dict:
                 recs = env.evaluate(policy, episodes=e.episodes, seed=seed, max_steps=e.max_steps,
                                     progress=ctx.progress)
             recs = [{**normalize_record(r), "world_seed": int(ws["seed_index"])} for r in recs]
+            if replayed is not None:
+                _check_replayed(cfg.evaluate.replay_from, name, int(ws["seed_index"]), recs)
             per_seed.append({"world_seed": int(ws["seed_index"]), **episode_summary(recs)})
             records += recs
         folder = ctx.dir / name
@@ -431,6 +516,15 @@ def stage_evaluate(ctx: StageContext) -> dict:
         ctx.log(f"{name}: {json.dumps(summ, default=json_default)[:300]}")
     write_json(ctx.dir / "summary.json", out)
     return out
+
+
+def _check_replayed(replay_from, name: str, world_seed: int, recs: Sequence[Mapping]) -> None:
+    """The replay ran the recorded run's episodes (same targets / scenes, same count), not others."""
+    path = Path(replay_from) / "evaluate" / name / "episodes.json"
+    old = [r for r in read_json(path)["records"] if int(r.get("world_seed", 0)) == world_seed]
+    if [_episode_key(r) for r in old] != [_episode_key(r) for r in recs]:
+        raise StageError(f"evaluate.replay_from: {path} recorded other episodes (targets, trials or scenes) than "
+                         f"this run's {name} world seed {world_seed}; a replay needs the same evaluate settings")
 
 
 # --------------------------------------------------------------------------- stage 6: report

@@ -74,10 +74,12 @@ class LatentCEMPolicy:
         put = (lambda x: jax.device_put(x, self.device)) if self.device is not None else jnp.asarray
         return self._encode(self.vae_params, put(img), put(np.asarray(vec, np.float32)))
 
-    def __call__(self, img_uint8, vec):
+    def __call__(self, img_uint8, vec, iterations: int | None = None):
+        """``iterations``: a fixed CEM iteration count for this step instead of the budget's
+        (:meth:`~mqvae_jax.plan.realtime.RealtimeCEM.act`)."""
         t = time.perf_counter()
         s = jax.block_until_ready(self.encode(img_uint8, vec))
         encode_s = time.perf_counter() - t
-        action, info = self.planner.act(s)
+        action, info = self.planner.act(s, iterations=iterations)
         info["encode_s"] = encode_s
         return action, info

@@ -85,11 +85,20 @@ class RealtimeCEM:
         self._copy_est = time.perf_counter() - t1
         return time.perf_counter() - t
 
-    def act(self, s0):
+    def act(self, s0, iterations: int | None = None):
         """Plan from ``s0 [S]``; returns ``(action np [A], info)``, ``info`` with
         ``iterations``, ``elapsed_s``, ``best_score``, ``iteration_s`` (list: the first
         iteration's dispatch-to-finish time, then finish-to-finish times), ``copy_s`` (the
-        final device-to-host copy) and ``compile_s`` (0 unless this call compiled)."""
+        final device-to-host copy) and ``compile_s`` (0 unless this call compiled).
+
+        ``iterations``: run exactly this many (1 .. ``max_iterations``) and ignore the budget.
+        The wall clock is then out of the loop: the same states and counts give the same
+        actions on any machine load (a budgeted run replayed from its recorded counts
+        reproduces its actions, since the count is the only thing the clock decides)."""
+        if iterations is not None and not 1 <= int(iterations) <= self.config.max_iterations:
+            raise ValueError(f"iterations: must be in [1, {self.config.max_iterations}] (max_iterations), "
+                             f"got {iterations}")
+        limit = self.config.max_iterations if iterations is None else int(iterations)
         compile_s = 0.0
         if self._compiled is None or np.shape(s0) != self._s_shape:
             compile_s = self.compile(s0)
@@ -107,12 +116,12 @@ class RealtimeCEM:
                 done = now
                 if len(times) > 1:  # the first interval also holds the s0 copy and dispatches
                     est = max(times[1:])
-            if n >= self.config.max_iterations:
+            if n >= limit:
                 break
             # The head finishes about one iteration after the last finish (or after now,
             # if nothing has finished yet); one more would finish one iteration later.
             head_done = max(done, time.perf_counter() - (0.0 if ahead is None else est)) + est
-            if head_done + est + self._copy_est - t0 > self.budget_s:
+            if iterations is None and head_done + est + self._copy_est - t0 > self.budget_s:
                 break
             ahead, head = head, self._compiled(self.model_fn, head[0], s0)
             n += 1

@@ -24,7 +24,8 @@ seeds of one :class:`~mqvae_jax.core.losses.QVAEConfig` at once:
   ``metrics.jsonl`` back to the checkpointed epoch and continues.
 
 Outputs in ``out_dir``: ``config.json`` (resolved config), ``metrics.jsonl`` (one line
-per epoch per live seed), ``checkpoints/``, ``summary.json`` and ``median/`` (the median
+per epoch per live seed), ``tensorboard/seed_<s>/`` (the same rows as TensorBoard event files,
+tags ``val/<metric>`` and ``train/<metric>``), ``checkpoints/``, ``summary.json`` and ``median/`` (the median
 model's params + ``model.json``, reloadable alone with :func:`load_vae`).
 
 Validation metrics (per epoch, per seed, over the whole validation split). The loss
@@ -155,7 +156,7 @@ def train_vae(dataset_dir, out_dir, qvae_config: QVAEConfig, train_config: Train
     progs = build_programs(qc, tc, vec_dim=data.vec_dim, img_shape=data.img_shape, n_train=data.n_train,
                            n_val=data.n_val, devices=devices, vec_norm=model_vec_norm(resolved["model"]))
     run = _Run(tc=tc, progs=progs, out_dir=out_dir, fingerprint=resolved["fingerprint"], is_main=is_main,
-               seeds=[tc.seed + i for i in range(tc.num_seeds)])
+               seeds=[tc.seed + i for i in range(tc.num_seeds)], label=resolved["label"])
     mngr = checkpoint_manager(out_dir / "checkpoints", tc.keep_checkpoints)
     state, start_epoch = _init_or_restore(run, mngr, data, resume)
     dev = _device_data(data, progs, tc)
@@ -186,6 +187,7 @@ class _Run:
     fingerprint: str
     is_main: bool
     seeds: list
+    label: str = ""
 
     @property
     def metrics_path(self) -> Path:
@@ -270,7 +272,7 @@ def _prepare_out_dir(out_dir: Path, resolved: dict, resume: bool, is_main: bool)
         for p in (out_dir / "metrics.jsonl", out_dir / "summary.json", config_path):
             if p.exists():
                 p.unlink()
-        for d in (out_dir / "checkpoints", out_dir / "median"):
+        for d in (out_dir / "checkpoints", out_dir / "median", out_dir / "tensorboard"):
             if d.exists():
                 shutil.rmtree(d)
     if is_main:
@@ -285,6 +287,8 @@ def _init_or_restore(run: _Run, mngr, data: _Data, resume: bool):
     if latest is None:
         if run.is_main and run.metrics_path.exists():
             run.metrics_path.unlink()
+        if run.is_main and (run.out_dir / "tensorboard").exists():  # the event files restart with the metrics
+            shutil.rmtree(run.out_dir / "tensorboard")
         return progs.init(*seed_inputs(progs, S)), 0
     model = make_model(tc.latent_dim, data.vec_dim, data.img_shape, tc.conv_impl,
                        vec_norm=_vec_norm_entry(tc, data).get("vec_norm"))
@@ -338,6 +342,26 @@ def _epoch_rows(run: _Run, host: Mapping, epoch: int, reported_dead: set, write)
     return rows
 
 
+def _tensorboard_logs(run: _Run, start_epoch: int) -> dict:
+    """One TensorBoard run folder per seed, ``out_dir/tensorboard/seed_<s>`` (TensorBoard overlays
+    them); on resume the epochs after the checkpoint are purged, as ``metrics.jsonl`` is cut."""
+    from mqvae_jax.core.events import ScalarLog
+
+    purge = start_epoch + 1 if start_epoch else None
+    return {s: ScalarLog(run.out_dir / "tensorboard" / f"seed_{s}", purge_step=purge) for s in run.seeds}
+
+
+def _tensorboard_tags(row: Mapping) -> dict:
+    """A metrics row as TensorBoard tags: ``val/<metric>`` and ``train/<metric>``."""
+    out = {}
+    for k, v in row.items():
+        if k in VAL_METRICS:
+            out[f"val/{k}"] = v
+        elif k.startswith("train_"):
+            out[f"train/{k[len('train_'):]}"] = v
+    return out
+
+
 def _append_rows(path: Path, rows: list[dict]) -> None:
     with open(path, "a") as f:
         f.write("".join(json.dumps(r) + "\n" for r in rows))
@@ -347,7 +371,10 @@ def _append_rows(path: Path, rows: list[dict]) -> None:
 
 def _epochs(run: _Run, mngr, state, start_epoch: int, dev: dict, progress: bool, on_event) -> dict:
     """The epoch loop: train, validate, write metrics, checkpoint; returns the final state and timings."""
-    from tqdm.auto import tqdm
+    if progress:
+        from tqdm.auto import tqdm
+    else:  # tqdm.auto warns (TqdmWarning) in a notebook without ipywidgets even for a disabled bar
+        from tqdm import tqdm
 
     tc, progs = run.tc, run.progs
     seed_idx, _ = seed_inputs(progs, tc.num_seeds)
@@ -358,9 +385,10 @@ def _epochs(run: _Run, mngr, state, start_epoch: int, dev: dict, progress: bool,
     images_per_epoch = tc.num_seeds * progs.steps * tc.batch_size
     out = {"train_time": 0.0, "epochs_run": 0, "first_epoch_s": 0.0, "last_val": None,
            "images_per_epoch": images_per_epoch, "seed_idx": seed_idx}
-    bar = tqdm(total=tc.epochs, initial=start_epoch, disable=not (progress and run.is_main), desc="train-vae",
-               unit="epoch", dynamic_ncols=True)
+    bar = tqdm(total=tc.epochs, initial=start_epoch, disable=not (progress and run.is_main),
+               desc=f"train {run.label}" if run.label else "train-vae", unit="epoch", dynamic_ncols=True)
     write = (lambda m: bar.write(m, file=sys.stderr)) if progress else (lambda m: print(m, file=sys.stderr))
+    logs = _tensorboard_logs(run, start_epoch) if run.is_main else {}
     try:
         for epoch0 in range(start_epoch, tc.epochs):
             epoch = epoch0 + 1
@@ -379,6 +407,8 @@ def _epochs(run: _Run, mngr, state, start_epoch: int, dev: dict, progress: bool,
             rows = _epoch_rows(run, host, epoch, reported_dead, write)
             if run.is_main:
                 _append_rows(run.metrics_path, rows)
+                for r in rows:
+                    logs[r["seed"]].add(epoch, _tensorboard_tags(r))
             if on_event:
                 on_event("metrics_written", epoch)
             if epoch % tc.checkpoint_every == 0 or epoch == tc.epochs:
@@ -393,6 +423,8 @@ def _epochs(run: _Run, mngr, state, start_epoch: int, dev: dict, progress: bool,
             bar.update(1)
     finally:
         bar.close()
+        for log in logs.values():
+            log.close()
     out["state"] = state
     return out
 
