@@ -60,7 +60,10 @@ class CollectConfig:
 
     ``preset``: the environment's own collection preset (``envs.<task>.collect(preset=...)``:
     ``quick`` or ``paper``); ``sizes``: ``(train, val, test)`` tuple counts replacing the
-    preset's, or empty to keep them; ``seed``: collection seed. ``explore_prob``
+    preset's, or empty to keep them; ``seed``: an offset of the dataset's seed only (the dataset is
+    collected with ``run_seed(cfg, "collect")`` = the run's ``seed`` + this; so ``--set seed=3``
+    changes every random stream of the run, dataset included, and ``--set collect.seed=1``
+    changes the dataset alone). ``explore_prob``
     (stretch-reach only): per-step probability of a uniform random action instead of the
     feedback controller's (our addition to the paper's collector, see
     ``envs.stretch_reach.collect``; 0 reproduces the paper's; highway's expert has its own
@@ -254,6 +257,7 @@ class RunConfig:
 #: Every random stream of a run, by purpose, offset from the run's ``seed``: the one place seeds
 #: are derived (the offsets are the ones every earlier run used, so results stay reproducible).
 SEED_OFFSETS = {
+    "collect": 0,  # + collect.seed: the dataset (collect.seed moves only the dataset, seed moves everything)
     "subsample": 0,  # the training subsample of train.max_train
     "vae": 0,  # + 1000 * method index: the base seed of a method's train.num_seeds VAE seeds
     "analyze": 7,  # which test tuples are reconstructed (Fig. sim_recon)
@@ -269,6 +273,8 @@ def run_seed(cfg: "RunConfig", purpose: str, *, method_index: int = 0, combo_ind
     if purpose not in SEED_OFFSETS:
         raise KeyError(f"purpose: unknown seed purpose {purpose!r}; expected one of {sorted(SEED_OFFSETS)}")
     base = cfg.seed + SEED_OFFSETS[purpose]
+    if purpose == "collect":
+        return base + cfg.collect.seed
     if purpose == "vae":
         return base + 1000 * method_index
     if purpose == "world":

@@ -428,13 +428,19 @@ def plot_learning_curves(run_dirs: Sequence, out_png, metrics: Sequence[str] = (
     return out_png
 
 
-def plot_main(argv=None) -> int:
-    """``mqvae plot RUN_DIR [RUN_DIR...] --out PNG [--metrics img_mse,vec_mse]``."""
+def build_plot_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``mqvae plot`` (also read by the docs-command test)."""
     p = argparse.ArgumentParser(prog="mqvae plot", description="learning curves (Fig. sim_learn) of training runs")
     p.add_argument("runs", nargs="+", help="run folders written by train-vae")
     p.add_argument("--out", required=True, help="output PNG")
     p.add_argument("--metrics", default="img_mse,vec_mse", help="comma-separated metric names (metrics.jsonl keys)")
     p.add_argument("--labels", default=None, help="comma-separated legend names, one per run")
+    return p
+
+
+def plot_main(argv=None) -> int:
+    """``mqvae plot RUN_DIR [RUN_DIR...] --out PNG [--metrics img_mse,vec_mse]``."""
+    p = build_plot_parser()
     a = p.parse_args(argv)
     labels = a.labels.split(",") if a.labels else None
     if labels is not None and len(labels) != len(a.runs):

@@ -73,7 +73,7 @@ def stage_collect(ctx: StageContext) -> dict:
         kw["env_options"] = c.env_options()
     else:
         kw["workers"] = int(c.workers)
-    env.collect(out, preset=c.preset, seed=c.seed, progress=ctx.progress, **kw)
+    env.collect(out, preset=c.preset, seed=run_seed(ctx.cfg, "collect"), progress=ctx.progress, **kw)
     from mqvae_jax.core.data import load_meta
 
     meta = load_meta(out)

@@ -32,8 +32,8 @@ def apply_overrides(qc: QVAEConfig, tc: TrainConfig, sets: Sequence[str]) -> tup
     return qc, tc
 
 
-def cli_main(argv=None) -> int:
-    """``mqvae train --data DIR --out DIR --task T --method M --seeds N --epochs E [--set k=v ...]``."""
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``mqvae train`` (also read by the docs-command test)."""
     p = argparse.ArgumentParser(
         prog="mqvae train",
         description="Train VAE / beta-VAE / q-VAE over many seeds in one compiled program; keep the median model.",
@@ -49,6 +49,12 @@ def cli_main(argv=None) -> int:
                    help="override a QVAEConfig or TrainConfig field, e.g. --set beta=5 --set latent_dim=30")
     p.add_argument("--no-resume", action="store_true", help="start over, replacing an existing run in --out")
     p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def cli_main(argv=None) -> int:
+    """``mqvae train --data DIR --out DIR --task T --method M --seeds N --epochs E [--set k=v ...]``."""
+    p = build_parser()
     a = p.parse_args(argv)
     qc = qvae_preset(a.task, a.method)
     tc = TrainConfig(epochs=a.epochs, num_seeds=a.seeds, seed=a.seed, latent_dim=TASK_LATENT_DIM[a.task])
