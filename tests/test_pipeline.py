@@ -230,6 +230,65 @@ def test_tiny_pipeline_produces_every_artifact_and_figure(tiny_run):
     assert "not** at the paper's scale" in md and "This run beside the paper" in md
     assert "success rate per world-model seed" in md
     assert "Not produced" not in md
+    # The report opens with the Claims table, one verdict per claim; final distances are shown.
+    assert md.index("## Claims") < md.index("## Stages") < md.index("## Latent space")
+    summary = json.loads((tiny_run / "report" / "summary.json").read_text())
+    assert [c["claim"].split(":")[0] for c in summary["claims"]][:3] == ["sparsity", "reconstruction parity (image)",
+                                                                         "reconstruction parity (vector)"]
+    assert all(c["verdict"] in ("holds", "does not hold", "not measured at this scale") for c in summary["claims"])
+    assert "final distance per trial [m]" in md and "as many as fit the 5.0 s budget" in md
+    assert "| evaluate.episodes |" not in md, "stretch-reach does not read evaluate.episodes"
+
+
+@pytest.mark.slow
+def test_tiny_pipeline_writes_tensorboard_event_files_with_the_metrics(tiny_run):
+    from mqvae_jax.core.events import read_scalars
+    from mqvae_jax.vae.train import read_metrics
+
+    cfg = PR.make_config("stretch-reach", "tiny")
+    for m in cfg.train.methods:
+        rows = read_metrics(tiny_run / "train-vae" / m)
+        for seed in sorted({r["seed"] for r in rows}):
+            got = read_scalars(tiny_run / "train-vae" / m / "tensorboard" / f"seed_{seed}")
+            for key, tag in (("img_mse", "val/img_mse"), ("hoyer", "val/hoyer"), ("train_loss", "train/loss")):
+                want = [(r["epoch"], r[key]) for r in rows if r["seed"] == seed]
+                assert [s for s, _ in got[tag]] == [e for e, _ in want]
+                np.testing.assert_allclose([v for _, v in got[tag]], [v for _, v in want], rtol=1e-6)
+    folder = tiny_run / "train-world" / "qvae_masked"
+    hist = json.loads((folder / "history.json").read_text())
+    got = read_scalars(folder / "tensorboard")
+    np.testing.assert_allclose([v for _, v in got["val/nll_dyn"]], hist["val_dyn"], rtol=1e-6)
+    assert [s for s, _ in got["train/nll_rew"]] == list(range(1, len(hist["train_rew"]) + 1))
+
+
+def _timeless(records):
+    return [{k: v for k, v in r.items() if k not in ("seconds", "wall_s", "plan_elapsed_s")} for r in records]
+
+
+@pytest.mark.slow
+def test_fixed_iterations_repeat_exactly_and_a_replay_reproduces_the_budgeted_run(tiny_run, tmp_path):
+    import shutil
+
+    def evaluate(name, *sets):
+        dst = tmp_path / name
+        shutil.copytree(tiny_run, dst)
+        cfg = _cfg("evaluate.combos=qvae:masked", *sets)
+        P.run_stage("evaluate", cfg, dst, progress=False)
+        return dst, json.loads((dst / "evaluate" / "qvae_masked" / "episodes.json").read_text())["records"]
+
+    fixed = ("evaluate.iterations_mode=fixed", "evaluate.fixed_iterations=1")
+    a_dir, a = evaluate("fixed_a", *fixed)
+    _, b = evaluate("fixed_b", *fixed)
+    assert all(r["iterations"] == [1] * r["steps"] for r in a)
+    assert _timeless(a) == _timeless(b)
+    ev = json.loads((a_dir / "evaluate" / "summary.json").read_text())
+    assert ev["iterations_mode"] == "fixed" and ev["combos"]["qvae_masked"]["iterations_per_step"]["histogram"] == {
+        "1": sum(r["steps"] for r in a)}
+    P.run_stage("report", _cfg("evaluate.combos=qvae:masked", *fixed), a_dir, progress=False)
+    assert "fixed at 1 (`evaluate.iterations_mode=fixed`" in (a_dir / "report" / "report.md").read_text()
+    _, c = evaluate("replay", "evaluate.iterations_mode=replay", f"evaluate.replay_from={tiny_run}")
+    budgeted = json.loads((tiny_run / "evaluate" / "qvae_masked" / "episodes.json").read_text())["records"]
+    assert _timeless(c) == _timeless(budgeted)
 
 
 @pytest.mark.slow

@@ -126,7 +126,8 @@ def stage_train_vae(ctx: StageContext) -> dict:
     out = {}
     for i, m in enumerate(ctx.cfg.train.methods):
         ctx.log(f"method {m} ({i + 1}/{len(ctx.cfg.train.methods)}): {ctx.cfg.train.num_seeds} seeds x "
-                f"{ctx.cfg.train.epochs} epochs")
+                f"{ctx.cfg.train.epochs} epochs in one program; its first epoch includes compiling it "
+                "(about a minute on a 2-core CPU, less when the compilation cache has it)")
         summary = train_mod.train_vae(data, ctx.dir / m, ctx.cfg.qvae_config(m), train_config_for(ctx.cfg, i),
                                       resume=True, progress=ctx.progress)
         out[m] = {k: summary.get(k) for k in ("median_seed", "diverged", "seeds")
