@@ -1,5 +1,5 @@
 """Every ``mqvae ...`` command in README.md and docs/*.md parses with the real argument parsers
-(nothing runs), its ``--set`` keys exist in the config, and the README's Python API snippet runs.
+(nothing runs), its ``--set`` keys exist in the config with values of their type, and the README's Python API snippet runs.
 
 Synopsis lines are expanded: ``[...]`` kept, ``a|b`` tried one alternative at a time, ``...``
 dropped, placeholders (TASK, N, E, STAGE) given a value. Removing a documented flag from a
@@ -90,7 +90,7 @@ def test_documented_command_parses(where, line):
         sets = [s for s in (getattr(args, "overrides", None) or []) if s not in SYNOPSIS_OVERRIDES]
         if sets and name != "train":  # the keys must exist in the run config
             task = args.task or "stretch-reach"
-            C.validate(C.apply_overrides(PR.make_config(task, args.preset or "quick"), sets))
+            C.apply_overrides(PR.make_config(task, args.preset or "quick"), sets)  # keys and types, no files
 
 
 def test_the_check_fails_for_a_flag_the_parser_lacks():
