@@ -1,0 +1,110 @@
+"""The report's Claims table and figures on synthetic run data (no training): the verdicts
+follow the numbers, the settings table leaves out keys the task does not read."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mqvae_jax.experiment import claims as CL
+from mqvae_jax.experiment import config as C
+from mqvae_jax.experiment import figures as F
+from mqvae_jax.experiment import presets as PR
+from mqvae_jax.experiment import report as R
+
+
+def _trained(active: dict, mse: dict) -> dict:
+    return {m: {"final_val": {str(i): {"active_dims": a, "img_mse": mse[m][i], "vec_mse": mse[m][i], "hoyer": 0.5}
+                              for i, a in enumerate(active[m])}} for m in active}
+
+
+def _stretch_episodes(successes: int, n: int, iters: int, steps_ok: int = 5) -> list[dict]:
+    out = []
+    for i in range(n):
+        ok = i < successes
+        steps = steps_ok + i % 2 if ok else 20
+        out.append({"target_z": (0.2, 0.3, 0.4)[i % 3], "trial": i // 3, "success": ok, "steps": steps,
+                    "iterations": [iters] * steps, "mean_iterations": float(iters), "mean_reward": -0.1,
+                    "final_distance": 0.01 if ok else 0.2})
+    return out
+
+
+def _run(task: str, episodes: dict, **kw) -> R.Run:
+    cfg = PR.make_config(task, "quick")
+    rng = np.random.default_rng(0)
+    r = rng.normal(size=200)
+    test_eval = {"qvae_masked": {"reward_true": r, "reward_pred": r + 0.1 * rng.normal(size=200)},
+                 "qvae_unmasked": {"reward_true": r, "reward_pred": r + 0.1 * rng.normal(size=200)}}
+    trained = _trained({"qvae": [5, 6, 5], "beta_vae": [30, 29, 30]},
+                       {"qvae": [0.010, 0.011, 0.012], "beta_vae": [0.010, 0.012, 0.011]})
+    ev = {"iterations_mode": kw.get("mode", "budget"), "budget_s": cfg.evaluate.budget_s, "combos": {}}
+    return R.Run(Path("."), cfg, {}, {}, trained, {}, test_eval, ev, episodes)
+
+
+def _verdicts(run) -> dict:
+    return {c.claim.split(":")[0] + ":" + c.claim.split(":")[1][:30]: c.verdict for c in R.claims(run)}
+
+
+def test_a_run_that_reproduces_the_paper_gets_holds_everywhere():
+    run = _run("stretch-reach", {"qvae_masked": _stretch_episodes(6, 6, 20),
+                                 "beta_vae_unmasked": _stretch_episodes(2, 6, 8, steps_ok=8)})
+    rows = R.claims(run)
+    got = {c.claim: c.verdict for c in rows}
+    assert all(v == CL.HOLDS for k, v in got.items() if not k.startswith(("speed", "control at"))), got
+    assert [c.claim.split(":")[0] for c in rows][:4] == ["sparsity", "reconstruction parity (image)",
+                                                         "reconstruction parity (vector)", "prediction parity"]
+
+
+def test_a_run_where_nothing_works_gets_does_not_hold_or_not_measured():
+    run = _run("stretch-reach", {"qvae_masked": _stretch_episodes(0, 6, 20),
+                                 "beta_vae_unmasked": _stretch_episodes(0, 6, 20)})
+    got = {c.claim: c for c in R.claims(run)}
+    most = next(c for k, c in got.items() if "in most trials" in k)
+    assert most.verdict == CL.FAILS and most.ours == "0/6 = 0.00"
+    its = next(c for k, c in got.items() if k.startswith("iterations gained"))
+    assert its.verdict == CL.UNMEASURED and "never bound" in its.why  # every step ran all 20
+    speed = next(c for k, c in got.items() if k.startswith("speed"))
+    assert speed.verdict == CL.UNMEASURED
+
+
+def test_fixed_iterations_are_not_a_measurement_of_what_masking_buys():
+    run = _run("stretch-reach", {"qvae_masked": _stretch_episodes(6, 6, 5),
+                                 "beta_vae_unmasked": _stretch_episodes(6, 6, 5)}, mode="fixed")
+    its = next(c for c in R.claims(run) if c.claim.startswith("iterations gained"))
+    assert its.verdict == CL.UNMEASURED and "fixed" in its.why
+
+
+def _highway_episodes(steps: list[int], iters: int) -> list[dict]:
+    return [{"seed": i, "steps": s, "success": s >= 50, "iterations": [iters] * s, "mean_iterations": float(iters)}
+            for i, s in enumerate(steps)]
+
+
+def test_highway_claims_compare_survival_and_iterations_with_and_without_the_mask(tmp_path):
+    eps = {"qvae_masked": _highway_episodes([50, 50, 48, 50], 4), "qvae_unmasked": _highway_episodes([50, 40, 50, 45], 2),
+           "beta_vae_masked": _highway_episodes([5, 7, 6, 4], 4), "beta_vae_unmasked": _highway_episodes([40, 45, 50, 42], 2)}
+    got = {c.claim: c.verdict for c in R.claims(_run("highway", eps))}
+    assert got["iterations gained by masking: q-VAE w/ mask runs more than 1x the CEM iterations of q-VAE w/o mask"] \
+        == CL.HOLDS
+    assert got["control: q-VAE w/ mask survives most of the 50 steps"] == CL.HOLDS
+    assert got["control: the mask makes the β-VAE policy worse (fewer steps survived)"] == CL.HOLDS
+    p = F.plot_ctrl(eps, tmp_path / "ctrl.png", dpi=40, max_steps=50, max_iterations=10)
+    assert p.stat().st_size > 0
+
+
+def test_settings_table_lists_only_keys_the_task_reads():
+    sr = C.apply_overrides(PR.make_config("stretch-reach", "quick"), ["evaluate.episodes=7"])
+    assert "evaluate.episodes" not in R.settings_section(R.Run(Path("."), sr, {}, {}, {}, {}, {}, None, {}))
+    assert "methods.vae" in R.unused_keys(sr) and "evaluate.fixed_iterations" in R.unused_keys(sr)
+    hw = C.apply_overrides(PR.make_config("highway", "quick"), ["evaluate.trials=9"])
+    text = R.settings_section(R.Run(Path("."), hw, {}, {}, {}, {}, {}, None, {}))
+    assert "evaluate.trials" not in text and "evaluate.max_steps" in text
+
+
+def test_result_figure_draws_few_trials_as_dots_with_intervals(tmp_path):
+    eps = {"qvae_masked": _stretch_episodes(3, 6, 12), "beta_vae_unmasked": _stretch_episodes(0, 6, 20)}
+    p = F.plot_result(eps, [0.2, 0.3, 0.4], tmp_path / "result.png", dpi=40, max_steps=20, max_iterations=20,
+                      success_distance=0.02)
+    assert p.stat().st_size > 0
+    p = F.plot_latent_std({"qvae": np.linspace(0.21, 0.01, 30), "beta_vae": np.linspace(1.7, 0.3, 30)}, 0.15,
+                          tmp_path / "latent.png", dpi=40)
+    assert p.stat().st_size > 0
