@@ -81,7 +81,7 @@ def test_the_budget_mode_keeps_the_evaluate_hash_and_the_others_change_it():
 
 def test_wilson_interval_matches_the_closed_form_values():
     lo, hi = CL.wilson(0, 6)
-    assert lo == pytest.approx(0.0, abs=1e-12) and hi == pytest.approx(3.8415 / (6 + 3.8415), abs=1e-4)  # z^2 / (n + z^2) at k = 0
+    assert lo == 0.0 and hi == pytest.approx(3.8415 / (6 + 3.8415), abs=1e-4)  # z^2 / (n + z^2) at k = 0
     lo, hi = CL.wilson(81, 263)  # Wilson (1927) / Newcombe (1998) example: 0.2553 .. 0.3662
     assert (lo, hi) == (pytest.approx(0.2553, abs=1e-4), pytest.approx(0.3662, abs=1e-4))
 

@@ -314,6 +314,7 @@ def plot_ctrl(episodes: Mapping[str, Sequence[Mapping]], path, dpi: int = 110, m
     if max_iterations:
         ax_it.axhline(max_iterations, color="tab:green", ls=":", lw=1, label="max_iterations")
         ax_it.legend(fontsize=7)
+        _flat_note(ax_it, iters, max_iterations, "step's iterations (the budget never bound)")
     for ax in axes[0]:
         ax.set_xticks(np.arange(len(names)), [combo_label(n) for n in names], rotation=20, ha="right", fontsize=8)
         ax.set_xlim(-0.6, len(names) - 0.2)
@@ -337,7 +338,7 @@ def plot_result(episodes: Mapping[str, Sequence[Mapping]], heights: Sequence[flo
     def trials(n, h):
         return [r for r in episodes[n] if abs(float(r["target_z"]) - h) < 1e-6]
 
-    steps_all = []
+    steps_all, iters_all = [], []
     for j, n in enumerate(names):
         for i, h in enumerate(heights):
             x = i + (j - (len(names) - 1) / 2) * width
@@ -351,6 +352,8 @@ def plot_result(episodes: Mapping[str, Sequence[Mapping]], heights: Sequence[flo
                     _mean_ci(ax, x, v, "k")
                 if key == "steps":
                     steps_all.append(v)
+                if key == "mean_iterations":
+                    iters_all.append(v)
     ax_sr.set_ylim(-0.05, 1.1)
     ax_sr.set_ylabel("success rate")
     ax_sr.set_title("Success (Wilson 95 %)", fontsize=9)
@@ -372,6 +375,7 @@ def plot_result(episodes: Mapping[str, Sequence[Mapping]], heights: Sequence[flo
     ax_it.set_title("#Iteration (axis: 0 .. the most a step may run)", fontsize=9)
     if max_iterations:
         ax_it.axhline(max_iterations, color="tab:green", ls=":", lw=1, label="max_iterations")
+        _flat_note(ax_it, iters_all, max_iterations, "step's iterations (the budget never bound)")
     for ax in axes[0]:
         ax.set_xticks(np.arange(len(heights)), [f"{h:.2f}" for h in heights])
         ax.set_xlabel("target height [m]")

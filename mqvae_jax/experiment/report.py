@@ -566,8 +566,15 @@ def _iteration_table(run: Run) -> str:
             rows.append([combo_label(n), it["steps"], it["min"], it["median"], it["max"], hist])
     if not rows:
         return ""
+    e = run.cfg.evaluate
+    capped = (run.ev.get("iterations_mode", "budget") == "budget"
+              and all(r[2] >= e.max_iterations for r in rows))  # every step's min is the cap
+    note = (f"\nEvery step of every policy ran all {e.max_iterations} CEM iterations within the {run.ev['budget_s']} s "
+            "budget on this machine, so the budget did not bind and the counts cannot show what masking saves; the "
+            "paper's controller was slower (a smaller `--set evaluate.budget_s=...` emulates a slower one).\n"
+            if capped else "")
     return ("CEM iterations per control step (distribution over every step; histogram `iterations: steps`):\n\n"
-            + _table(["policy", "steps", "min", "median", "max", "histogram"], rows) + "\n")
+            + _table(["policy", "steps", "min", "median", "max", "histogram"], rows) + "\n" + note)
 
 
 def paper_section(run: Run, summary: dict) -> str:
