@@ -59,6 +59,7 @@ def expand(line: str) -> list[list[str]]:
     if "|" in tokens:  # "mqvae collect | train-vae | ...": a list of command names
         return [[t] for t in tokens if t != "|"]
     tokens = [PLACEHOLDERS.get(t, t) for t in tokens]
+    tokens = [re.sub(r"=([A-Z]+)$", lambda m: "=" + PLACEHOLDERS.get(m[1], m[1]), t) for t in tokens]  # key=N
     choices = [t.split("|") if "|" in t else [t] for t in tokens]
     return [list(c) for c in itertools.islice(itertools.product(*choices), 64)]
 
