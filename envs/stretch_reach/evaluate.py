@@ -26,7 +26,9 @@ def evaluate(policy, target_heights=(0.2, 0.3, 0.4), trials: int = 5, seed: int 
       env / env_options: the env to use (default ``StretchReach(**env_options)``, home start).
     Returns:
       list of dicts: ``target_z, trial, steps, success, mean_reward, total_reward, rewards,
-      mean_iterations`` (None when the policy reports none), ``final_distance``, ``seconds``.
+      iterations`` (per step; empty when the policy reports none), ``mean_iterations`` (None
+      then), ``final_distance`` (m, tip to target point in the y-z plane, after the last step),
+      ``seconds``.
     """
     if trials < 1:
         raise ValueError(f"trials: must be >= 1, got {trials}")
@@ -56,7 +58,7 @@ def evaluate(policy, target_heights=(0.2, 0.3, 0.4), trials: int = 5, seed: int 
             img, vec = env.observation(state)
             action, info = policy(np.asarray(img), np.asarray(vec))
             if info and "iterations" in info:
-                iters.append(float(info["iterations"]))
+                iters.append(int(info["iterations"]))
             state = step(state, np.asarray(action, np.float32))
             rewards.append(float(state.reward))
             if float(state.done) > 0:

@@ -35,11 +35,8 @@ def apply_overrides(qc: QVAEConfig, tc: TrainConfig, sets: Sequence[str]) -> tup
     return qc, tc
 
 
-def cli_main(argv=None) -> int:
-    """``mqvae train --data DIR --out DIR --task T --method M --seeds N --epochs E [--set k=v ...]``.
-
-    Exit codes as ``mqvae run`` (docs/pipeline.md): 2 config, 3 dataset, 4 checkpoint, 5 training
-    failed (every seed diverged), 7 ``--out`` locked by another command."""
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``mqvae train`` (also read by the docs-command test)."""
     p = argparse.ArgumentParser(
         prog="mqvae train",
         description="Train VAE / beta-VAE / q-VAE over many seeds in one compiled program; keep the median model.",
@@ -56,6 +53,15 @@ def cli_main(argv=None) -> int:
     p.add_argument("--no-resume", action="store_true", help="start over, replacing an existing run in --out")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--debug", action="store_true", help="show the traceback of an error instead of one line")
+    return p
+
+
+def cli_main(argv=None) -> int:
+    """``mqvae train --data DIR --out DIR --task T --method M --seeds N --epochs E [--set k=v ...]``.
+
+    Exit codes as ``mqvae run`` (docs/pipeline.md): 2 config, 3 dataset, 4 checkpoint, 5 training
+    failed (every seed diverged), 7 ``--out`` locked by another command."""
+    p = build_parser()
     a = p.parse_args(argv)
     prog = "mqvae train"
     try:
