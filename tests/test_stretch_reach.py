@@ -301,7 +301,7 @@ def test_exploring_collector_draws_uniform_actions_at_the_given_rate():
     a = np.asarray(traj["action"])[valid]
     fb = np.asarray(feedback_action(jnp.asarray(np.asarray(traj["vec"])[valid]),
                                     jnp.asarray(np.stack([np.full(valid.sum(), env.options["target_y"]),
-                                                          np.asarray(traj["target_z"])[valid] + 0.02], 1)),
+                                                          np.asarray(traj["state"])[valid][:, 4] + 0.02], 1)),  # state column 4: target_z
                                     v_max=env.options["v_max"]))
     explored = np.any(np.abs(a - fb) > 1e-5, axis=1)
     assert 0.35 < explored.mean() < 0.65, explored.mean()

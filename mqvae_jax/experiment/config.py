@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 TASKS = ("stretch-reach", "highway")
-PRESET_NAMES = ("tiny", "quick", "paper")
+PRESET_NAMES = ("tiny", "quick", "paper", "paper-clean")
 METHODS = ("vae", "beta_vae", "qvae")
 MASKINGS = ("masked", "unmasked")
 STAGES = ("collect", "train-vae", "analyze", "train-world", "evaluate", "report")
@@ -146,12 +146,25 @@ class TrainStageConfig:
 class AnalyzeConfig:
     """Latent analysis (stage ``analyze``): Hoyer sparsity, per-dimension std of encoder means,
     the mask ``std > threshold`` and ``num_recon`` reconstruction samples (Fig. sim_recon).
-    ``split``: which dataset split the statistics are computed on."""
+    ``split``: which dataset split the statistics are computed on (the paper: the training data).
+
+    When the dataset holds the true state (``state`` arrays), ``probe`` says what the latent dims
+    hold: for every VAE seed of every method, the linear and MLP probe R^2 of each true factor
+    from the active dims and from all dims (:mod:`mqvae_jax.core.latent`; fitted on the first 80 %
+    of the training rows, scored on the last 20 %, whole episodes), ``probe_mlp_steps`` Adam
+    steps per MLP probe, ``probe_seeds`` seeds per method (0: all); and the simulator's own
+    minimal realization (:func:`mqvae_jax.core.latent.minimal_factors`, R^2 loss at most
+    ``minimal_max_loss`` per target, ``minimal_steps`` steps per fit; 0 skips it)."""
 
     threshold: float = 0.15
     num_recon: int = 5
     split: str = "train"
     batch_size: int = 512
+    probe: bool = True
+    probe_mlp_steps: int = 1500
+    probe_seeds: int = 0
+    minimal_max_loss: float = 0.005
+    minimal_steps: int = 3000
 
 
 @dataclasses.dataclass
@@ -520,6 +533,10 @@ def _validate_analyze(cfg: RunConfig) -> None:
     _require(a.num_recon >= 1, "analyze.num_recon", f"must be >= 1, got {a.num_recon}")
     _require(a.split in ("train", "val", "test"), "analyze.split", f"must be train, val or test, got {a.split!r}")
     _require(a.batch_size >= 1, "analyze.batch_size", f"must be >= 1, got {a.batch_size}")
+    _require(a.probe_mlp_steps >= 1, "analyze.probe_mlp_steps", f"must be >= 1, got {a.probe_mlp_steps}")
+    _require(a.probe_seeds >= 0, "analyze.probe_seeds", f"must be >= 0 (0: every seed), got {a.probe_seeds}")
+    _require(0.0 <= a.minimal_max_loss < 1.0, "analyze.minimal_max_loss", f"must be in [0, 1), got {a.minimal_max_loss}")
+    _require(a.minimal_steps >= 0, "analyze.minimal_steps", f"must be >= 0 (0: skip), got {a.minimal_steps}")
 
 
 def _validate_world(cfg: RunConfig) -> None:
@@ -587,6 +604,8 @@ def _finite_pos(v: float, key: str):
 
 _LATER_FIELDS = {
     "train": {"compute_dtype": "float32", "vec_standardize": False},
+    "analyze": {"probe": True, "probe_mlp_steps": 1500, "probe_seeds": 0, "minimal_max_loss": 0.005,
+                "minimal_steps": 3000},
     "collect": {"camera_exposure": 1.0, "camera_light_jitter": 0.0, "camera_sensor_noise": 0.0},
     "evaluate": {"budget_scale": 1.0, "iterations_mode": "budget", "fixed_iterations": 0, "replay_from": ""},
 }

@@ -146,6 +146,9 @@ VOLATILE_KEYS = frozenset({"train_wall_s", "images_per_s", "first_epoch_s_incl_c
                            "resumed_from_epoch", "seconds", "wall_s", "started", "finished"})
 
 
+TENSORBOARD_PREFIX = "events.out.tfevents"
+
+
 def _drop_volatile(obj):
     if isinstance(obj, dict):
         return {k: _drop_volatile(v) for k, v in obj.items() if k not in VOLATILE_KEYS}
@@ -226,6 +229,10 @@ def content_manifest(folder: Path) -> dict:
     out = {d.relative_to(folder).as_posix() + "/": _orbax_digest(d) for d in orbax}
     for p in sorted(folder.rglob("*")):
         if not p.is_file() or p.name in BOOKKEEPING or p.name.endswith(".tmp"):
+            continue
+        if p.name.startswith(TENSORBOARD_PREFIX):
+            # a view of metrics.jsonl / history.json (fingerprinted), whose name and bytes carry
+            # the host and wall times: left out, so an identical rerun fingerprints identically
             continue
         if any(d in p.parents for d in orbax):
             continue

@@ -27,6 +27,11 @@ WORLD_NETS = {
     "stretch-reach": {"dyn_hidden": (10, 10), "rew_hidden": (10, 10)},
 }
 
+#: The stretch-reach camera of the ``paper`` preset (ours; the paper's images came from a real
+#: camera): exposure gain, per-episode lighting jitter, per-pixel sensor noise. ``paper-clean``
+#: renders without them and feeds the raw arm state, as every run before 2026-12-15 did.
+STRETCH_CAMERA = {"camera_exposure": 0.55, "camera_light_jitter": 0.1, "camera_sensor_noise": 0.02}
+
 #: Tables param_highway / param_stretch: CEM (K, H, iterations, elite ratio nu, smoothing eta)
 #: and the control period it must fit (10 Hz highway, 0.56 s of stretch-reach's 1 Hz step).
 CEM_TABLES = {
@@ -107,9 +112,13 @@ def paper_config(task: str) -> RunConfig:
     if task == "stretch-reach":
         return RunConfig(
             task=task, preset="paper", label="paper settings (Tables comp_stretch, net_vae, net_world, learn, param_stretch)",
-            collect=CollectConfig(preset="paper", seed=0, explore_prob=0.3),
+            # A real camera's exposure, lighting and sensor noise, and the arm state standardised
+            # (ours, not the paper's tables: with the clean render and the raw arm state the
+            # q-VAE kept no dimension above 0.15; docs/stretch_reach.md, "Minimal realization").
+            collect=CollectConfig(preset="paper", seed=0, explore_prob=0.3, **STRETCH_CAMERA),
             methods=_methods_from_paper(task),
-            train=TrainStageConfig(methods=PAPER_METHODS[task], num_seeds=25, epochs=300, latent_dim=TASK_LATENT_DIM[task]),
+            train=TrainStageConfig(methods=PAPER_METHODS[task], num_seeds=25, epochs=300, latent_dim=TASK_LATENT_DIM[task],
+                                   vec_standardize=True),
             analyze=AnalyzeConfig(),
             # ~10k Adam steps (2,983 tuples: 5 batches of 512 per epoch); fewer left the reward
             # model visibly unconverged in closed loop (docs/stretch_reach.md).
@@ -138,7 +147,10 @@ def paper_config(task: str) -> RunConfig:
 def make_config(task: str, preset: str = "quick") -> RunConfig:
     """The ``preset`` config for ``task``.
 
-    * ``paper``: the paper's settings (:func:`paper_config`).
+    * ``paper``: the paper's settings (:func:`paper_config`); on stretch-reach with a camera model
+      and the standardised arm state (ours, measured: docs/stretch_reach.md).
+    * ``paper-clean``: the same without the camera model and the standardisation (the render and
+      the inputs of the runs before 2026-12-15); on highway the same as ``paper``.
     * ``quick``: the README's main job, end to end on a 2-core CPU in about 10 minutes
       (stretch-reach): few seeds, few epochs, a subsampled training set, one trial per
       target height, the paper's CEM and real-time budget. The report labels every
@@ -149,6 +161,13 @@ def make_config(task: str, preset: str = "quick") -> RunConfig:
         raise ConfigError("preset", f"unknown preset {preset!r}; expected one of {list(PRESET_NAMES)}")
     cfg = paper_config(task)
     if preset == "paper":
+        return cfg
+    if preset == "paper-clean":
+        cfg.preset = preset
+        cfg.label = ("paper settings with the clean render and the raw arm state (no camera model, no "
+                     "standardisation)")
+        cfg.collect.camera_exposure, cfg.collect.camera_light_jitter, cfg.collect.camera_sensor_noise = 1.0, 0.0, 0.0
+        cfg.train.vec_standardize = False
         return cfg
     cfg.preset = preset
     t, w, e = cfg.train, cfg.world, cfg.evaluate
@@ -179,6 +198,7 @@ def make_config(task: str, preset: str = "quick") -> RunConfig:
     t.methods = ("beta_vae", "qvae")
     t.latent_dim = 8
     cfg.analyze.num_recon = 3
+    cfg.analyze.probe_mlp_steps, cfg.analyze.minimal_steps = 50, 50
     w.epochs, w.batch_size, w.num_pred, w.num_seeds = 3, 32, 2, 2
     e.combos = ("beta_vae:unmasked", "qvae:masked")
     e.num_candidates, e.max_iterations, e.trials, e.episodes = 64, 2, 1, 1

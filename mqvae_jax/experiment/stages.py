@@ -158,11 +158,20 @@ def stage_analyze(ctx: StageContext) -> dict:
     from mqvae_jax.core.data import SPLITS, load_dataset
 
     a = ctx.cfg.analyze
-    splits, _ = load_dataset(dataset_dir(ctx.root))
+    splits, meta = load_dataset(dataset_dir(ctx.root))
     rng = np.random.default_rng(run_seed(ctx.cfg, "analyze"))
     test = splits["test"]
     recon_idx = np.sort(rng.choice(test["img"].shape[0], size=min(a.num_recon, test["img"].shape[0]), replace=False))
+    from mqvae_jax.core.data import state_names
+    from mqvae_jax.experiment import probes
+
+    names = state_names(meta)
+    probing = bool(a.probe and names and "state" in splits[a.split])
     out = {}
+    if probing and a.minimal_steps:
+        minimal = probes.minimal_realization(ctx, splits, names)
+        write_json(ctx.dir / "minimal.json", minimal)
+        out["minimal"] = {k: minimal[k] for k in ("minimal", "dimension", "max_loss")}
     for m, mdir in _iter(method_dirs(ctx.root, ctx.cfg).items(), ctx.progress, "analyze"):
         model, params = train_mod.load_vae(mdir)
         lat = {}
@@ -187,6 +196,8 @@ def stage_analyze(ctx: StageContext) -> dict:
         rec = {"method": m, "split": a.split, "threshold": a.threshold, "latent_dim": int(z.shape[1]),
                "std": std.tolist(), "order": order.tolist(), "mask": mask.tolist(), "n_active": int(mask.sum()),
                "hoyer": hoyer, "recon_mse_img": mse_img, "recon_mse_vec": mse_vec}
+        if probing:
+            rec["probe"] = probes.method_probes(ctx, m, mdir, splits, names, z, a.split)
         write_json(folder / "analysis.json", rec)
         out[m] = {"n_active": rec["n_active"], "hoyer": hoyer[a.split], "recon_mse_img": mse_img,
                   "recon_mse_vec": mse_vec}
