@@ -142,7 +142,7 @@ def main(argv=None) -> int:
     out["us"]["update_topk"] = timed(refit_loop(lambda st, c, sc: P.update_hak(cfg, st, c, sc)),
                                      state, cand0, scores0) * 1e6
 
-    def update_slice0(st, cand, sc):  # session 2's refit: best = top[0] / elites[..., 0]
+    def update_slice0(st, cand, sc):  # 2026-12-13's refit: best = top[0] / elites[..., 0]
         top, idx = jax.lax.top_k(sc, cfg.num_elites)
         el = jnp.take(cand, idx, axis=2)
         eta = cfg.smoothing

@@ -185,7 +185,7 @@ def test_budget_scale_sets_the_planners_budget_and_iterations_per_step_are_summa
 # --------------------------------------------------------------------------- end to end
 
 
-EXPECTED_FIGURES = {"learn", "recon_img", "recon_vec", "sparse", "latent", "world_nll", "pred_img", "pred_vec",
+EXPECTED_FIGURES = {"spectra", "factor_corr", "learn", "recon_img", "recon_vec", "sparse", "latent", "world_nll", "pred_img", "pred_vec",
                     "reward", "result"}
 
 
@@ -212,6 +212,13 @@ def test_tiny_pipeline_produces_every_artifact_and_figure(tiny_run):
         assert a["mask"] == (std > cfg.analyze.threshold).tolist()
         assert a["n_active"] == int(np.sum(a["mask"])) and len(std) == cfg.train.latent_dim
         assert 0.0 <= a["hoyer"]["train"] <= 1.0
+        # what the dims hold: every seed probed against the dataset's true state
+        pr = a["probe"]
+        assert pr["names"] == ["y", "z", "vy", "vz", "target_z", "object_dx"]
+        assert [r["seed"] for r in pr["seeds"]] == json.loads((tiny_run / "train-vae" / m / "summary.json").read_text())["seeds"]
+        assert all(len(r["active"]["mlp"]) == len(pr["names"]) and r["n_active"] == len(r["active_dims"])
+                   for r in pr["seeds"])
+        assert len(pr["corr"]) == cfg.train.latent_dim and len(pr["corr"][0]) == len(pr["names"])
         with np.load(tiny_run / "analyze" / m / "latents.npz") as f:
             assert f["test_z_mean"].shape == (splits["test"]["img"].shape[0], cfg.train.latent_dim)
     for m, k in cfg.combos():

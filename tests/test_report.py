@@ -107,3 +107,26 @@ def test_result_figure_draws_few_trials_as_dots_with_intervals(tmp_path):
     p = F.plot_latent_std({"qvae": np.linspace(0.21, 0.01, 30), "beta_vae": np.linspace(1.7, 0.3, 30)}, 0.15,
                           tmp_path / "latent.png", dpi=40)
     assert p.stat().st_size > 0
+
+
+def test_minimal_realization_claim_counts_seeds_whose_active_dims_carry_the_minimum():
+    from mqvae_jax.experiment.probes import carries_minimum
+    from mqvae_jax.experiment.report_realization import realization_claim
+
+    names = ["y", "z", "vy", "vz", "target_z", "object_dx"]
+    minimal = {"minimal": ["y", "z", "vy", "vz", "target_z"], "dimension": 5}
+
+    def seed(n_active, r2):
+        return {"n_active": n_active, "active": {"mlp": r2, "linear": r2}, "all": {"mlp": r2, "linear": r2}}
+
+    good = seed(6, [0.95, 0.99, 0.92, 0.97, 0.91, -0.1])  # object_dx is not needed
+    too_many = seed(8, [0.95, 0.99, 0.92, 0.97, 0.91, 0.5])
+    misses_target = seed(5, [0.95, 0.99, 0.92, 0.97, 0.6, 0.0])
+    assert carries_minimum(good, names, minimal["minimal"])
+    assert not carries_minimum(too_many, names, minimal["minimal"])
+    assert not carries_minimum(misses_target, names, minimal["minimal"])
+    probe = lambda seeds: {"qvae": {"probe": {"names": names, "seeds": seeds, "median": seeds[0]}}}  # noqa: E731
+    assert realization_claim(probe([good] * 25), minimal).verdict == "holds"
+    assert realization_claim(probe([misses_target] * 25), minimal).verdict == "does not hold"
+    assert realization_claim(probe([good, misses_target]), minimal).verdict == "not measured at this scale"
+    assert realization_claim({}, minimal).verdict == "not measured at this scale"

@@ -453,3 +453,48 @@ def plot_main(argv=None) -> int:
     print(out)
     return 0
 
+
+
+def plot_seed_spectra(per_seed: Mapping[str, Sequence[Sequence[float]]], threshold: float, path, dpi: int = 110):
+    """Every seed's sorted std spectrum of the encoder means, one panel per method on one shared
+    log y-scale, with the threshold line: whether the spectrum separates into used and collapsed
+    dims (a knee) in every seed, or declines smoothly."""
+    plt = _plt()
+    n = len(per_seed)
+    fig, axes = plt.subplots(1, n, figsize=(4.6 * n, 3.4), squeeze=False, sharey=True)
+    for ax, (m, spectra) in zip(axes[0], per_seed.items()):
+        for s in spectra:
+            s = np.maximum(np.sort(np.asarray(s, float))[::-1], 1e-6)
+            ax.plot(np.arange(1, len(s) + 1), s, "-", lw=0.8, alpha=0.6, color="tab:blue")
+        ax.axhline(threshold, color="tab:red", ls="--", lw=1, label=f"threshold {threshold}")
+        ax.set_yscale("log")
+        ax.set_xlabel("latent dimension (sorted by std)")
+        ax.set_ylabel("std of encoder mean (log)")
+        ax.set_title(f"{METHOD_LABEL.get(m, m)}: {len(spectra)} seeds", fontsize=9)
+        ax.legend(fontsize=7)
+    return _save(fig, path, dpi)
+
+
+def plot_factor_corr(corr: Mapping[str, Sequence[Sequence[float]]], names: Sequence[str], std: Mapping[str, Sequence[float]],
+                     threshold: float, path, dpi: int = 110):
+    """|corr| of each latent dim (rows, sorted by std, active dims marked) with each true factor
+    (columns), one heat map per method: which dims hold which factor."""
+    plt = _plt()
+    n = len(corr)
+    fig, axes = plt.subplots(1, n, figsize=(3.2 * n + 1.0, 6.0), squeeze=False)
+    im = None
+    for ax, (m, c) in zip(axes[0], corr.items()):
+        s = np.asarray(std[m], float)
+        order = np.argsort(-s, kind="stable")
+        c = np.asarray(c, float)[order]
+        im = ax.imshow(np.nan_to_num(c), vmin=0, vmax=1, cmap="viridis", aspect="auto")
+        ax.set_xticks(range(len(names)), names, rotation=60, fontsize=7)
+        ax.set_yticks(range(len(order)), [f"{d}{'*' if s[d] > threshold else ''}" for d in order], fontsize=6)
+        ax.set_ylabel(f"latent dim by std (* std > {threshold})")
+        ax.set_title(METHOD_LABEL.get(m, m), fontsize=9)
+    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="|corr(dim, factor)|")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    _plt().close(fig)
+    return path

@@ -27,9 +27,9 @@ WORLD_NETS = {
     "stretch-reach": {"dyn_hidden": (10, 10), "rew_hidden": (10, 10)},
 }
 
-#: The stretch-reach camera of the ``paper`` preset (ours; the paper's images came from a real
-#: camera): exposure gain, per-episode lighting jitter, per-pixel sensor noise. ``paper-clean``
-#: renders without them and feeds the raw arm state, as every run before 2026-12-15 did.
+#: The camera model measured on stretch-reach (``--set collect.camera_*``; the paper's images came
+#: from a real camera): exposure gain, per-episode lighting jitter, per-pixel sensor noise. Not in
+#: any preset: at the paper's scale it cost the closed loop (docs/stretch_reach.md).
 STRETCH_CAMERA = {"camera_exposure": 0.55, "camera_light_jitter": 0.1, "camera_sensor_noise": 0.02}
 
 #: Tables param_highway / param_stretch: CEM (K, H, iterations, elite ratio nu, smoothing eta)
@@ -112,10 +112,11 @@ def paper_config(task: str) -> RunConfig:
     if task == "stretch-reach":
         return RunConfig(
             task=task, preset="paper", label="paper settings (Tables comp_stretch, net_vae, net_world, learn, param_stretch)",
-            # A real camera's exposure, lighting and sensor noise, and the arm state standardised
-            # (ours, not the paper's tables: with the clean render and the raw arm state the
-            # q-VAE kept no dimension above 0.15; docs/stretch_reach.md, "Minimal realization").
-            collect=CollectConfig(preset="paper", seed=0, explore_prob=0.3, **STRETCH_CAMERA),
+            # The arm state standardised (ours, not in the paper's tables: with the raw arm state the
+            # q-VAE kept no dimension above 0.15 at the paper's schedule and its velocities went
+            # unencoded; docs/stretch_reach.md, "Minimal realization"). The clean render: the camera
+            # model (STRETCH_CAMERA) balanced the loss terms but cost the closed loop.
+            collect=CollectConfig(preset="paper", seed=0, explore_prob=0.3),
             methods=_methods_from_paper(task),
             train=TrainStageConfig(methods=PAPER_METHODS[task], num_seeds=25, epochs=300, latent_dim=TASK_LATENT_DIM[task],
                                    vec_standardize=True),
@@ -147,10 +148,9 @@ def paper_config(task: str) -> RunConfig:
 def make_config(task: str, preset: str = "quick") -> RunConfig:
     """The ``preset`` config for ``task``.
 
-    * ``paper``: the paper's settings (:func:`paper_config`); on stretch-reach with a camera model
-      and the standardised arm state (ours, measured: docs/stretch_reach.md).
-    * ``paper-clean``: the same without the camera model and the standardisation (the render and
-      the inputs of the runs before 2026-12-15); on highway the same as ``paper``.
+    * ``paper``: the paper's settings (:func:`paper_config`); on stretch-reach with the arm state
+      standardised (ours, measured: docs/stretch_reach.md; ``--set train.vec_standardize=false``
+      feeds it raw, as the runs before 2026-12-15 did).
     * ``quick``: the README's main job, end to end on a 2-core CPU in about 10 minutes
       (stretch-reach): few seeds, few epochs, a subsampled training set, one trial per
       target height, the paper's CEM and real-time budget. The report labels every
@@ -162,13 +162,6 @@ def make_config(task: str, preset: str = "quick") -> RunConfig:
     cfg = paper_config(task)
     if preset == "paper":
         return cfg
-    if preset == "paper-clean":
-        cfg.preset = preset
-        cfg.label = ("paper settings with the clean render and the raw arm state (no camera model, no "
-                     "standardisation)")
-        cfg.collect.camera_exposure, cfg.collect.camera_light_jitter, cfg.collect.camera_sensor_noise = 1.0, 0.0, 0.0
-        cfg.train.vec_standardize = False
-        return cfg
     cfg.preset = preset
     t, w, e = cfg.train, cfg.world, cfg.evaluate
     if preset == "quick":
@@ -178,6 +171,7 @@ def make_config(task: str, preset: str = "quick") -> RunConfig:
         t.num_seeds, t.epochs, t.batch_size, t.learning_rate, t.checkpoint_every = 2, 12, 32, 1e-3, 4
         e.trials, e.episodes = 2, 3
         w.num_seeds = 1
+        cfg.analyze.probe_mlp_steps, cfg.analyze.minimal_steps = 500, 1000  # CPU-sized probe fits
         if task == "stretch-reach":
             # The paper's 2,983 tuples (6 s to collect on the CPU) and world-model training: with
             # 600 tuples no quick policy reached a target, with these they do (docs/pipeline.md).

@@ -19,6 +19,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from mqvae_jax.experiment import claims as CL
+from mqvae_jax.experiment.report_realization import read_minimal, realization_claim, realization_section
 from mqvae_jax.experiment.figures import (
     METHOD_LABEL, combo_label, plot_ctrl, plot_latent_std, plot_learning, plot_predictions_images,
     plot_predictions_vectors, plot_recon_images, plot_recon_vectors, plot_result, plot_reward_pred, plot_sparsity,
@@ -127,7 +128,7 @@ def write_report(root, out_dir, cfg, progress: bool = True) -> dict:
     rows = claims(run)
     summary["claims"] = [dataclasses.asdict(c) for c in rows]
     md = [header(run), claims_section(rows), stages_section(run), settings_section(run), dataset_section(run, summary),
-          latent_section(run, figs, summary), world_section(run, figs, summary), control_section(run, figs, summary),
+          latent_section(run, figs, summary), realization_section(run, figs), world_section(run, figs, summary), control_section(run, figs, summary),
           paper_section(run, summary)]
     if figs.missing:
         md.append("## Not produced\n\n" + "\n".join(f"- {m}" for m in figs.missing) + "\n")
@@ -253,6 +254,8 @@ def claims(run: Run) -> list[CL.Claim]:
     rows = [CL.sparsity_claim(_active_per_seed(run), run.cfg.train.latent_dim,
                               "; ".join(f"{METHOD_LABEL[m]} {v}" for m, v in ad.items()) + f" (of {paper['latent_dim']})",
                               labels)]
+    if task == "stretch-reach":
+        rows.append(realization_claim(run.analyses, read_minimal(run.root)))
     rows += _recon_claims(run, "the q-VAE reconstructs at the same level as the others (Fig. sim_recon)")
     rows.append(_prediction_claim(run))
     if task == "stretch-reach":

@@ -10,60 +10,18 @@ stage writes only inside its own folder (docs/pipeline.md lists the artifacts).
 from __future__ import annotations
 
 import dataclasses
-import importlib
-import json
-import sys
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Mapping
 
 import numpy as np
 
-from mqvae_jax.experiment.config import TASKS, ConfigError, RunConfig, run_seed
+from mqvae_jax.experiment.config import ConfigError, RunConfig, run_seed
 from mqvae_jax.experiment.layout import (
-    dataset_dir, json_default, method_dirs, read_json, world_name, world_seed_dir, write_json,
+    dataset_dir, method_dirs, read_json, world_name, world_seed_dir, write_json,
 )
 
 
-class StageError(RuntimeError):
-    """A stage cannot run (a missing upstream stage, a bad artifact)."""
-
-
-@dataclasses.dataclass
-class StageContext:
-    """What a stage function gets: the config, the run folder and its own folder.
-
-    ``dir`` is where the stage writes: ``workdir`` when given (the pipeline passes the
-    stage's temporary folder ``ROOT/.<stage>.partial``, swapped in for ``ROOT/<stage>`` once the
-    outputs are valid), else ``ROOT/<stage>``. Other stages' outputs are read through
-    :meth:`path`."""
-
-    cfg: RunConfig
-    root: Path
-    stage: str
-    progress: bool = True
-    workdir: Path | None = None
-
-    @property
-    def dir(self) -> Path:
-        return self.workdir if self.workdir is not None else self.root / self.stage
-
-    def path(self, stage: str) -> Path:
-        return self.root / stage
-
-    def log(self, msg: str):
-        if self.progress:
-            print(f"[{self.stage}] {msg}", file=sys.stderr, flush=True)
-
-
-# --------------------------------------------------------------------------- task modules
-
-
-def task_module(task: str):
-    """``envs.stretch_reach`` or ``envs.highway`` (imported lazily: mujoco / highway-env)."""
-    name = {"stretch-reach": "envs.stretch_reach", "highway": "envs.highway"}.get(task)
-    if name is None:
-        raise ConfigError("task", f"unknown task {task!r}; expected one of {list(TASKS)}")
-    return importlib.import_module(name)
+from mqvae_jax.experiment.context import StageContext, StageError, task_module  # noqa: E402,F401
 
 
 # --------------------------------------------------------------------------- stage 1: collect
@@ -411,227 +369,6 @@ def _open_loop_predictions(wmod, wm, model, params, test, lat, mask, starts, hor
             "pred_true_reward": np.stack(true_rew)}
 
 
-# --------------------------------------------------------------------------- stage 5: evaluate
-
-
-def cem_config_for(cfg: RunConfig):
-    from mqvae_jax.plan.cem import CEMConfig
-
-    e = cfg.evaluate
-    return CEMConfig(horizon=e.horizon, max_iterations=e.max_iterations, action_dim=2, action_low=-1.0,
-                     action_high=1.0, num_candidates=e.num_candidates, elite_ratio=e.elite_ratio,
-                     smoothing=e.smoothing, init_std=e.init_std)
-
-
-def world_seeds(root, method: str, masking: str) -> list[dict]:
-    """The world-model seeds that ``train-world`` wrote for ``method`` / ``masking`` (from its
-    summary; a run from before world-model seeds has seed 0 only)."""
-    folder = Path(root) / "train-world" / world_name(method, masking)
-    summ = read_json(folder / "summary.json") if (folder / "summary.json").exists() else {}
-    return summ.get("world_seeds") or [{"seed_index": 0, "dir": "."}]
-
-
-def planner_budget_s(cfg: RunConfig) -> float:
-    """Wall time the planner gets per control step: ``budget_s * budget_scale``."""
-    return cfg.evaluate.budget_s * cfg.evaluate.budget_scale
-
-
-def make_policy(cfg: RunConfig, root, method: str, masking: str, world_seed: int = 0):
-    """The closed-loop policy of ``method`` / ``masking``: encoder -> (mask) -> real-time CEM
-    on the learned world model (world-model seed ``world_seed``)."""
-    from mqvae_jax import vae as train_mod
-    from mqvae_jax.plan.policy import LatentCEMPolicy
-    from mqvae_jax.world import load_world_model
-
-    root = Path(root)
-    model, params = train_mod.load_vae(root / "train-vae" / method)
-    folder = world_seed_dir(root / "train-world" / world_name(method, masking), world_seed)
-    wm = load_world_model(folder / "world_model.npz")  # carries the mask it was trained with
-    return LatentCEMPolicy(model, params, wm, cem_config_for(cfg), budget_s=planner_budget_s(cfg),
-                           cpu_constrained=cfg.evaluate.cpu_constrained)
-
-
-class StepIterations:
-    """A policy whose CEM runs a given number of iterations at each step, not the budget's:
-    ``counts[episode][step]`` for the ``episode``-th :meth:`reset` since construction (the
-    order the task's ``evaluate`` runs its episodes in). ``counts`` is a callable
-    ``(episode, step) -> int``."""
-
-    def __init__(self, policy, counts: Callable[[int, int], int]):
-        self.policy, self.counts = policy, counts
-        self.episode, self.step = -1, 0
-
-    def reset(self):
-        self.policy.reset()
-        self.episode, self.step = self.episode + 1, 0
-
-    def __call__(self, img, vec):
-        n = self.counts(self.episode, self.step)
-        self.step += 1
-        return self.policy(img, vec, iterations=n)
-
-
-def _episode_key(r: Mapping) -> tuple:
-    """What identifies one evaluation episode across runs: world seed and target + trial
-    (stretch-reach) or scene seed (highway)."""
-    if "target_z" in r:
-        return (int(r.get("world_seed", 0)), round(float(r["target_z"]), 6), int(r["trial"]))
-    return (int(r.get("world_seed", 0)), int(r["seed"]))
-
-
-def replay_counts(replay_from, name: str, world_seed: int) -> list[list[int]]:
-    """Per episode, the per-step CEM iteration counts that run ``replay_from`` recorded for
-    combo ``name`` and world-model seed ``world_seed``, in episode order."""
-    path = Path(replay_from) / "evaluate" / name / "episodes.json"
-    if not path.is_file():
-        raise StageError(f"evaluate.replay_from: {path} does not exist (combo {name} was not evaluated there)")
-    recs = [r for r in read_json(path)["records"] if int(r.get("world_seed", 0)) == world_seed]
-    if any(not r.get("iterations") for r in recs):
-        raise StageError(f"evaluate.replay_from: {path} holds episodes without per-step iterations "
-                         "(recorded before they were kept); rerun its evaluate stage")
-    return [[int(n) for n in r["iterations"]] for r in recs]
-
-
-def _iteration_policy(cfg: RunConfig, policy, name: str, world_seed: int):
-    """``policy`` as ``evaluate.iterations_mode`` asks: budgeted, fixed or replayed counts;
-    the replayed episodes (or None) come back too, for checking what was replayed."""
-    e = cfg.evaluate
-    if e.iterations_mode == "fixed":
-        return StepIterations(policy, lambda ep, t: e.fixed_iterations), None
-    if e.iterations_mode == "replay":
-        counts = replay_counts(e.replay_from, name, world_seed)
-
-        def at(ep, t):
-            if ep >= len(counts) or t >= len(counts[ep]):
-                raise StageError(f"evaluate.replay_from: {name} world seed {world_seed} episode {ep} step {t} "
-                                 f"was not recorded there; the replayed run differs from this one (its world model, "
-                                 f"seed, targets or platform)")
-            return counts[ep][t]
-
-        return StepIterations(policy, at), counts
-    return policy, None
-
-
-def iteration_stats(records: Sequence[Mapping]) -> dict | None:
-    """Distribution of the CEM iterations per control step over ``records``: min, median, mean, max
-    and ``{count: steps}``; None when no record holds per-step iterations."""
-    its = [int(n) for r in records for n in (r.get("iterations") or [])]
-    if not its:
-        return None
-    vals, cnt = np.unique(its, return_counts=True)
-    return {"steps": len(its), "min": int(vals[0]), "median": float(np.median(its)), "mean": float(np.mean(its)),
-            "max": int(vals[-1]),
-            "histogram": {str(int(v)): int(c) for v, c in zip(vals, cnt)}}
-
-
-def normalize_record(r: Mapping) -> dict:
-    """One episode record in the pipeline's vocabulary, whatever the task module called it:
-    ``steps``, ``total_reward``, ``mean_reward``, ``mean_iterations``, ``success`` (reached
-    the target / survived every step) and ``target_z`` (stretch-reach)."""
-    out = dict(r)
-    steps = int(r["steps"])
-    total = r.get("total_reward", r.get("reward"))
-    if isinstance(total, (list, tuple)):
-        total = float(np.sum(total))
-    rewards = r.get("rewards")
-    if total is None and rewards is not None:
-        total = float(np.sum(rewards))
-    out["total_reward"] = None if total is None else float(total)
-    if r.get("mean_reward") is None and out["total_reward"] is not None:
-        out["mean_reward"] = out["total_reward"] / max(steps, 1)
-    it = r.get("mean_iterations")
-    if it is None and r.get("iterations"):
-        it = float(np.mean(r["iterations"]))
-    out["mean_iterations"] = None if it is None else float(it)
-    if "success" not in r and "survived" in r:
-        out["success"] = bool(r["survived"])
-    out["steps"] = steps
-    return out
-
-
-def episode_summary(records: Sequence[Mapping]) -> dict:
-    """Means over episodes (``records`` normalised by :func:`normalize_record`)."""
-    def mean_of(key):
-        vals = [float(r[key]) for r in records if r.get(key) is not None]
-        return float(np.mean(vals)) if vals else None
-
-    out = {"episodes": len(records), "mean_steps": mean_of("steps"), "mean_total_reward": mean_of("total_reward"),
-           "mean_reward": mean_of("mean_reward"), "mean_iterations": mean_of("mean_iterations")}
-    if records and "success" in records[0]:
-        out["successes"] = int(sum(bool(r["success"]) for r in records))
-        out["success_rate"] = float(np.mean([bool(r["success"]) for r in records]))
-        ok = [float(r["steps"]) for r in records if r["success"]]
-        out["mean_steps_success"] = float(np.mean(ok)) if ok else None
-    if records and "final_distance" in records[0]:
-        out["mean_final_distance"] = mean_of("final_distance")
-    out["iterations_per_step"] = iteration_stats(records)
-    return out
-
-
-def stage_evaluate(ctx: StageContext) -> dict:
-    import jax
-
-    cfg, e = ctx.cfg, ctx.cfg.evaluate
-    env = task_module(cfg.task)
-    done_worlds = {p.name for p in (ctx.path("train-world")).iterdir() if (p / "world_model.npz").exists()}
-    # One env for every combo (its jitted step compiles once).
-    # the evaluation renders with the collection's camera, so the policy sees the images it was trained on
-    sim = env.StretchReach(max_steps=e.max_steps, **cfg.collect.env_options()) if cfg.task == "stretch-reach" else None
-    out = {"mode": "cpu-constrained" if e.cpu_constrained else f"native ({jax.default_backend()})",
-           "budget_s": e.budget_s, "budget_scale": e.budget_scale, "planner_budget_s": planner_budget_s(cfg),
-           "backend": jax.default_backend(), "iterations_mode": e.iterations_mode,
-           "fixed_iterations": e.fixed_iterations if e.iterations_mode == "fixed" else None,
-           "replay_from": str(Path(e.replay_from).resolve()) if e.iterations_mode == "replay" else None,
-           "combos": {}}
-    for j, (m, k) in enumerate(cfg.combos()):
-        name = world_name(m, k)
-        if name not in done_worlds:
-            ctx.log(f"{name}: no world model (see train-world), not evaluated")
-            out["combos"][name] = {"skipped": "no world model"}
-            continue
-        ctx.log(f"{name} ({j + 1}/{len(cfg.combos())})")
-        # One seed for every combo and world model: all of them face the same targets / scenes.
-        seed = run_seed(cfg, "evaluate")
-        records, per_seed = [], []
-        for ws in world_seeds(ctx.root, m, k):
-            policy, replayed = _iteration_policy(cfg, make_policy(cfg, ctx.root, m, k, world_seed=int(ws["seed_index"])),
-                                                 name, int(ws["seed_index"]))
-            if cfg.task == "stretch-reach":
-                recs = env.evaluate(policy, target_heights=tuple(e.target_heights), trials=e.trials, seed=seed,
-                                    progress=ctx.progress, env=sim)
-            else:
-                recs = env.evaluate(policy, episodes=e.episodes, seed=seed, max_steps=e.max_steps,
-                                    progress=ctx.progress)
-            recs = [{**normalize_record(r), "world_seed": int(ws["seed_index"])} for r in recs]
-            if replayed is not None:
-                _check_replayed(cfg.evaluate.replay_from, name, int(ws["seed_index"]), recs)
-            per_seed.append({"world_seed": int(ws["seed_index"]), **episode_summary(recs)})
-            records += recs
-        folder = ctx.dir / name
-        folder.mkdir(parents=True, exist_ok=True)
-        write_json(folder / "episodes.json", {"method": m, "masking": k, "seed": seed, "records": records})
-        summ = episode_summary(records)
-        summ["world_seeds"] = len(per_seed)
-        summ["per_world_seed"] = per_seed
-        if cfg.task == "stretch-reach":
-            summ["per_height"] = {
-                f"{h:.2f}": episode_summary([r for r in records if abs(float(r["target_z"]) - h) < 1e-6])
-                for h in e.target_heights}
-        out["combos"][name] = summ
-        ctx.log(f"{name}: {json.dumps(summ, default=json_default)[:300]}")
-    write_json(ctx.dir / "summary.json", out)
-    return out
-
-
-def _check_replayed(replay_from, name: str, world_seed: int, recs: Sequence[Mapping]) -> None:
-    """The replay ran the recorded run's episodes (same targets / scenes, same count), not others."""
-    path = Path(replay_from) / "evaluate" / name / "episodes.json"
-    old = [r for r in read_json(path)["records"] if int(r.get("world_seed", 0)) == world_seed]
-    if [_episode_key(r) for r in old] != [_episode_key(r) for r in recs]:
-        raise StageError(f"evaluate.replay_from: {path} recorded other episodes (targets, trials or scenes) than "
-                         f"this run's {name} world seed {world_seed}; a replay needs the same evaluate settings")
-
-
 # --------------------------------------------------------------------------- stage 6: report
 
 
@@ -640,6 +377,11 @@ def stage_report(ctx: StageContext) -> dict:
 
     return report.write_report(ctx.root, ctx.dir, ctx.cfg, progress=ctx.progress)
 
+
+from mqvae_jax.experiment.evaluation import (  # noqa: E402,F401  (the evaluate stage and its helpers)
+    cem_config_for, episode_summary, iteration_stats, make_policy, normalize_record, planner_budget_s, replay_counts,
+    stage_evaluate, world_seeds,
+)
 
 STAGE_FUNCS: dict[str, Callable[[StageContext], dict]] = {
     "collect": stage_collect,
