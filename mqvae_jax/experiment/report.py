@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import time
 from pathlib import Path
 from typing import Callable, Sequence
@@ -19,7 +18,9 @@ from typing import Callable, Sequence
 import numpy as np
 
 from mqvae_jax.experiment import claims as CL
-from mqvae_jax.experiment.report_realization import read_minimal, realization_claim, realization_section
+from mqvae_jax.experiment.report_claims import claims  # noqa: F401  (the Claims table rows)
+from mqvae_jax.experiment.report_data import Run, _fmt, _read, _table, load_run  # noqa: F401
+from mqvae_jax.experiment.report_realization import realization_section
 from mqvae_jax.experiment.figures import (
     METHOD_LABEL, combo_label, plot_ctrl, plot_latent_std, plot_learning, plot_predictions_images,
     plot_predictions_vectors, plot_recon_images, plot_recon_vectors, plot_result, plot_reward_pred, plot_sparsity,
@@ -30,71 +31,6 @@ from mqvae_jax.experiment.figures import (
 VEC_NAMES = {"stretch-reach": ["y [m]", "z [m]", "v_y [m/s]", "v_z [m/s]"], "highway": ["v_x [m/s]", "v_y [m/s]"]}
 #: Success on stretch-reach is reward -(e + 0.3 v) >= -0.02: at rest, a distance of 0.02 m.
 SUCCESS_DISTANCE_M = 0.02
-
-
-def _read(path) -> dict | None:
-    p = Path(path)
-    return json.loads(p.read_text()) if p.exists() else None
-
-
-def _fmt(v, nd=3) -> str:
-    if v is None:
-        return "–"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, (int, np.integer)):
-        return f"{int(v):,}"
-    if isinstance(v, float):
-        if not math.isfinite(v):
-            return str(v)
-        return f"{v:.{nd}g}" if abs(v) < 1e4 else f"{v:,.0f}"
-    return str(v)
-
-
-def _table(header: Sequence[str], rows: Sequence[Sequence]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(_fmt(c) if not isinstance(c, str) else c for c in row) + " |" for row in rows]
-    return "\n".join(lines)
-
-
-@dataclasses.dataclass
-class Run:
-    """Everything the report reads from one run folder (missing parts are empty)."""
-
-    root: Path
-    cfg: object
-    stages: dict
-    analyses: dict  # method -> analysis.json
-    trained: dict  # method -> train-vae summary.json
-    worlds: dict  # combo -> train-world summary.json
-    test_eval: dict  # combo -> test_eval.npz arrays
-    ev: dict | None  # evaluate/summary.json
-    episodes: dict  # combo -> episode records
-
-
-def load_run(root, cfg) -> Run:
-    """Read every artifact the report uses, once."""
-    from mqvae_jax.experiment.layout import read_stage, world_name
-
-    root = Path(root)
-    stages = {s: read_stage(root, s) for s in ("collect", "train-vae", "analyze", "train-world", "evaluate")}
-    methods = list(cfg.train.methods)
-    analyses = {m: a for m in methods if (a := _read(root / "analyze" / m / "analysis.json"))}
-    trained = {m: t for m in methods if (t := _read(root / "train-vae" / m / "summary.json"))}
-    worlds, test_eval = {}, {}
-    for m in methods:
-        for k in cfg.world.maskings:
-            n = world_name(m, k)
-            if (s := _read(root / "train-world" / n / "summary.json")):
-                worlds[n] = s
-                with np.load(root / "train-world" / n / "test_eval.npz") as f:
-                    test_eval[n] = {key: f[key] for key in f.files}
-    ev = _read(root / "evaluate" / "summary.json")
-    episodes = {}
-    for n in (ev or {}).get("combos", {}):
-        if (rec := _read(root / "evaluate" / n / "episodes.json")):
-            episodes[n] = rec["records"]
-    return Run(root, cfg, stages, analyses, trained, worlds, test_eval, ev, episodes)
 
 
 class Figures:
@@ -136,135 +72,6 @@ def write_report(root, out_dir, cfg, progress: bool = True) -> dict:
     (out_dir / "report.md").write_text(text)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True, default=str))
     return {"figures": figs.drawn, "missing": figs.missing, "summary": summary}
-
-
-# --------------------------------------------------------------------------- claims
-
-
-def _active_per_seed(run: Run) -> dict:
-    return {m: [v["active_dims"] for v in (t.get("final_val") or {}).values() if "active_dims" in v]
-            for m, t in run.trained.items()}
-
-
-def _recon_claims(run: Run, paper_note: str) -> list[CL.Claim]:
-    """Reconstruction parity: the q-VAE's validation MSE vs the best other method's, per seed."""
-    out = []
-    for key, what in (("img_mse", "image"), ("vec_mse", "vector")):
-        per = {m: [v[key] for v in (t.get("final_val") or {}).values() if key in v] for m, t in run.trained.items()}
-        others = {m: v for m, v in per.items() if m != "qvae" and v}
-        name = f"reconstruction parity ({what}): the q-VAE's error at the level of the best other method"
-        if not per.get("qvae") or not others:
-            out.append(CL.unmeasured(name, paper_note, "needs the q-VAE and another method trained"))
-            continue
-        best = min(others, key=lambda m: float(np.mean(others[m])))
-        ratio = CL.geometric_ratio(per["qvae"], others[best]) if min(len(per["qvae"]), len(others[best])) >= 2 else None
-        out.append(CL.parity_claim(name, paper_note, ratio, f"q-VAE / {METHOD_LABEL[best]} validation MSE",
-                                   f"per seed (n = {len(per['qvae'])} / {len(others[best])}), geometric means, Welch on logs"))
-    return out
-
-
-def _prediction_claim(run: Run) -> CL.Claim:
-    """Prediction parity: masked vs unmasked q-VAE world model, one-step reward error, paired."""
-    name = "prediction parity: the masked q-VAE world model predicts the reward as well as the unmasked one"
-    paper_note = "the minimal world model keeps the prediction (Figs. sim_world, exp_pred, exp_reward)"
-    a, b = run.test_eval.get("qvae_masked"), run.test_eval.get("qvae_unmasked")
-    if a is None or b is None:
-        return CL.unmeasured(name, paper_note, "needs both q-VAE world models (world.maskings)")
-    ea = (np.asarray(a["reward_pred"]) - np.asarray(a["reward_true"])) ** 2
-    eb = (np.asarray(b["reward_pred"]) - np.asarray(b["reward_true"])) ** 2
-    ratio = CL.bootstrap_ratio(list(ea), list(eb), paired=True)
-    return CL.parity_claim(name, paper_note, ratio, "reward MSE w/ / w/o mask",
-                           f"paired over {ea.size} test tuples, bootstrap (the dynamics NLL is left out: it sums over "
-                           "a different number of state dims)")
-
-
-def _iters(run: Run, combo: str) -> list[list[int]]:
-    return [r.get("iterations") or [r["mean_iterations"]] for r in run.episodes.get(combo, [])
-            if r.get("iterations") or r.get("mean_iterations") is not None]
-
-
-def _iteration_claim(run: Run, a: str, b: str, bound: float, paper_note: str) -> CL.Claim:
-    """Iterations per step of combo ``a`` over combo ``b`` above ``bound``."""
-    cfg = run.cfg
-    name = f"iterations gained by masking: {combo_label(a)} runs more than {bound:g}x the CEM iterations of {combo_label(b)}"
-    mode = (run.ev or {}).get("iterations_mode", "budget")
-    ia, ib = _iters(run, a), _iters(run, b)
-    if not ia or not ib:
-        return CL.unmeasured(name, paper_note, f"needs {combo_label(a)} and {combo_label(b)} evaluated")
-    if mode == "fixed":
-        return CL.unmeasured(name, paper_note, "evaluate.iterations_mode = fixed: the count is set, not measured")
-    flat = [n for e in ia + ib for n in e]
-    if min(flat) >= cfg.evaluate.max_iterations:
-        return CL.unmeasured(name, paper_note, f"every step ran all {cfg.evaluate.max_iterations} iterations: the "
-                             f"{cfg.evaluate.budget_s} s budget never bound on this machine", "ratio 1 (capped)")
-    note = f"episodes resampled, n = {len(ia)} / {len(ib)} episodes" + (" (counts replayed from a budgeted run)"
-                                                                         if mode == "replay" else "")
-    return CL.ratio_claim(name, paper_note, CL.bootstrap_ratio(ia, ib), bound, "above", "iterations ratio",
-                          "needs >= 2 episodes per policy", note)
-
-
-def _outcomes(run: Run, combo: str, height: float | None = None) -> tuple[int, int]:
-    rs = [r for r in run.episodes.get(combo, []) if height is None or abs(float(r["target_z"]) - height) < 1e-6]
-    return sum(bool(r["success"]) for r in rs), len(rs)
-
-
-def _stretch_control_claims(run: Run, paper) -> list[CL.Claim]:
-    q, b = "qvae_masked", "beta_vae_unmasked"
-    lq, lb = combo_label(q), combo_label(b)
-    if q not in run.episodes or b not in run.episodes:
-        return [CL.unmeasured(f"control: {lq} vs {lb}", paper["success"], "needs both policies evaluated")]
-    out = [CL.rate_claim(f"control: {lq} reaches the target in most trials", paper["success"], *_outcomes(run, q), 0.5),
-           CL.rate_difference_claim(f"control: {lq} succeeds more often than {lb}", paper["success"],
-                                    _outcomes(run, q), _outcomes(run, b), (lq, lb))]
-    top = max(run.cfg.evaluate.target_heights)
-    out.append(CL.rate_difference_claim(f"control at {top:.2f} m: {lq} succeeds more often than {lb}",
-                                        f"at 0.4 m: {paper['success']}", _outcomes(run, q, top), _outcomes(run, b, top),
-                                        (lq, lb)))
-    steps = {c: [r["steps"] for r in run.episodes[c] if r["success"]] for c in (q, b)}
-    ratio = CL.bootstrap_ratio(steps[q], steps[b]) if min(map(len, steps.values())) >= 2 else None
-    out.append(CL.ratio_claim(f"speed: {lq} reaches the target in fewer steps than {lb}", "q-VAE ≈20 % sooner",
-                              ratio, 1.0, "below", "steps ratio (successful trials)",
-                              f"needs >= 2 successful trials per policy (have {len(steps[q])} / {len(steps[b])})",
-                              f"n = {len(steps[q])} / {len(steps[b])} successful trials"))
-    return out
-
-
-def _highway_control_claims(run: Run, paper) -> list[CL.Claim]:
-    max_steps = run.cfg.evaluate.max_steps
-    steps = {c: [float(r["steps"]) for r in rs] for c, rs in run.episodes.items()}
-    out = []
-    if "qvae_masked" in steps:
-        out.append(CL.mean_claim(f"control: {combo_label('qvae_masked')} survives most of the {max_steps} steps",
-                                 paper["success"], steps["qvae_masked"], max_steps / 2, "mean steps", "episodes"))
-    if "beta_vae_masked" in steps and "beta_vae_unmasked" in steps:
-        out.append(CL.difference_claim("control: the mask makes the β-VAE policy worse (fewer steps survived)",
-                                       paper["success"], steps["beta_vae_masked"], steps["beta_vae_unmasked"],
-                                       "steps w/ − w/o mask", "episodes"))
-    return out or [CL.unmeasured("control", paper["success"], "no evaluated policy")]
-
-
-def claims(run: Run) -> list[CL.Claim]:
-    """The Claims table's rows, in the paper's order: sparsity, reconstruction, prediction,
-    iterations, control success and speed."""
-    from mqvae_jax.experiment.presets import PAPER
-
-    task, paper = run.cfg.task, PAPER[run.cfg.task]
-    labels = {m: METHOD_LABEL[m] for m in run.trained}
-    ad = paper["active_dims"]
-    rows = [CL.sparsity_claim(_active_per_seed(run), run.cfg.train.latent_dim,
-                              "; ".join(f"{METHOD_LABEL[m]} {v}" for m, v in ad.items()) + f" (of {paper['latent_dim']})",
-                              labels)]
-    if task == "stretch-reach":
-        rows.append(realization_claim(run.analyses, read_minimal(run.root)))
-    rows += _recon_claims(run, "the q-VAE reconstructs at the same level as the others (Fig. sim_recon)")
-    rows.append(_prediction_claim(run))
-    if task == "stretch-reach":
-        rows.append(_iteration_claim(run, "qvae_masked", "beta_vae_unmasked", 2.0, paper["iterations"]))
-        rows += _stretch_control_claims(run, paper)
-    else:
-        rows.append(_iteration_claim(run, "qvae_masked", "qvae_unmasked", 1.0, paper["iterations"]))
-        rows += _highway_control_claims(run, paper)
-    return rows
 
 
 def claims_section(rows: Sequence[CL.Claim]) -> str:

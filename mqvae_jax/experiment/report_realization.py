@@ -11,6 +11,7 @@ import numpy as np
 from mqvae_jax.experiment import claims as CL
 from mqvae_jax.experiment.figures import METHOD_LABEL, plot_factor_corr, plot_seed_spectra
 from mqvae_jax.experiment.probes import carries_minimum
+from mqvae_jax.experiment.report_data import _table
 
 R2_MIN = 0.9  # the bar: every factor of the minimum with MLP-probe R^2 >= 0.9
 
@@ -70,8 +71,6 @@ def realization_section(run, fig) -> str:
             rows.append([f"{METHOD_LABEL.get(m, m)} seeds (median of {len(p['seeds'])})",
                          float(np.median([r["n_active"] for r in p["seeds"]])),
                          *[f"{med['active'][i]:.2f} / {med['all'][i]:.2f}" for i in range(len(names))]])
-    from mqvae_jax.experiment.report import _table
-
     md.append("MLP-probe R^2 of each true factor from the active dims / from all dims (scored on "
               f"{next(iter(probed.values()))['score']}):\n\n" + _table(["model", "active dims", *names], rows) + "\n")
     if minimal:
