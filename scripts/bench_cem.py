@@ -37,6 +37,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from _bench import best_time_s, wall_times  # noqa: F401  (scripts/ is on sys.path when this runs as a script)
+
 SETTINGS = {
     "sim50": dict(S=50, dyn=(50, 50), rew=(20, 10), H=10, iters=10, budget=0.1),
     "sim8": dict(S=8, dyn=(50, 50), rew=(20, 10), H=10, iters=10, budget=0.1),
@@ -272,17 +274,6 @@ def _inline_cem_optimizer(torch, np):
 
 
 # ----------------------------------------------------------------------------- JAX side
-
-
-def best_time_s(f, x, n=10):
-    """Fastest of ``n`` timed calls of the jitted ``f(x)`` after one warm-up call."""
-    f(x).block_until_ready()
-    ts = []
-    for _ in range(n):
-        t = time.perf_counter()
-        f(x).block_until_ready()
-        ts.append(time.perf_counter() - t)
-    return min(ts)
 
 
 def roofline(jax, jnp, n):

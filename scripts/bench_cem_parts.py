@@ -30,6 +30,8 @@ import functools
 import json
 import time
 
+from _bench import wall_times  # scripts/ is on sys.path when this runs as a script
+
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -78,13 +80,7 @@ def main(argv=None) -> int:
         return (time.perf_counter() - t) / reps
 
     def median_us(f, n=20):  # wall time of a host-level call (dispatch and copies included)
-        f()
-        ts = []
-        for _ in range(n):
-            t = time.perf_counter()
-            f()
-            ts.append(time.perf_counter() - t)
-        return float(np.median(ts)) * 1e6
+        return float(np.median(wall_times(f, n))) * 1e6
 
     def refit_loop(update):  # update(state, cand, scores) -> state, reps times in one jit
         def loop(st, cand, sc):

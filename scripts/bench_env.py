@@ -23,22 +23,24 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _bench import wall_times  # noqa: E402
 
 
 def _timeit(fn, *args, steps: int, repeats: int):
     import jax
 
     t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
+    jax.block_until_ready(fn(*args))
     compile_s = time.perf_counter() - t0
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+
+    def run_steps():
+        out = None
         for _ in range(steps):
             out = fn(*args)
-        jax.block_until_ready(out)
-        best = min(best, (time.perf_counter() - t0) / steps)
-    return best, compile_s
+        return jax.block_until_ready(out)
+
+    return min(wall_times(run_steps, repeats, warmup=0)) / steps, compile_s
 
 
 def bench_batch(env, b: int, steps: int, repeats: int) -> dict:

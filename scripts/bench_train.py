@@ -42,7 +42,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bench_cem import best_time_s, roofline  # scripts/ is on sys.path when this runs as a script
+from _bench import best_time_s  # scripts/ is on sys.path when this runs as a script
+from bench_cem import roofline
 from mqvae_jax import vae as train
 from mqvae_jax.experiment.presets import qvae_preset as preset
 from mqvae_jax.core.networks import COMPUTE_DTYPES, CONV_IMPLS
