@@ -254,8 +254,8 @@ def test_tiny_pipeline_produces_every_artifact_and_figure(tiny_run):
     # The report opens with the Claims table, one verdict per claim; final distances are shown.
     assert md.index("## Claims") < md.index("## Stages") < md.index("## Latent space")
     summary = json.loads((tiny_run / "report" / "summary.json").read_text())
-    assert [c["claim"].split(":")[0] for c in summary["claims"]][:3] == ["sparsity", "reconstruction parity (image)",
-                                                                         "reconstruction parity (vector)"]
+    assert [c["claim"].split(":")[0] for c in summary["claims"]][:3] == [
+        "sparsity", "q-VAE's active dims are a minimal realization", "reconstruction parity (image)"]
     assert all(c["verdict"] in ("holds", "does not hold", "not measured at this scale") for c in summary["claims"])
     assert "final distance per trial [m]" in md and "as many as fit the 5.0 s budget" in md
     assert "| evaluate.episodes |" not in md, "stretch-reach does not read evaluate.episodes"

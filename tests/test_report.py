@@ -28,7 +28,23 @@ def _stretch_episodes(successes: int, n: int, iters: int, steps_ok: int = 5) -> 
     return out
 
 
-def _run(task: str, episodes: dict, **kw) -> R.Run:
+NAMES = ["y", "z", "vy", "vz", "target_z", "object_dx"]
+
+
+def _realizing_probes(root: Path) -> dict:
+    """analyze's records of a q-VAE whose every seed's 6 active dims hold the 5 factors of the
+    minimum, and the simulator's minimum itself (``root/analyze/minimal.json``)."""
+    import json
+
+    (root / "analyze").mkdir(parents=True, exist_ok=True)
+    (root / "analyze" / "minimal.json").write_text(json.dumps(
+        {"minimal": NAMES[:5], "dimension": 5, "max_loss": 0.005, "drop_one": {}, "names": NAMES}))
+    seed = {"n_active": 6, "active": {"mlp": [0.97, 0.99, 0.93, 0.95, 0.92, 0.0]},
+            "all": {"mlp": [0.97, 0.99, 0.93, 0.95, 0.92, 0.0]}}
+    return {"qvae": {"probe": {"names": NAMES, "seeds": [seed] * 25, "median": seed}}}
+
+
+def _run(task: str, episodes: dict, root: Path = Path("."), analyses: dict | None = None, **kw) -> R.Run:
     cfg = PR.make_config(task, "quick")
     rng = np.random.default_rng(0)
     r = rng.normal(size=200)
@@ -37,20 +53,22 @@ def _run(task: str, episodes: dict, **kw) -> R.Run:
     trained = _trained({"qvae": [5, 6, 5], "beta_vae": [30, 29, 30]},
                        {"qvae": [0.010, 0.011, 0.012], "beta_vae": [0.010, 0.012, 0.011]})
     ev = {"iterations_mode": kw.get("mode", "budget"), "budget_s": cfg.evaluate.budget_s, "combos": {}}
-    return R.Run(Path("."), cfg, {}, {}, trained, {}, test_eval, ev, episodes)
+    return R.Run(root, cfg, {}, analyses or {}, trained, {}, test_eval, ev, episodes)
 
 
 def _verdicts(run) -> dict:
     return {c.claim.split(":")[0] + ":" + c.claim.split(":")[1][:30]: c.verdict for c in R.claims(run)}
 
 
-def test_a_run_that_reproduces_the_paper_gets_holds_everywhere():
+def test_a_run_that_reproduces_the_paper_gets_holds_everywhere(tmp_path):
     run = _run("stretch-reach", {"qvae_masked": _stretch_episodes(6, 6, 20),
-                                 "beta_vae_unmasked": _stretch_episodes(2, 6, 8, steps_ok=8)})
+                                 "beta_vae_unmasked": _stretch_episodes(2, 6, 8, steps_ok=8)},
+               root=tmp_path, analyses=_realizing_probes(tmp_path))
     rows = R.claims(run)
     got = {c.claim: c.verdict for c in rows}
     assert all(v == CL.HOLDS for k, v in got.items() if not k.startswith(("speed", "control at"))), got
-    assert [c.claim.split(":")[0] for c in rows][:4] == ["sparsity", "reconstruction parity (image)",
+    assert [c.claim.split(":")[0] for c in rows][:5] == ["sparsity", "q-VAE's active dims are a minimal realization",
+                                                         "reconstruction parity (image)",
                                                          "reconstruction parity (vector)", "prediction parity"]
 
 
