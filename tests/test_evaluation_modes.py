@@ -13,14 +13,14 @@ from mqvae_jax.experiment import presets as PR
 from mqvae_jax.plan import cem as P
 from mqvae_jax.plan.realtime import RealtimeCEM
 
-from tests.test_planning import S0, lq_step
+from test_planning import S0, lq_step  # tests/ is on sys.path (pytest prepend import mode)
 
 
 def _trajectory(rt, steps, counts=None):
     """Closed loop on the LQ model: the actions, and the counts each step ran."""
     import jax.numpy as jnp
 
-    from tests.test_planning import A_LQ, B_LQ
+    from test_planning import A_LQ, B_LQ
 
     s, actions, ran = np.asarray(S0, np.float32), [], []
     for t in range(steps):
