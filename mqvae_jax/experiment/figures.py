@@ -301,20 +301,11 @@ def plot_ctrl(episodes: Mapping[str, Sequence[Mapping]], path, dpi: int = 110, m
     ax_s.set_ylim(-0.05, 1.05)
     ax_s.set_ylabel("episodes surviving every step (rate)")
     ax_s.set_title("Survived (Wilson 95 %)", fontsize=9)
-    ax_st.set_ylim(0, 1.05 * (max_steps or max((d.max() for d in steps if d.size), default=1)))
-    ax_st.set_ylabel("steps survived per episode")
-    ax_st.set_title("#Step (dots: episodes; square: mean, t 95 %)", fontsize=9)
-    if max_steps:
-        ax_st.axhline(max_steps, color="tab:green", ls=":", lw=1, label="episode limit")
-        ax_st.legend(fontsize=7)
-        _flat_note(ax_st, steps, max_steps, "episode")
-    ax_it.set_ylim(0, 1.05 * (max_iterations or max((d.max() for d in iters if d.size), default=1)))
-    ax_it.set_ylabel("CEM iterations per step (episode mean)")
-    ax_it.set_title("#Iteration (axis: 0 .. the most a step may run)", fontsize=9)
-    if max_iterations:
-        ax_it.axhline(max_iterations, color="tab:green", ls=":", lw=1, label="max_iterations")
-        ax_it.legend(fontsize=7)
-        _flat_note(ax_it, iters, max_iterations, "step's iterations (the budget never bound)")
+    _limit_panel(ax_st, steps, max_steps, "steps survived per episode",
+                 "#Step (dots: episodes; square: mean, t 95 %)", "episode limit", "episode")
+    _limit_panel(ax_it, iters, max_iterations, "CEM iterations per step (episode mean)",
+                 "#Iteration (axis: 0 .. the most a step may run)", "max_iterations",
+                 "step's iterations (the budget never bound)")
     for ax in axes[0]:
         ax.set_xticks(np.arange(len(names)), [combo_label(n) for n in names], rotation=20, ha="right", fontsize=8)
         ax.set_xlim(-0.6, len(names) - 0.2)
@@ -453,6 +444,18 @@ def plot_main(argv=None) -> int:
     print(out)
     return 0
 
+
+
+def _limit_panel(ax, data, limit, ylabel: str, title: str, limit_label: str, what: str):
+    """A panel whose values run from 0 to ``limit`` (or the data's maximum): axis, labels, the
+    limit line, and the note when every value sits at the limit."""
+    ax.set_ylim(0, 1.05 * (limit or max((d.max() for d in data if d.size), default=1)))
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
+    if limit:
+        ax.axhline(limit, color="tab:green", ls=":", lw=1, label=limit_label)
+        ax.legend(fontsize=7)
+        _flat_note(ax, data, limit, what)
 
 
 def plot_seed_spectra(per_seed: Mapping[str, Sequence[Sequence[float]]], threshold: float, path, dpi: int = 110):
