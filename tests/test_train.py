@@ -313,6 +313,33 @@ def test_cli_reports_unusable_checkpoints_in_one_line_without_orbax_noise(refere
     assert "Event loop is closed" not in p.stderr and "Traceback" not in p.stderr
 
 
+def test_the_orbax_noise_filter_drops_unretrieved_tensorstore_errors_and_keeps_other_asyncio_reports(caplog):
+    """A failed restore leaves sibling read tasks whose tensorstore errors nobody retrieves;
+    asyncio logs each when the task is collected. Only those reports are dropped."""
+    import asyncio
+    import gc
+
+    from mqvae_jax.vae.checkpoints import quiet_orbax_event_loop_noise
+
+    async def fail(msg):
+        raise ValueError(msg)
+
+    def leave_unretrieved(msg):
+        loop = asyncio.new_event_loop()
+        task = loop.create_task(fail(msg))
+        loop.run_until_complete(asyncio.sleep(0))  # the task runs and fails; nobody awaits it
+        loop.close()
+        del task
+        gc.collect()
+
+    quiet_orbax_event_loop_noise()
+    leave_unretrieved("OUT_OF_RANGE: Error reading chunk [tensorstore_spec='{\"driver\":\"zarr\"}']")
+    assert not [r for r in caplog.records if r.name == "asyncio"]
+    leave_unretrieved("a bug elsewhere")
+    (rec,) = [r for r in caplog.records if r.name == "asyncio"]
+    assert rec.getMessage().startswith("Task exception was never retrieved") and "a bug elsewhere" in str(rec.exc_info[1])
+
+
 def _bad_dataset(src, dst, split, key, fn):
     shutil.copytree(src, dst)
     arrays = dict(np.load(src / f"{split}.npz"))

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import sys
 from pathlib import Path
 from typing import Mapping
@@ -58,6 +59,12 @@ def quiet_orbax_event_loop_noise() -> None:
     no information (the read already failed and is reported as a CheckpointError), so this
     process-wide hook drops exactly that message and forwards everything else; it stays
     installed because the callbacks arrive after the restore returned.
+
+    The same failed restore leaves the sibling read tasks' exceptions unretrieved (orbax gathers
+    them and raises the first); when those tasks are garbage-collected, asyncio logs each as
+    ``Task exception was never retrieved`` with the tensorstore error and its traceback. A filter
+    on the ``asyncio`` logger drops exactly those records (the exception carries a tensorstore
+    spec) and lets every other asyncio message through.
     """
     global _NOISE_FILTER_INSTALLED
     if _NOISE_FILTER_INSTALLED:
@@ -71,7 +78,16 @@ def quiet_orbax_event_loop_noise() -> None:
         previous(unraisable)
 
     sys.unraisablehook = hook
+    logging.getLogger("asyncio").addFilter(_unretrieved_tensorstore_error_filter)
     _NOISE_FILTER_INSTALLED = True
+
+
+def _unretrieved_tensorstore_error_filter(record: logging.LogRecord) -> bool:
+    """False (drop) for asyncio's report of a never-retrieved tensorstore read error."""
+    exc = record.exc_info[1] if record.exc_info else None
+    first_line = record.getMessage().split("\n", 1)[0]
+    unretrieved = first_line.endswith("exception was never retrieved")  # Task ... / Future ...
+    return not (unretrieved and exc is not None and "tensorstore_spec" in str(exc))
 
 
 def dumps(obj) -> str:
