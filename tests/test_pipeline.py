@@ -326,3 +326,21 @@ def test_tiny_pipeline_rerun_skips_and_forced_report_reruns(tiny_run):
     status = {s: P.stage_status(tiny_run, cfg, s)[0] for s in C.STAGES}
     assert status == {"collect": "done", "train-vae": "done", "analyze": "done", "train-world": "stale",
                       "evaluate": "done", "report": "stale"}
+
+
+def test_reward_landscape_reports_the_true_reward_at_rest_and_the_world_models_prediction(tiny_run):
+    """scripts/reward_landscape.py on a finished run: the true column is -(e + 0.3 v) of the tip at
+    rest (v = 0, y on the target's line, so e = |z - (h + 0.02)|), the predicted one is finite."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "reward_landscape.py"
+    spec = importlib.util.spec_from_file_location("reward_landscape", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    arm_z = (0.05, 0.23, 0.42)
+    res = mod.landscape(tiny_run, "qvae", "masked", heights=(0.2, 0.4), arm_z=arm_z)
+    for h, t in res["targets"].items():
+        assert np.allclose(t["true"], [-abs(z - (float(h) + 0.02)) for z in arm_z], atol=2e-3), (h, t["true"])
+        assert t["best_true_z"] == min(arm_z, key=lambda z: abs(z - float(h) - 0.02))
+        assert np.all(np.isfinite(t["pred"]))

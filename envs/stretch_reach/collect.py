@@ -19,7 +19,8 @@ probing what the latent dims hold; the VAE never sees them.
 
 Presets (tuples train / val / test): ``paper`` 2,983 / 63 / 107 as in the paper; ``quick`` 600 / 40 / 60.
 
-CLI: ``mqvae collect stretch-reach --preset quick --out DIR --seed 0`` (or ``python -m envs.stretch_reach.collect``).
+CLI: ``mqvae collect stretch-reach --preset quick --out DIR --set collect.seed=0`` (the pipeline's stage), or
+``python -m envs.stretch_reach.collect --preset quick --out DIR --seed 0`` (this module alone).
 """
 
 from __future__ import annotations
@@ -208,8 +209,8 @@ def _success_rate(arrays) -> float:
 
 
 def collect_main(argv=None) -> int:
-    """``mqvae collect stretch-reach --preset quick|paper --out DIR [--seed 0]``."""
-    p = argparse.ArgumentParser(prog="mqvae collect stretch-reach", description=collect.__doc__.splitlines()[0])
+    """``python -m envs.stretch_reach.collect --preset quick|paper --out DIR [--seed 0]``."""
+    p = argparse.ArgumentParser(prog="python -m envs.stretch_reach.collect", description=collect.__doc__.splitlines()[0])
     p.add_argument("task", nargs="?", default="stretch-reach", help="task name (stretch-reach)")
     p.add_argument("--preset", default="quick", choices=sorted(PRESETS))
     p.add_argument("--out", required=True, help="dataset folder")

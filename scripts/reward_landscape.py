@@ -1,0 +1,92 @@
+#!/usr/bin/env python
+"""stretch-reach: the learned reward against the arm's height, for each object height.
+
+For a pipeline run's VAE and world model (``RUN/train-vae/METHOD``, ``RUN/train-world/METHOD_MASKING``),
+places the tip at rest at ``y = 0.935`` m and heights ``z`` in the workspace, with the object at
+each of the evaluation's target heights, encodes each observation (encoder mean, the world
+model's own mask) and prints the world model's one-step reward for the action 0 (stay) next to
+the true reward ``-(e + 0.3 v)``. The planner climbs towards the predicted reward's maximum: when
+that maximum does not move with the object, the latent (or the reward model) has not kept the
+object height, whatever the probes say on average. This is how the quick preset's failures at
+0.3 / 0.4 m were explained (docs/stretch_reach.md, "Why the quick preset misses the high targets").
+
+    python scripts/reward_landscape.py runs/quick --method beta_vae --masking unmasked
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def landscape(root: Path, method: str, masking: str, world_seed: int = 0, heights=(0.2, 0.3, 0.4),
+              arm_z=None) -> dict:
+    """``{"arm_z": [...], "targets": {h: {"true": [...], "pred": [...], "best_true_z", "best_pred_z"}}}``."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs.stretch_reach.env import StretchReach, Z_RANGE
+    from mqvae_jax.core.latent import mask_indices
+    from mqvae_jax.core.networks import image_to_unit
+    from mqvae_jax.experiment.config import load_config
+    from mqvae_jax.experiment.evaluation import world_seeds
+    from mqvae_jax.experiment.layout import world_name
+    from mqvae_jax.vae.io import load_vae
+    from mqvae_jax.world import load_world_model, model_fn
+
+    cfg = load_config(root / "config.json")
+    model, params = load_vae(root / "train-vae" / method)
+    seeds = {int(s["seed_index"]): s["dir"] for s in world_seeds(root, method, masking)}
+    if world_seed not in seeds:
+        raise SystemExit(f"--world-seed: {world_seed} not among the run's world-model seeds {sorted(seeds)}")
+    wm = load_world_model(root / "train-world" / world_name(method, masking) / seeds[world_seed] / "world_model.npz")
+    idx = None if wm.mask is None else jnp.asarray(mask_indices(np.asarray(wm.mask, bool).reshape(-1)))
+    env = StretchReach(**cfg.collect.env_options())  # the camera the run was trained and evaluated with
+    step = model_fn(wm)
+
+    @jax.jit
+    def predicted(yz, target_z):
+        st = env._reset_at(yz, target_z, jnp.float32(env._object_x))
+        mean, _ = model.apply(params, image_to_unit(st.obs["img"])[None], st.obs["vec"][None], method=model.encode)
+        s = mean[0] if idx is None else jnp.take(mean[0], idx)
+        _, r = step(s, jnp.zeros((wm.action_dim,), jnp.float32))
+        return -st.metrics["distance"] - 0.3 * st.metrics["speed"], r
+
+    zs = np.linspace(Z_RANGE[0] + 0.02, Z_RANGE[1] - 0.03, 10) if arm_z is None else np.asarray(arm_z)
+    out = {"method": method, "masking": masking, "world_seed": world_seed, "arm_z": [float(z) for z in zs],
+           "targets": {}}
+    for h in heights:
+        pairs = [jax.device_get(predicted(jnp.asarray([0.935, z], jnp.float32), jnp.float32(h))) for z in zs]
+        true, pred = [float(a) for a, _ in pairs], [float(b) for _, b in pairs]
+        out["targets"][f"{h:.2f}"] = {"true": true, "pred": pred, "best_true_z": float(zs[int(np.argmax(true))]),
+                                      "best_pred_z": float(zs[int(np.argmax(pred))])}
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("run", type=Path, help="pipeline run folder (after train-world)")
+    p.add_argument("--method", default="beta_vae")
+    p.add_argument("--masking", default="unmasked", choices=("masked", "unmasked"))
+    p.add_argument("--world-seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=None, help="JSON results")
+    args = p.parse_args(argv)
+    if not (args.run / "train-world").is_dir():
+        print(f"reward_landscape: error: run: {args.run} has no train-world stage", file=sys.stderr)
+        return 2
+    res = landscape(args.run, args.method, args.masking, args.world_seed)
+    print("arm z [m]      " + " ".join(f"{z:6.2f}" for z in res["arm_z"]))
+    for h, t in res["targets"].items():
+        print(f"object {h} true " + " ".join(f"{v:6.3f}" for v in t["true"]) + f"   best z {t['best_true_z']:.2f}")
+        print(f"            pred " + " ".join(f"{v:6.3f}" for v in t["pred"]) + f"   best z {t['best_pred_z']:.2f}")
+    if args.out:
+        args.out.write_text(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
