@@ -22,6 +22,13 @@ Usage::
     python scripts/bench_cem.py --out results.json --device-only         # JAX only
     python scripts/bench_cem.py --out gpu.json --torch-device cuda --torch-python python3
 
+Ensembles (``--ensemble 1,5``): instead of the above, the full-plan time of the default rollout
+for each ensemble size ``E`` (members with their own random weights), with expectation
+propagation, TS-inf, and TS-inf with the disagreement penalty, and each one's ratio to ``E = 1``,
+all in one run (rounds interleaved)::
+
+    python scripts/bench_cem.py --out ens.json --ensemble 1,5 --settings exp30,exp6,sim50,sim8 --repeats 3
+
 Without mbrl installed for ``--torch-python`` the torch worker falls back to a verbatim copy
 of CEMOptimizer's clipped-normal path (reported as ``impl`` in the JSON).
 """
@@ -304,6 +311,46 @@ def export_weights(W, np, wm, path, s0, check):
     np.savez(path, **{k: np.asarray(v, np.float32) for k, v in arrays.items()})
 
 
+# (label, propagation, disagreement_penalty) timed for every ensemble size E > 1
+ENSEMBLE_MODES = (("expectation", "expectation", 0.0), ("ts_inf", "ts_inf", 0.0), ("ts_inf_kappa1", "ts_inf", 1.0))
+
+
+def ensemble_bench(args, sizes, jax, jnp, np, P, W):
+    """Full-plan time of the default rollout for each ensemble size in ``sizes`` (1 first), every
+    propagation mode, and the ratio to one model; rounds interleave the variants."""
+    out = {}
+    for name in [s for s in args.settings.split(",") if s]:
+        st_cfg = SETTINGS[name]
+        S, H, iters = st_cfg["S"], st_cfg["H"], st_cfg["iters"]
+        cfg = P.CEMConfig(horizon=H, max_iterations=iters, num_candidates=args.K, elite_ratio=0.01, smoothing=0.4,
+                          selection=args.selection)
+        s0 = jnp.asarray(np.random.default_rng(args.seed + 1).normal(size=S).astype(np.float32))
+        members = [perturbed_world_model(W, jax, np, S, st_cfg["dyn"], st_cfg["rew"], args.seed + e)
+                   for e in range(max(sizes))]
+        runs = []
+        for E in sizes:
+            modes = [("single", "expectation", 0.0)] if E == 1 else ENSEMBLE_MODES
+            wm = members[0] if E == 1 else W.stack_world_models(members[:E])
+            for mode, prop, kappa in modes:
+                model = W.model_fn(wm, propagation=prop, disagreement_penalty=kappa)
+                state = P.init_state(cfg, 0)
+                runs.append((f"E{E}_{mode}", lambda m=model, st=state: P.plan_and_act(cfg, m, s0, st, iters)))
+        res = {"config": {**st_cfg, "K": args.K}, "plans": {}}
+        for label, call in runs:
+            res["plans"][label] = {"first_call_s": wall_times(call, 1, warmup=0)[0], "times_s": []}
+        for _ in range(args.repeats):
+            for label, call in runs:
+                res["plans"][label]["times_s"] += wall_times(call, 1, warmup=0)
+        base = statistics.median(res["plans"]["E1_single"]["times_s"])
+        for label, r in res["plans"].items():
+            r["median_s"] = statistics.median(r["times_s"])
+            r["over_E1"] = r["median_s"] / base
+            print(f"  {name:6s} {label:18s} plan {r['median_s'] * 1e3:9.2f} ms (min {min(r['times_s']) * 1e3:.2f})  "
+                  f"x{r['over_E1']:.2f} of E=1", flush=True)
+        out[name] = res
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="bench_cem.json")
@@ -330,6 +377,8 @@ def main(argv=None):
                     help="the default variant may be this fraction slower than base before the check fails")
     ap.add_argument("--check-default", action="store_true",
                     help="exit 1 if on some setting the default variant is slower than base (beyond the tolerance)")
+    ap.add_argument("--ensemble", default="",
+                    help="comma list of ensemble sizes (e.g. 1,5): time the plan for each instead of the variants")
     ap.add_argument("--torch-worker", nargs=2, metavar=("NPZ", "CFG_JSON"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if not args.budget_scale > 0:
@@ -346,6 +395,21 @@ def main(argv=None):
     from mqvae_jax.plan.realtime import RealtimeCEM
     from mqvae_jax import world as W
 
+    if args.ensemble:
+        try:
+            sizes = sorted({int(e) for e in args.ensemble.split(",") if e})
+        except ValueError:
+            ap.error(f"--ensemble: a comma list of ensemble sizes, got {args.ensemble!r}")
+        if not sizes or sizes[0] != 1:
+            ap.error(f"--ensemble: needs 1 (the baseline) and sizes >= 1, got {args.ensemble!r}")
+        dev = jax.devices()[0]
+        results = {"device": f"{dev.platform}:{dev.device_kind}", "jax": jax.__version__, "cpu_count": os.cpu_count(),
+                   "K": args.K, "repeats": args.repeats, "ensemble_sizes": sizes}
+        print(f"device {results['device']}  jax {jax.__version__}  ensemble sizes {sizes}", flush=True)
+        results["ensemble"] = ensemble_bench(args, sizes, jax, jnp, np, P, W)
+        Path(args.out).write_text(json.dumps(results, indent=2))
+        print(f"wrote {args.out}")
+        return 0
     if args.variants is None:
         args.variants = DEFAULT_VARIANTS if jax.default_backend() == "cpu" else GPU_VARIANTS
     variants = [v for v in args.variants.split(",") if v]

@@ -341,6 +341,8 @@ def _validate_world(cfg: RunConfig) -> None:
     for name in ("batch_size", "epochs", "horizon", "num_pred", "num_seeds"):
         v = getattr(w, name)
         _require(v >= 1, f"world.{name}", f"must be >= 1, got {v}")
+    _require(w.ensemble_size >= 1, "world.ensemble_size",
+             f"must be >= 1 (1: one model, the paper), got {w.ensemble_size}")
 
 
 def _validate_evaluate(cfg: RunConfig) -> None:
@@ -376,6 +378,19 @@ def _validate_evaluate(cfg: RunConfig) -> None:
     else:
         _require(e.replay_from == "", "evaluate.replay_from",
                  f"applies to iterations_mode=replay only; must be empty with {e.iterations_mode!r}")
+    from mqvae_jax.world.ensemble import PROPAGATIONS
+
+    _require(e.propagation in PROPAGATIONS, "evaluate.propagation",
+             f"must be one of {list(PROPAGATIONS)}, got {e.propagation!r}")
+    _require(math.isfinite(e.disagreement_penalty) and e.disagreement_penalty >= 0, "evaluate.disagreement_penalty",
+             f"must be finite and >= 0, got {e.disagreement_penalty}")
+    if w.ensemble_size == 1:
+        _require(e.propagation == "expectation", "evaluate.propagation",
+                 f"applies to ensembles (world.ensemble_size > 1); one model must keep 'expectation', "
+                 f"got {e.propagation!r}")
+        _require(e.disagreement_penalty == 0, "evaluate.disagreement_penalty",
+                 f"applies to ensembles (world.ensemble_size > 1); must be 0 with one model, "
+                 f"got {e.disagreement_penalty}")
     if cfg.task == "stretch-reach":
         _require(len(e.target_heights) > 0, "evaluate.target_heights", "needs at least one height")
         for h in e.target_heights:
@@ -394,8 +409,13 @@ _LATER_FIELDS = {
     "analyze": {"probe": True, "probe_mlp_steps": 1500, "probe_seeds": 0, "minimal_max_loss": 0.005,
                 "minimal_steps": 3000},
     "collect": {"camera_exposure": 1.0, "camera_light_jitter": 0.0, "camera_sensor_noise": 0.0},
-    "evaluate": {"budget_scale": 1.0, "iterations_mode": "budget", "fixed_iterations": 0, "replay_from": ""},
+    "evaluate": {"budget_scale": 1.0, "iterations_mode": "budget", "fixed_iterations": 0, "replay_from": "",
+                 "propagation": "expectation", "disagreement_penalty": 0.0},
+    "world": {"ensemble_size": 1},
 }
+#: Of those, the ones added after the report's hash came to cover the whole config (``all``):
+#: at their default they stay out of ``all`` too (the earlier ones are in it, as they were).
+_LATER_REPORT_FIELDS = {"world": ("ensemble_size",), "evaluate": ("propagation", "disagreement_penalty")}
 
 
 def _digest(obj) -> str:
@@ -424,7 +444,12 @@ def stage_config(cfg: RunConfig, stage: str) -> dict:
         out["methods"] = {m: d["methods"][m] for m in cfg.train.methods}
     if stage == "report":
         # The report prints the run's label / preset and the settings table.
-        out["label"], out["preset"], out["all"] = d["label"], d["preset"], d
+        full = copy.deepcopy(d)
+        for sec, names in _LATER_REPORT_FIELDS.items():
+            for k in names:
+                if full[sec].get(k) == _LATER_FIELDS[sec][k]:
+                    del full[sec][k]
+        out["label"], out["preset"], out["all"] = d["label"], d["preset"], full
     return out
 
 

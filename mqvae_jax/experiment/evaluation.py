@@ -39,7 +39,9 @@ def planner_budget_s(cfg: RunConfig) -> float:
 
 def make_policy(cfg: RunConfig, root, method: str, masking: str, world_seed: int = 0):
     """The closed-loop policy of ``method`` / ``masking``: encoder -> (mask) -> real-time CEM
-    on the learned world model (world-model seed ``world_seed``)."""
+    on the learned world model (world-model seed ``world_seed``; an ensemble, propagated and
+    scored as ``evaluate.propagation`` / ``evaluate.disagreement_penalty`` say, when
+    ``train-world`` trained one)."""
     from mqvae_jax import vae as train_mod
     from mqvae_jax.plan.policy import LatentCEMPolicy
     from mqvae_jax.world import load_world_model
@@ -49,7 +51,8 @@ def make_policy(cfg: RunConfig, root, method: str, masking: str, world_seed: int
     folder = world_seed_dir(root / "train-world" / world_name(method, masking), world_seed)
     wm = load_world_model(folder / "world_model.npz")  # carries the mask it was trained with
     return LatentCEMPolicy(model, params, wm, cem_config_for(cfg), budget_s=planner_budget_s(cfg),
-                           cpu_constrained=cfg.evaluate.cpu_constrained)
+                           cpu_constrained=cfg.evaluate.cpu_constrained, propagation=cfg.evaluate.propagation,
+                           disagreement_penalty=cfg.evaluate.disagreement_penalty)
 
 
 class StepIterations:
@@ -184,6 +187,9 @@ def stage_evaluate(ctx: StageContext) -> dict:
            "fixed_iterations": e.fixed_iterations if e.iterations_mode == "fixed" else None,
            "replay_from": str(Path(e.replay_from).resolve()) if e.iterations_mode == "replay" else None,
            "combos": {}}
+    if cfg.world.ensemble_size > 1:
+        out["ensemble"] = {"ensemble_size": cfg.world.ensemble_size, "propagation": e.propagation,
+                           "disagreement_penalty": e.disagreement_penalty}
     for j, (m, k) in enumerate(cfg.combos()):
         name = world_name(m, k)
         if name not in done_worlds:

@@ -130,7 +130,13 @@ class WorldStageConfig:
     latents; ``horizon`` is the open-loop prediction length of Fig. exp_pred. ``num_seeds``
     world models (own initialisation and batch order) per method and masking: closed-loop
     success varies a lot between world-model seeds, so ``evaluate`` runs every one of them
-    and reports the spread (the paper reports one model per combination)."""
+    and reports the spread (the paper reports one model per combination).
+
+    ``ensemble_size``: each world-model seed is an ensemble of this many models (PETS), each on
+    its own bootstrap resample of the training split from its own initialisation, all trained as
+    one vmapped program and saved as one file (:mod:`mqvae_jax.world.ensemble`); 1 (the default,
+    the paper) is one model on the whole split. How the planner uses the members is
+    ``evaluate.propagation`` / ``evaluate.disagreement_penalty``."""
 
     maskings: tuple[str, ...] = ("masked", "unmasked")
     dyn_hidden: tuple[int, ...] = (10, 10)
@@ -143,6 +149,7 @@ class WorldStageConfig:
     horizon: int = 5
     num_pred: int = 4
     num_seeds: int = 1
+    ensemble_size: int = 1
 
 
 @dataclasses.dataclass
@@ -166,6 +173,13 @@ class EvalConfig:
     ``"replay"``: at each step the count that run ``replay_from`` (a run folder) recorded at
     the same step of the same episode, so a budgeted run's episodes are reproduced bit for
     bit without its clock. The last two ignore ``budget_s``.
+
+    With ensemble world models (``world.ensemble_size > 1``): ``propagation`` is how a candidate
+    travels through the members, ``"expectation"`` (the members' mean state each step) or
+    ``"ts_inf"`` (each candidate follows one member for the whole horizon), and
+    ``disagreement_penalty`` ``kappa`` scores a candidate ``return - kappa * std`` of the members'
+    returns along its trajectory (definitions: :mod:`mqvae_jax.world.ensemble`). With one model
+    they must keep their defaults.
     """
 
     combos: tuple[str, ...] = ("beta_vae:unmasked", "qvae:masked")
@@ -185,6 +199,8 @@ class EvalConfig:
     iterations_mode: str = "budget"
     fixed_iterations: int = 0
     replay_from: str = ""
+    propagation: str = "expectation"
+    disagreement_penalty: float = 0.0
 
 
 #: ``evaluate.iterations_mode`` values (EvalConfig).

@@ -225,29 +225,45 @@ def stage_train_world(ctx: StageContext) -> dict:
                                            splits[s]["reward"], mask) for s in ("train", "val", "test")}
         folder = ctx.dir / world_name(m, k)
         seeds, trained = [], []
-        # Every world-model seed of the combination in one vmapped program; each equals a model
-        # trained alone with its seed (world.model.train_world_models).
+        # Every world-model seed of the combination (and, with world.ensemble_size > 1, every
+        # member of its ensemble) in one vmapped program; with one model per seed each equals a
+        # model trained alone with its seed (world.model.train_world_models).
+        E = w.ensemble_size
         wcfgs = [world_model_config(cfg, j, si) for si in range(w.num_seeds)]
-        wms, hists = wmod.train_world_models(data["train"], data["val"], wcfgs[0],
-                                             [jax.random.PRNGKey(c.seed) for c in wcfgs], progress=ctx.progress,
-                                             mask=mask, latent_dim=lat["train_z_mean"].shape[1])
+        wms, hists = wmod.train_world_ensembles(data["train"], data["val"], wcfgs[0],
+                                                [jax.random.PRNGKey(c.seed) for c in wcfgs], E,
+                                                progress=ctx.progress, mask=mask,
+                                                latent_dim=lat["train_z_mean"].shape[1])
         for si, (wcfg_i, wm_i, hist) in enumerate(zip(wcfgs, wms, hists)):
             sdir = world_seed_dir(folder, si)
             sdir.mkdir(parents=True, exist_ok=True)
-            wmod.save_world_model(sdir / "world_model.npz", wm_i)
-            write_json(sdir / "history.json", hist)
-            write_curves(sdir / "tensorboard", {f"{part}/nll_{net}": hist[f"{part}_{net}"]
+            wmod.save_world_model(sdir / "world_model.npz", wm_i)  # an ensemble: one file of E members
+            members = wm_i.members() if E > 1 else [wm_i]
+            member_hists = hist if E > 1 else [hist]
+            write_json(sdir / "history.json", {"members": hist} if E > 1 else hist)
+            write_curves(sdir / "tensorboard", {(f"member{e}/" if E > 1 else "") + f"{part}/nll_{net}": h[f"{part}_{net}"]
+                                                for e, h in enumerate(member_hists)
                                                 for part in ("train", "val") for net in ("dyn", "rew")})
-            nll_i = {key: np.asarray(v) for key, v in wmod.nll(wm_i, data["test"]).items()}
-            seeds.append({"seed_index": si, "seed": wcfg_i.seed, "dir": str(sdir.relative_to(folder)),
-                          "test_nll_dyn_mean": float(np.mean(nll_i["dyn"])),
-                          "test_nll_rew_mean": float(np.mean(nll_i["rew"])),
-                          "diverged_epoch": hist["diverged_epoch"], "nll_bound": wmod.divergence_bound(wm_i)})
-            trained.append((wcfg_i, wm_i, nll_i))
-            if hist["diverged_epoch"] is not None:
-                ctx.log(f"{m}/{k} seed {si}: diverged at epoch {hist['diverged_epoch']} (non-finite loss, "
-                        f"gradient or update); it keeps its parameters from before")
-        # The figures' data and the summary describe seed 0.
+            nlls = [{key: np.asarray(v) for key, v in wmod.nll(mem, data["test"]).items()} for mem in members]
+            dead = [(e, h["diverged_epoch"]) for e, h in enumerate(member_hists) if h["diverged_epoch"] is not None]
+            rec_i = {"seed_index": si, "seed": wcfg_i.seed, "dir": str(sdir.relative_to(folder)),
+                     # an ensemble's: the mean over its members of each member's mean test NLL
+                     "test_nll_dyn_mean": float(np.mean([np.mean(n["dyn"]) for n in nlls])),
+                     "test_nll_rew_mean": float(np.mean([np.mean(n["rew"]) for n in nlls])),
+                     "diverged_epoch": min(d for _, d in dead) if dead else None,
+                     "nll_bound": wmod.divergence_bound(members[0])}
+            if E > 1:
+                rec_i["ensemble_size"] = E
+                rec_i["members"] = [{"member": e, "test_nll_dyn_mean": float(np.mean(n["dyn"])),
+                                     "test_nll_rew_mean": float(np.mean(n["rew"])),
+                                     "diverged_epoch": h["diverged_epoch"]}
+                                    for e, (n, h) in enumerate(zip(nlls, member_hists))]
+            seeds.append(rec_i)
+            trained.append((wcfg_i, members[0], nlls[0]))
+            for e, d in dead:
+                ctx.log(f"{m}/{k} seed {si}{f' member {e}' if E > 1 else ''}: diverged at epoch {d} (non-finite "
+                        f"loss, gradient or update); it keeps its parameters from before")
+        # The figures' data and the summary describe seed 0 (its member 0 for an ensemble).
         wcfg, wm, nll = trained[0]
         # One-step reward prediction on the test split (Fig. exp_reward).
         r_mean, _ = wm.reward(data["test"]["s"], data["test"]["a"])
@@ -261,6 +277,8 @@ def stage_train_world(ctx: StageContext) -> dict:
                "test_nll_dyn_mean": float(np.mean(nll["dyn"])), "test_nll_dyn_max": float(np.max(nll["dyn"])),
                "test_nll_rew_mean": float(np.mean(nll["rew"])), "test_nll_rew_max": float(np.max(nll["rew"])),
                "config": wcfg.to_dict(), "world_seeds": seeds}
+        if E > 1:
+            rec["ensemble_size"] = E  # params / io / the figures are one member's
         write_json(folder / "summary.json", rec)
         out[world_name(m, k)] = {key: rec[key] for key in ("state_dim", "params", "test_nll_dyn_mean", "test_nll_rew_mean")}
         ctx.log(f"{m}/{k}: S={wm.state_dim}, params {rec['params']['total']}, test NLL dyn "
@@ -312,12 +330,14 @@ def check_train_world(ctx: StageContext) -> list[str]:
                                     f"or update; lower world.dyn_lr / world.rew_lr)")
                     continue
                 bound = ws.get("nll_bound") or {}
-                for part in ("dyn", "rew"):
-                    v = ws[f"test_nll_{part}_mean"]
-                    b = bound.get(part, float("inf"))
-                    if not (np.isfinite(v) and v <= b):
-                        problems.append(f"{name}: test NLL ({part}) {v:.4g} is not finite or above the divergence "
-                                        f"bound {b:.4g} (lower world.{part}_lr)")
+                # every member of an ensemble on its own (its mean could hide one member)
+                for where, rec in [(name, ws)] + [(f"{name} member {mb['member']}", mb) for mb in ws.get("members", [])]:
+                    for part in ("dyn", "rew"):
+                        v = rec[f"test_nll_{part}_mean"]
+                        b = bound.get(part, float("inf"))
+                        if not (np.isfinite(v) and v <= b):
+                            problems.append(f"{where}: test NLL ({part}) {v:.4g} is not finite or above the "
+                                            f"divergence bound {b:.4g} (lower world.{part}_lr)")
     return problems
 
 

@@ -12,7 +12,7 @@ from mqvae_jax.core.latent import mask_indices
 from mqvae_jax.core.networks import image_to_unit
 from mqvae_jax.plan.cem import CEMConfig
 from mqvae_jax.plan.realtime import RealtimeCEM
-from mqvae_jax.world import WorldModel, default_rollout_layout, model_fn
+from mqvae_jax.world import WorldEnsemble, WorldModel, default_rollout_layout, model_fn
 
 
 class LatentCEMPolicy:
@@ -26,10 +26,15 @@ class LatentCEMPolicy:
 
     ``cpu_constrained=True`` runs encoding and planning on the host CPU even when an
     accelerator is present (the paper's setting: the controller's computer, not a GPU).
+
+    ``wm`` may be a :class:`~mqvae_jax.world.ensemble.WorldEnsemble`: the plan then propagates
+    the candidates through its members by ``propagation`` and penalises their disagreement by
+    ``disagreement_penalty`` (:func:`mqvae_jax.world.rollout.model_fn`; both ignored for one model).
     """
 
-    def __init__(self, vae_model, vae_params, wm: WorldModel, cem_config: CEMConfig, budget_s: float,
-                 cpu_constrained: bool = False, key=0, fuse: str = "auto"):
+    def __init__(self, vae_model, vae_params, wm: WorldModel | WorldEnsemble, cem_config: CEMConfig,
+                 budget_s: float, cpu_constrained: bool = False, key=0, fuse: str = "auto",
+                 propagation: str = "expectation", disagreement_penalty: float = 0.0):
         if cem_config.action_dim != wm.action_dim:
             raise ValueError(f"cem_config.action_dim: {cem_config.action_dim} != world model's {wm.action_dim}")
         # The world model owns the mask it was trained with: the policy's state is exactly its input.
@@ -59,8 +64,9 @@ class LatentCEMPolicy:
         self._encode = jax.jit(encode)
         # The CPU's rollout layout even on a GPU host.
         layout, chunk = default_rollout_layout(wm, "cpu") if cpu_constrained else (None, None)
-        self.planner = RealtimeCEM(model_fn(wm, fuse=fuse, layout=layout, chunk=chunk), cem_config, budget_s, key=key,
-                                   device=self.device)
+        rollout = model_fn(wm, fuse=fuse, layout=layout, chunk=chunk, propagation=propagation,
+                           disagreement_penalty=disagreement_penalty)
+        self.planner = RealtimeCEM(rollout, cem_config, budget_s, key=key, device=self.device)
 
     def reset(self):
         """New episode: forget the warm-start solution."""

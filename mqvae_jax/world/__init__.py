@@ -1,16 +1,20 @@
 """World model on the (masked) latent: the model and its NLL training (``model``), the rollouts
-the planner scores candidates with (``rollout``), their shared primitives (``layers``) and the
-Pallas kernel (``pallas_rollout``). The public names of ``model`` and ``rollout`` are re-exported
+the planner scores candidates with (``rollout``), their shared primitives (``layers``), the
+Pallas kernel (``pallas_rollout``) and bootstrapped ensembles with their propagation
+(``ensemble``). The public names of ``model``, ``rollout`` and ``ensemble`` are re-exported
 here, so ``from mqvae_jax import world as W`` gives the whole world-model API."""
 
 from mqvae_jax.world.layers import check_pallas_options, mlp_layers, rational_tanh  # noqa: F401
 from mqvae_jax.world.model import (  # noqa: F401
-    FORMAT_VERSION, WorldModel, WorldModelConfig, WorldModelError, decode_states,
+    ENSEMBLE_FORMAT_VERSION, FORMAT_VERSION, WorldModel, WorldModelConfig, WorldModelError, decode_states,
     divergence_bound, init_world_model,
-    latent_transitions, layer_sizes, load_world_model, nll, param_count, save_world_model, train_world_model,
+    bootstrap_rows, latent_transitions, layer_sizes, load_world_model, nll, param_count, save_world_model, train_world_model,
     train_world_models,
     unmask_latent,
 )
 from mqvae_jax.world.rollout import (  # noqa: F401
     WorldModelFn, default_rollout_layout, generic_scores_hak, model_fn, open_loop, rollout_scores, scores_hak,
+)
+from mqvae_jax.world.ensemble import (  # noqa: F401
+    PROPAGATIONS, EnsembleModelFn, WorldEnsemble, member_keys, stack_world_models, train_world_ensembles,
 )

@@ -41,6 +41,8 @@ from mqvae_jax.core.latent import mask_indices
 from mqvae_jax.core.networks import GaussianMLP, count_params
 
 FORMAT_VERSION = 1
+#: ``format_version`` of a file holding an ensemble (:func:`save_world_model`).
+ENSEMBLE_FORMAT_VERSION = 2
 
 
 class WorldModelError(ValueError):
@@ -285,8 +287,7 @@ def train_world_models(train: Mapping, val: Mapping | None, cfg: WorldModelConfi
     train_j = {k: jnp.asarray(train[k], jnp.float32) for k in ("s", "a", "s_next", "r")}
     val_j = None if val is None else {k: jnp.asarray(val[k], jnp.float32) for k in ("s", "a", "s_next", "r")}
     n = train_j["s"].shape[0]
-    rows = jnp.stack([jax.random.randint(jax.random.fold_in(k, 1 << 20), (n,), 0, n) if bootstrap
-                      else jnp.arange(n) for k in keys])
+    rows = jnp.stack([bootstrap_rows(k, n) if bootstrap else jnp.arange(n) for k in keys])
     fit = _fitter(members[0], cfg, n, val_j is not None)
     params = jax.tree.map(lambda *x: jnp.stack(x), *[(m.dyn_params, m.rew_params) for m in members])
     carry = jax.vmap(fit.init)(params)
@@ -321,6 +322,12 @@ def train_world_models(train: Mapping, val: Mapping | None, cfg: WorldModelConfi
         wms.append(m.replace(dyn_params=jax.tree.map(lambda x: jnp.asarray(x[i]), best["dyn"]),
                              rew_params=jax.tree.map(lambda x: jnp.asarray(x[i]), best["rew"])))
     return wms, hists
+
+
+def bootstrap_rows(key, n: int) -> jax.Array:
+    """``[n]`` row indices drawn with replacement from ``key``: the bootstrap resample that
+    :func:`train_world_models` (``bootstrap=True``) trains the member of ``key`` on."""
+    return jax.random.randint(jax.random.fold_in(jnp.asarray(key), 1 << 20), (n,), 0, n)
 
 
 class _Fitter(NamedTuple):
@@ -458,14 +465,26 @@ def _flatten(tree, prefix) -> dict:
     return {k: np.asarray(v) for k, v in _paths(tree, prefix).items()}
 
 
-def save_world_model(path, wm: WorldModel) -> None:
-    """Write ``wm`` to one ``.npz`` (weights + JSON metadata), atomically."""
+def save_world_model(path, wm) -> None:
+    """Write ``wm`` to one ``.npz`` (weights + JSON metadata), atomically.
+
+    ``wm`` may also be a :class:`~mqvae_jax.world.ensemble.WorldEnsemble`: its ``E`` members go
+    into the same one file, every parameter with a leading ``[E]`` member axis and
+    ``ensemble_size`` in the metadata (``format_version`` :data:`ENSEMBLE_FORMAT_VERSION`, so a
+    reader that knows only single models refuses it by its version). A single model's file is
+    unchanged (:data:`FORMAT_VERSION`)."""
+    from mqvae_jax.world.ensemble import WorldEnsemble
+
     path = Path(path)
-    meta = {"format_version": FORMAT_VERSION, "state_dim": wm.state_dim, "action_dim": wm.action_dim,
-            "latent_dim": wm.latent_dim, "dyn_hidden": list(wm.dyn_hidden), "rew_hidden": list(wm.rew_hidden),
-            "mask": None if wm.mask is None else [bool(m) for m in wm.mask], "predict_delta": wm.predict_delta,
-            "min_log_std": wm.min_log_std, "max_log_std": wm.max_log_std}
-    arrays = {**_flatten(wm.dyn_params, "dyn"), **_flatten(wm.rew_params, "rew"),
+    size = wm.size if isinstance(wm, WorldEnsemble) else None
+    one = wm.stacked if size is not None else wm
+    meta = {"format_version": FORMAT_VERSION, "state_dim": one.state_dim, "action_dim": one.action_dim,
+            "latent_dim": one.latent_dim, "dyn_hidden": list(one.dyn_hidden), "rew_hidden": list(one.rew_hidden),
+            "mask": None if one.mask is None else [bool(m) for m in one.mask], "predict_delta": one.predict_delta,
+            "min_log_std": one.min_log_std, "max_log_std": one.max_log_std}
+    if size is not None:
+        meta.update(format_version=ENSEMBLE_FORMAT_VERSION, ensemble_size=int(size))
+    arrays = {**_flatten(one.dyn_params, "dyn"), **_flatten(one.rew_params, "rew"),
               "__meta__": np.frombuffer(json.dumps(meta).encode(), np.uint8)}
     def write(tmp):
         with open(tmp, "wb") as f:
@@ -474,8 +493,10 @@ def save_world_model(path, wm: WorldModel) -> None:
     atomic_write(path, write)
 
 
-def load_world_model(path, expect_state_dim: int | None = None, expect_action_dim: int | None = None) -> WorldModel:
-    """Read a file of :func:`save_world_model`; raises :class:`WorldModelError` when it is
+def load_world_model(path, expect_state_dim: int | None = None, expect_action_dim: int | None = None):
+    """Read a file of :func:`save_world_model`: a :class:`WorldModel`, or a
+    :class:`~mqvae_jax.world.ensemble.WorldEnsemble` when the file holds an ensemble (files from
+    before ensembles hold one model and load as before). Raises :class:`WorldModelError` when it is
     missing, corrupt, or its shapes do not match (including the optional expectations)."""
     path = Path(path)
     if not path.exists():
@@ -486,8 +507,13 @@ def load_world_model(path, expect_state_dim: int | None = None, expect_action_di
         meta = json.loads(bytes(arrays.pop("__meta__")).decode())
     except Exception as e:  # zipfile / json / key errors all mean the same thing here
         raise WorldModelError(f"{path}: corrupt world-model file ({type(e).__name__}: {e})") from e
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise WorldModelError(f"{path}: format_version {meta.get('format_version')} != {FORMAT_VERSION}")
+    size = meta.get("ensemble_size")
+    version = FORMAT_VERSION if size is None else ENSEMBLE_FORMAT_VERSION
+    if meta.get("format_version") != version:
+        raise WorldModelError(f"{path}: format_version {meta.get('format_version')} != {version}")
+    if size is not None and not (isinstance(size, int) and size >= 1):
+        raise WorldModelError(f"{path}: ensemble_size must be an integer >= 1, got {size!r}")
+    lead = () if size is None else (size,)
     cfg = WorldModelConfig(dyn_hidden=tuple(meta["dyn_hidden"]), rew_hidden=tuple(meta["rew_hidden"]),
                            predict_delta=meta["predict_delta"], min_log_std=meta["min_log_std"],
                            max_log_std=meta["max_log_std"])
@@ -499,8 +525,8 @@ def load_world_model(path, expect_state_dim: int | None = None, expect_action_di
         raise WorldModelError(f"{path}: parameter names differ from the model in its metadata "
                               f"(missing {sorted(set(want) - set(arrays))[:3]}, extra {sorted(set(arrays) - set(want))[:3]})")
     for k, v in want.items():
-        if arrays[k].shape != v.shape:
-            raise WorldModelError(f"{path}: '{k}' has shape {arrays[k].shape}, expected {v.shape}")
+        if arrays[k].shape != lead + v.shape:
+            raise WorldModelError(f"{path}: '{k}' has shape {arrays[k].shape}, expected {lead + v.shape}")
         if not np.all(np.isfinite(arrays[k])):
             raise WorldModelError(f"{path}: '{k}' contains NaN or inf")
     if expect_state_dim is not None and meta["state_dim"] != expect_state_dim:
@@ -513,4 +539,9 @@ def load_world_model(path, expect_state_dim: int | None = None, expect_action_di
         leaves = [jnp.asarray(arrays[prefix + "/" + "/".join(str(p.key) for p in pth)]) for pth, _ in paths]
         return jax.tree_util.tree_unflatten(treedef, leaves)
 
-    return tmpl.replace(dyn_params=fill(tmpl.dyn_params, "dyn"), rew_params=fill(tmpl.rew_params, "rew"))
+    wm = tmpl.replace(dyn_params=fill(tmpl.dyn_params, "dyn"), rew_params=fill(tmpl.rew_params, "rew"))
+    if size is None:
+        return wm
+    from mqvae_jax.world.ensemble import WorldEnsemble
+
+    return WorldEnsemble(stacked=wm)

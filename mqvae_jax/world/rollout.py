@@ -194,17 +194,23 @@ class WorldModelFn:
         return total + rest(lin(s, w1s) + action_part(actions[-1]), with_dyn=False)[1]
 
     def __call__(self, s, a):
-        x = jnp.concatenate([s, a], axis=-1)
+        return self.next_state(s, a), self.reward(s, a)
+
+    def next_state(self, s, a):
+        """``(s [..., S], a [..., A]) -> [..., S]``: the dynamics' predicted mean."""
         dh, (wm_, bm) = mlp_layers(self.wm.dyn_params, len(self.wm.dyn_hidden))
-        rh, (wr, br) = mlp_layers(self.wm.rew_params, len(self.wm.rew_hidden))
-        h = x
+        h = jnp.concatenate([s, a], axis=-1)
         for w, b, g, be in dh:
             h = ln_tanh(h @ w + b, g, be)
-        s_next = h @ wm_ + bm + (s if self.wm.predict_delta else 0.0)
-        h = x
+        return h @ wm_ + bm + (s if self.wm.predict_delta else 0.0)
+
+    def reward(self, s, a):
+        """``(s [..., S], a [..., A]) -> [...]``: the reward's predicted mean."""
+        rh, (wr, br) = mlp_layers(self.wm.rew_params, len(self.wm.rew_hidden))
+        h = jnp.concatenate([s, a], axis=-1)
         for w, b, g, be in rh:
             h = ln_tanh(h @ w + b, g, be)
-        return s_next, (h @ wr + br)[..., 0]
+        return (h @ wr + br)[..., 0]
 
     def use_fused(self) -> bool:
         if self.fuse != "auto":
@@ -288,9 +294,10 @@ def default_rollout_layout(wm: WorldModel, backend: str) -> tuple[str, int]:
     return ("kf", 2500) if wide else ("fk", 0)
 
 
-def model_fn(wm: WorldModel, fuse: str = "auto", unroll: bool = True, tanh: str = "rational",
+def model_fn(wm, fuse: str = "auto", unroll: bool = True, tanh: str = "rational",
              dtype: str = "float32", layout: str | None = None, chunk: int | None = None,
-             impl: str = "xla", block_k: int = 64, num_warps: int = 4, center: bool = True) -> WorldModelFn:
+             impl: str = "xla", block_k: int = 64, num_warps: int = 4, center: bool = True,
+             propagation: str = "expectation", disagreement_penalty: float = 0.0):
     """Pure ``(state [S], action [A]) -> (next_state [S], reward [])`` on predicted means, as a
     pytree-callable with batched ``score`` / ``score_hak`` rollouts for :mod:`mqvae_jax.plan.cem`.
     ``tanh`` / ``dtype`` select the tanh implementation and matmul operand dtype of
@@ -304,7 +311,32 @@ def model_fn(wm: WorldModel, fuse: str = "auto", unroll: bool = True, tanh: str 
     ``tanh.approx.f32``, only there; ``fuse="auto"`` then decides at padded widths).
     ``center`` (XLA rollout): the hidden layers' weights and biases are centred over their
     units once per call (:func:`~mqvae_jax.world.layers.centred`), so LayerNorm inside the
-    loop reduces only ``mean(x^2)``; the same function up to float rounding."""
+    loop reduces only ``mean(x^2)``; the same function up to float rounding.
+
+    ``wm`` may be a :class:`~mqvae_jax.world.ensemble.WorldEnsemble` of ``E > 1`` members: the
+    result is then an :class:`~mqvae_jax.world.ensemble.EnsembleModelFn` that propagates the
+    candidates by ``propagation`` (``"expectation"`` or ``"ts_inf"``) and scores them ``mean -
+    disagreement_penalty * std`` over the members (definitions there). The XLA rollout only
+    (``impl="pallas"`` is refused). A single model, or an ensemble of one, is the
+    :class:`WorldModelFn` of that model, whatever the two options say (one member is its own
+    expectation and its own trajectory sample, and its spread is 0): the numbers are the single
+    model's, bit for bit."""
+    from mqvae_jax.world.ensemble import PROPAGATIONS, WorldEnsemble, ensemble_model_fn
+
+    if propagation not in PROPAGATIONS:
+        raise ValueError(f"propagation: must be one of {PROPAGATIONS}, got {propagation!r}")
+    if not (disagreement_penalty >= 0 and disagreement_penalty < float("inf")):
+        raise ValueError(f"disagreement_penalty: must be finite and >= 0, got {disagreement_penalty}")
+    if isinstance(wm, WorldEnsemble):
+        if wm.size == 1:
+            wm = wm.member(0)
+        else:
+            if impl != "xla":
+                raise ValueError(f"impl: {impl!r} rolls out one world model; an ensemble of {wm.size} members "
+                                 f"needs impl='xla'")
+            members = model_fn(wm.stacked, fuse=fuse, unroll=unroll, tanh=tanh, dtype=dtype, layout=layout,
+                               chunk=chunk, center=center)
+            return ensemble_model_fn(members, propagation, disagreement_penalty)
     if fuse not in ("auto", "yes", "no"):
         raise ValueError(f"fuse: must be 'auto', 'yes' or 'no', got {fuse!r}")
     if impl not in ("xla", "pallas"):

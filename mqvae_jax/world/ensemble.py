@@ -1,0 +1,271 @@
+"""Bootstrapped ensembles of world models and the CEM rollouts over them (PETS, Chua et al. 2018).
+
+An ensemble is ``E`` world models of one shape, each trained on its own bootstrap resample of
+the training split (with replacement) from its own initialisation, all ``E`` in one compiled
+program (:func:`mqvae_jax.world.model.train_world_models` with ``bootstrap=True``). It is one
+pytree, :class:`WorldEnsemble`: a :class:`~mqvae_jax.world.model.WorldModel` whose parameters
+carry a leading ``[E]`` member axis, saved and loaded as one file by
+:func:`~mqvae_jax.world.model.save_world_model` / :func:`~mqvae_jax.world.model.load_world_model`.
+
+The planner's view (:class:`EnsembleModelFn`, from :func:`mqvae_jax.world.rollout.model_fn`) is
+deterministic like the single model's (predicted means, no sampled noise); ``E`` members give
+each candidate ``a_{0:H}`` from ``s_0``:
+
+* ``propagation="expectation"`` (mbrl-lib's ``propagation_method="expectation"``: the mean of the
+  members' outputs is propagated): one trajectory, ``s_{h+1} = mean_e mu_e(s_h, a_h)``, every
+  member predicting from the same mean state. Member ``e``'s return is ``R_e = sum_h r_e(s_h,
+  a_h)`` along it, and the propagated return is ``mean_e R_e`` (the mean of the members' rewards
+  each step). Cost: ``E`` dynamics and ``E`` reward networks per step.
+* ``propagation="ts_inf"`` (PETS' TS-inf with one particle per candidate): candidate ``k``
+  follows member ``m(k) = k mod E`` for the whole horizon, ``s_{h+1} = mu_{m(k)}(s_h, a_h)``, and
+  its return is that member's ``sum_h r_{m(k)}(s_h, a_h)``. The candidates are i.i.d. draws of
+  the proposal, so the fixed assignment by position is a uniformly random one with equal counts
+  per member; the elites are taken across all members. Cost: one network pair per candidate,
+  as one model.
+
+Disagreement (``disagreement_penalty = kappa > 0``): every member's reward model scores the
+candidate's propagated trajectory (the mean-state one, or its member's), ``R_e = sum_h
+r_e(s_h, a_h)`` for ``e = 1..E``, and the score is ``propagated return - kappa * std_e R_e``
+(population std over the members). Under expectation this is exactly ``mean_e R_e - kappa *
+std_e R_e``; under TS-inf the first term is the candidate's own member's return. The members'
+dynamics disagreement enters through where the trajectory goes, not as a term of its own.
+With ``kappa = 0`` TS-inf evaluates no other member and runs each member's fast single-model
+rollout (:meth:`~mqvae_jax.world.rollout.WorldModelFn.score_hak`, ``vmap``-ed over the members).
+"""
+
+from __future__ import annotations
+
+import flax.struct as struct
+import jax
+import jax.numpy as jnp
+
+from mqvae_jax.world.layers import layer_norm, ln_tanh_fk, mlp_layers, rational_tanh
+from mqvae_jax.world.model import WorldModel, WorldModelConfig, train_world_models
+from mqvae_jax.world.rollout import WorldModelFn
+
+#: The propagation methods of :class:`EnsembleModelFn` (``evaluate.propagation``).
+PROPAGATIONS = ("expectation", "ts_inf")
+
+
+@struct.dataclass
+class WorldEnsemble:
+    """``E`` world models of one shape as one pytree: ``stacked`` is a
+    :class:`~mqvae_jax.world.model.WorldModel` whose every parameter has a leading ``[E]``
+    member axis (its static fields, the mask included, are the members' own)."""
+
+    stacked: WorldModel
+
+    @property
+    def size(self) -> int:
+        """``E``, the number of members (static: read from the parameters' shape)."""
+        return int(jax.tree.leaves(self.stacked.dyn_params)[0].shape[0])
+
+    def member(self, i: int) -> WorldModel:
+        """Member ``i`` as a single :class:`~mqvae_jax.world.model.WorldModel`."""
+        if not 0 <= i < self.size:
+            raise IndexError(f"member: index {i} out of range for an ensemble of {self.size}")
+        return self.stacked.replace(dyn_params=jax.tree.map(lambda x: x[i], self.stacked.dyn_params),
+                                    rew_params=jax.tree.map(lambda x: x[i], self.stacked.rew_params))
+
+    def members(self) -> list[WorldModel]:
+        return [self.member(i) for i in range(self.size)]
+
+    def dynamics(self, s, a):
+        """``(mean [E, ..., S], log_std [E, ..., S])`` of every member's ``p(s'|s,a)``."""
+        return jax.vmap(lambda m: m.dynamics(s, a))(self.stacked)
+
+    def reward(self, s, a):
+        """``(mean [E, ...], log_std [E, ...])`` of every member's ``p(r|s,a)``."""
+        return jax.vmap(lambda m: m.reward(s, a))(self.stacked)
+
+
+# The members' shared static fields, read through the ensemble as through one of its models
+# (the policy and the rollout layout rule ask an ensemble what they ask a model).
+for _name in ("state_dim", "action_dim", "latent_dim", "dyn_hidden", "rew_hidden", "mask", "predict_delta",
+              "min_log_std", "max_log_std"):
+    setattr(WorldEnsemble, _name, property(lambda self, _n=_name: getattr(self.stacked, _n),
+                                           doc=f"The members' ``{_name}``."))
+
+
+def stack_world_models(wms) -> WorldEnsemble:
+    """One :class:`WorldEnsemble` of the models ``wms`` (same shapes, mask and settings)."""
+    wms = list(wms)
+    if not wms:
+        raise ValueError("wms: an ensemble needs at least one member")
+    shape = wms[0].replace(dyn_params=None, rew_params=None)
+    for i, m in enumerate(wms[1:], 1):
+        if m.replace(dyn_params=None, rew_params=None) != shape or \
+                jax.tree.structure((m.dyn_params, m.rew_params)) != jax.tree.structure((wms[0].dyn_params, wms[0].rew_params)):
+            raise ValueError(f"wms[{i}]: its shape, mask or settings differ from member 0's")
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *[(m.dyn_params, m.rew_params) for m in wms])
+    return WorldEnsemble(stacked=wms[0].replace(dyn_params=stacked[0], rew_params=stacked[1]))
+
+
+def member_keys(key, size: int) -> list:
+    """The PRNG keys of an ensemble's ``size`` members: ``fold_in(key, e)``. Each draws a member's
+    initialisation, minibatch order and bootstrap resample."""
+    return [jax.random.fold_in(jnp.asarray(key), e) for e in range(size)]
+
+
+def train_world_ensembles(train, val, cfg: WorldModelConfig, keys, size: int, *, progress: bool = True, mask=None,
+                          latent_dim: int | None = None):
+    """One world model per key (``size == 1``: exactly what
+    :func:`~mqvae_jax.world.model.train_world_models` trains with these keys, no resample -- the
+    paper's models) or one :class:`WorldEnsemble` of ``size`` members per key (member ``e`` of key
+    ``k`` trained from :func:`member_keys` ``(k)[e]`` on its own bootstrap resample). Every member
+    of every key is one row of one ``vmap``-ed program. Returns ``(models, histories)``: per key a
+    model and its history dict (``size == 1``) or an ensemble and its members' histories."""
+    if size < 1:
+        raise ValueError(f"size: an ensemble needs >= 1 member, got {size}")
+    keys = list(keys)
+    if size == 1:
+        return train_world_models(train, val, cfg, keys, progress=progress, mask=mask, latent_dim=latent_dim)
+    all_keys = [mk for k in keys for mk in member_keys(k, size)]
+    wms, hists = train_world_models(train, val, cfg, all_keys, progress=progress, mask=mask, latent_dim=latent_dim,
+                                    bootstrap=True)
+    return ([stack_world_models(wms[i * size:(i + 1) * size]) for i in range(len(keys))],
+            [hists[i * size:(i + 1) * size] for i in range(len(keys))])
+
+
+# --------------------------------------------------------------------------- planning
+
+
+@struct.dataclass
+class EnsembleModelFn:
+    """The planner's model interface for an ensemble (module docstring: propagation and score).
+
+    ``members`` is the :class:`~mqvae_jax.world.rollout.WorldModelFn` of the stacked model (its
+    weights carry the ``[E]`` member axis; ``vmap`` over it gives each member's rollout with the
+    layout options it was built with). A pytree like the single model's: new weights of the same
+    shapes reuse the compiled planner; ``propagation`` and ``disagreement_penalty`` are static.
+    """
+
+    members: WorldModelFn
+    propagation: str = struct.field(pytree_node=False, default="expectation")
+    disagreement_penalty: float = struct.field(pytree_node=False, default=0.0)
+
+    @property
+    def size(self) -> int:
+        return int(jax.tree.leaves(self.members.wm.dyn_params)[0].shape[0])
+
+    def __call__(self, s, a):
+        """``(s [S], a [A]) -> (s' [S], r [])``: the mean over the members of their predicted
+        means, one step of expectation propagation."""
+        s_e, r_e = jax.vmap(lambda f: f(s, a))(self.members)
+        return jnp.mean(s_e, axis=0), jnp.mean(r_e, axis=0)
+
+    def member_returns_hak(self, s0, actions):
+        """``(propagated [K], per_member [E, K] or None)`` for ``actions [H, A, K]``: the propagated
+        return of each candidate and every member's reward sum along its trajectory (``None``
+        when TS-inf needs no disagreement). With the members' ``chunk > 0`` the candidates are
+        rolled out in sequential blocks of that many, as one model's are (each block's
+        activations stay in cache over the horizon)."""
+        H, A, K = actions.shape
+        chunk = self.members.chunk
+        if chunk and K > chunk and (self.propagation == "expectation" or self.disagreement_penalty > 0):
+            nc = -(-K // chunk)
+            a = jnp.pad(actions, ((0, 0), (0, 0), (0, nc * chunk - K)), mode="edge")
+            a = jnp.moveaxis(a.reshape(H, A, nc, chunk), 2, 0)
+            inner = self.replace(members=self.members.replace(chunk=0))
+            own, per_member = jax.lax.map(lambda blk: inner.member_returns_hak(s0, blk), a)  # [nc, C], [nc, E, C]
+            return own.reshape(-1)[:K], jnp.moveaxis(per_member, 0, 1).reshape(per_member.shape[1], -1)[:, :K]
+        if self.propagation == "expectation":
+            return self._expectation(s0, actions)
+        return self._ts_inf(s0, actions, with_all=self.disagreement_penalty > 0)
+
+    def score_hak(self, s0, actions):
+        """``[K]`` scores of ``actions [H, A, K]``: propagated return ``- kappa * std_e R_e``."""
+        own, per_member = self.member_returns_hak(s0, actions)
+        if self.disagreement_penalty == 0:
+            return own
+        return own - self.disagreement_penalty * jnp.std(per_member, axis=0)
+
+    def score(self, s0, actions):
+        """``s0 [S]``, ``actions [K, H, A]`` -> ``[K]`` scores (as :meth:`score_hak`)."""
+        return self.score_hak(s0, jnp.transpose(actions, (1, 2, 0)))
+
+    # Each member's forward pass in the members' hidden-state layout: ``fk`` ([features, K],
+    # candidates minor: the narrow stretch-reach networks fill the vector lanes) or ``kf``, with
+    # the members' tanh (the rational one by default: XLA's tanh is the slower one on the CPU).
+    def _fk(self) -> bool:
+        return self.members.layout == "fk"
+
+    def _mlp(self, params, n_hidden, x):
+        hidden, (w, b) = mlp_layers(params, n_hidden)
+        tanh = rational_tanh if self.members.tanh == "rational" else jnp.tanh
+        if self._fk():
+            for w_, b_, g, be in hidden:
+                x = ln_tanh_fk(w_.T @ x + b_[:, None], g, be, tanh)
+            return w.T @ x + b[:, None]
+        for w_, b_, g, be in hidden:
+            x = tanh(layer_norm(x @ w_ + b_, g, be))
+        return x @ w + b
+
+    def _next_state(self, f, s, a):  # one member: s [S, K] (fk) or [K, S]
+        wm = f.wm
+        x = jnp.concatenate([s, a], axis=0 if self._fk() else -1)
+        return self._mlp(wm.dyn_params, len(wm.dyn_hidden), x) + (s if wm.predict_delta else 0.0)
+
+    def _reward(self, f, s, a):  # one member: [K]
+        wm = f.wm
+        x = jnp.concatenate([s, a], axis=0 if self._fk() else -1)
+        r = self._mlp(wm.rew_params, len(wm.rew_hidden), x)
+        return r[0] if self._fk() else r[..., 0]
+
+    def _expectation(self, s0, actions):
+        K = actions.shape[2]
+        fk = self._fk()
+        s0 = jnp.asarray(s0)
+        s = jnp.broadcast_to(s0[:, None], (s0.shape[0], K)) if fk else jnp.broadcast_to(s0, (K, s0.shape[0]))
+
+        def body(s, a):  # s [S, K] / [K, S], shared by the members; a [A, K]
+            a = a if fk else a.T
+            s_e, r_e = jax.vmap(lambda f: (self._next_state(f, s, a), self._reward(f, s, a)))(self.members)
+            return jnp.mean(s_e, axis=0), r_e  # the members' mean state; r_e [E, K]
+
+        _, r = jax.lax.scan(body, s, actions, unroll=self.members.unroll)  # [H, E, K]
+        per_member = jnp.sum(r, axis=0)
+        return jnp.mean(per_member, axis=0), per_member
+
+    def _ts_inf(self, s0, actions, with_all: bool):
+        H, A, K = actions.shape
+        E = self.size
+        G = -(-K // E)  # candidates per member
+        a = jnp.pad(actions, ((0, 0), (0, 0), (0, G * E - K)), mode="edge")
+        # candidate k = g * E + e follows member e = k mod E: group e holds its G candidates
+        groups = jnp.moveaxis(a.reshape(H, A, G, E), 3, 0)  # [E, H, A, G]
+
+        def ungroup(x):  # [..., E, G] -> [..., K] in candidate order
+            return jnp.swapaxes(x, -1, -2).reshape(x.shape[:-2] + (G * E,))[..., :K]
+
+        if not with_all:
+            own = jax.vmap(lambda f, g: f.score_hak(s0, g))(self.members, groups)  # [E, G]
+            return ungroup(own), None
+        fk = self._fk()
+        s0 = jnp.asarray(s0)
+        S = s0.shape[0]
+        s = jnp.broadcast_to(s0[None, :, None], (E, S, G)) if fk else jnp.broadcast_to(s0, (E, G, S))
+
+        def flat(x):  # every group's rows as one batch: [E, F, G] -> [F, E*G] / [E, G, F] -> [E*G, F]
+            return jnp.moveaxis(x, 0, 1).reshape(x.shape[1], E * G) if fk else x.reshape(E * G, x.shape[2])
+
+        def body(s, a):  # s: group e's states [E, S, G] / [E, G, S]; a [E, A, G]
+            a = a if fk else jnp.swapaxes(a, 1, 2)
+            # every member's reward at every group's states: [E', E, G]
+            r_all = jax.vmap(lambda f: self._reward(f, flat(s), flat(a)))(self.members).reshape(E, E, G)
+            s_next = jax.vmap(self._next_state)(self.members, s, a)  # each group by its own member
+            return s_next, r_all
+
+        _, r = jax.lax.scan(body, s, jnp.moveaxis(groups, 0, 1), unroll=self.members.unroll)  # [H, E', E, G]
+        per_member = jnp.sum(r, axis=0)  # [E', E, G]
+        own = jnp.diagonal(per_member, axis1=0, axis2=1).T  # [E, G]: each group's own member
+        return ungroup(own), ungroup(per_member)
+
+
+def ensemble_model_fn(members: WorldModelFn, propagation: str = "expectation",
+                      disagreement_penalty: float = 0.0) -> EnsembleModelFn:
+    """:class:`EnsembleModelFn` over ``members`` (use :func:`mqvae_jax.world.rollout.model_fn`,
+    which checks the options and builds ``members`` from a :class:`WorldEnsemble`)."""
+    if propagation not in PROPAGATIONS:
+        raise ValueError(f"propagation: must be one of {PROPAGATIONS}, got {propagation!r}")
+    return EnsembleModelFn(members=members, propagation=propagation, disagreement_penalty=float(disagreement_penalty))
