@@ -10,6 +10,13 @@ the collector's ``explore_prob`` and the world-model training length were chosen
 (docs/stretch_reach.md).
 
     python scripts/true_state_control.py --tuples 600 --explore-prob 0.3 --epochs 5000 --batch 512
+
+``--ensemble E`` plans over a bootstrapped ensemble of ``E`` world models instead of one
+(``--propagation``, ``--kappa``: :mod:`mqvae_jax.world.ensemble`); ``--seeds N`` repeats the whole
+experiment (collection, training, trials) for seeds ``seed .. seed + N - 1`` and reports the
+success per seed and pooled with a Wilson 95 % interval:
+
+    python scripts/true_state_control.py --tuples 600 --explore-prob 0 --ensemble 5 --propagation ts_inf --seeds 3
 """
 
 from __future__ import annotations
@@ -24,11 +31,14 @@ import numpy as np
 
 
 def gather(rollout, seed: int, n: int) -> dict:
-    """``n`` valid tuples (state features, action, next features, reward) from batches of 64 episodes."""
+    """``n`` valid tuples (arm state, action, next arm state, reward, object height) from batches of
+    64 episodes; the object height is the ``target_z`` column of the collector's true state."""
+    tz_col = 4  # envs.stretch_reach.collect.state_names: y, z, vy, vz, target_z[, object_dx]
     parts = {k: [] for k in ("vec", "action", "next_vec", "reward", "target_z")}
     have, chunk = 0, 0
     while have < n:
         traj = jax.device_get(rollout(jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), chunk), 64)))
+        traj = {**traj, "target_z": np.asarray(traj["state"])[..., tz_col]}
         chunk += 1
         valid = np.asarray(traj["valid"]).reshape(-1)
         for k in parts:
@@ -47,18 +57,44 @@ def main(argv=None) -> int:
     p.add_argument("--trials", type=int, default=2, help="episodes per object height (0.2, 0.3, 0.4 m)")
     p.add_argument("--budget", type=float, default=0.56)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", type=int, default=1, help="repeat for seeds seed .. seed + seeds - 1")
+    p.add_argument("--ensemble", type=int, default=1, help="world-model ensemble size (1: one model, the paper)")
+    p.add_argument("--propagation", default="expectation", choices=("expectation", "ts_inf"))
+    p.add_argument("--kappa", type=float, default=0.0, help="disagreement penalty (ensembles only)")
     p.add_argument("--out", default=None, help="JSON results")
     args = p.parse_args(argv)
+    if args.ensemble < 1 or args.seeds < 1:
+        p.error("--ensemble and --seeds must be >= 1")
+    if args.ensemble == 1 and (args.propagation != "expectation" or args.kappa != 0):
+        p.error("--propagation / --kappa need --ensemble > 1")
+    runs = [run_seed(args, seed) for seed in range(args.seed, args.seed + args.seeds)]
+    from mqvae_jax.experiment.claims import wilson
 
+    n_ok = sum(sum(r["success"] for r in run["episodes"]) for run in runs)
+    n = sum(len(run["episodes"]) for run in runs)
+    lo, hi = wilson(n_ok, n)
+    out = {"args": vars(args), "seeds": runs, "successes": n_ok, "episodes": n, "success_rate": n_ok / n,
+           "wilson95": [lo, hi], "success_per_seed": [run["success_rate"] for run in runs]}
+    print(f"pooled success {n_ok}/{n} = {n_ok / n:.2f} [{lo:.2f}, {hi:.2f}]; per seed "
+          + ", ".join(f"{r:.2f}" for r in out["success_per_seed"]))
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(out, f, indent=1)
+    return 0
+
+
+def run_seed(args, seed: int) -> dict:
+    """Collect, train the world model (or ensemble) and run the trials for one seed."""
     from envs.stretch_reach.collect import COLLECT_ENV_OPTIONS, NOISE_STD, make_rollout
     from envs.stretch_reach.env import StretchReach
     from mqvae_jax.experiment.presets import cem_config, world_config
     from mqvae_jax.plan.realtime import RealtimeCEM
-    from mqvae_jax.world import model_fn, train_world_model
+    from mqvae_jax.world import model_fn
+    from mqvae_jax.world.ensemble import train_world_ensembles
 
     rollout = make_rollout(StretchReach(**COLLECT_ENV_OPTIONS), NOISE_STD, args.explore_prob)
-    train = gather(rollout, 2 * args.seed, args.tuples)
-    val = gather(rollout, 2 * args.seed + 1, max(60, args.tuples // 10))
+    train = gather(rollout, 2 * seed, args.tuples)
+    val = gather(rollout, 2 * seed + 1, max(60, args.tuples // 10))
     feats = lambda vec, tz: np.concatenate([vec, tz.reshape(-1, 1)], 1)  # noqa: E731
     x = feats(train["vec"], train["target_z"])
     mu, sd = x.mean(0), x.std(0) + 1e-6
@@ -69,10 +105,13 @@ def main(argv=None) -> int:
                 "r": d["reward"].reshape(-1)}
 
     t0 = time.time()
-    cfg = world_config("stretch-reach", epochs=args.epochs, batch_size=args.batch, seed=args.seed)
-    wm, hist = train_world_model(split(train), split(val), cfg, progress=False)
+    cfg = world_config("stretch-reach", epochs=args.epochs, batch_size=args.batch, seed=seed)
+    (wm,), (hist,) = train_world_ensembles(split(train), split(val), cfg, [jax.random.PRNGKey(seed)], args.ensemble,
+                                           progress=False)
+    hists = hist if args.ensemble > 1 else [hist]
     train_s = time.time() - t0
-    planner = RealtimeCEM(model_fn(wm), cem_config("stretch-reach", init_std=0.5), budget_s=args.budget, key=args.seed)
+    fn = model_fn(wm, propagation=args.propagation, disagreement_penalty=args.kappa)
+    planner = RealtimeCEM(fn, cem_config("stretch-reach", init_std=0.5), budget_s=args.budget, key=seed)
     env = StretchReach()
     records = []
     for tz in (0.2, 0.3, 0.4):
@@ -91,15 +130,13 @@ def main(argv=None) -> int:
                    "steps": len(rewards), "final_reward": rewards[-1]}
             records.append(rec)
             print(json.dumps(rec), flush=True)
-    out = {"args": vars(args), "mean_abs_action": np.abs(train["action"]).mean(0).tolist(),
-           "world_model_seconds": train_s, "val_nll": {"dyn": hist["val_dyn"][-1], "rew": hist["val_rew"][-1]},
+    out = {"seed": seed, "mean_abs_action": np.abs(train["action"]).mean(0).tolist(), "world_model_seconds": train_s,
+           "val_nll": {"dyn": float(np.mean([h["val_dyn"][-1] for h in hists])),
+                       "rew": float(np.mean([h["val_rew"][-1] for h in hists]))},
            "success_rate": float(np.mean([r["success"] for r in records])), "episodes": records}
-    print(f"success {sum(r['success'] for r in records)}/{len(records)}; val NLL dyn {out['val_nll']['dyn']:.2f} "
-          f"rew {out['val_nll']['rew']:.2f}")
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(out, f, indent=1)
-    return 0
+    print(f"seed {seed}: success {sum(r['success'] for r in records)}/{len(records)}; val NLL dyn "
+          f"{out['val_nll']['dyn']:.2f} rew {out['val_nll']['rew']:.2f} (member mean)", flush=True)
+    return out
 
 
 if __name__ == "__main__":

@@ -344,3 +344,24 @@ def test_reward_landscape_reports_the_true_reward_at_rest_and_the_world_models_p
         assert np.allclose(t["true"], [-abs(z - (float(h) + 0.02)) for z in arm_z], atol=2e-3), (h, t["true"])
         assert t["best_true_z"] == min(arm_z, key=lambda z: abs(z - float(h) - 0.02))
         assert np.all(np.isfinite(t["pred"]))
+
+
+def test_an_ensemble_run_trains_members_per_seed_and_plans_over_them(tiny_run, tmp_path):
+    """world.ensemble_size=2 on a finished run: train-world reruns (its config changed), each
+    world-model file holds 2 members, and evaluate records the ensemble options it planned with."""
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(tiny_run, out)
+    rc = P.run_main(["stretch-reach", "--preset", "tiny", "--out", str(out), "--no-progress", "--stages",
+                     "train-world,evaluate", "--set", "world.ensemble_size=2", "--set", "evaluate.propagation=ts_inf",
+                     "--set", "evaluate.disagreement_penalty=0.5"])
+    assert rc == 0
+    from mqvae_jax.world import load_world_model
+    from mqvae_jax.world.ensemble import WorldEnsemble
+
+    for f in (out / "train-world").rglob("world_model.npz"):
+        wm = load_world_model(f)
+        assert isinstance(wm, WorldEnsemble) and wm.size == 2, f
+    summary = json.loads((out / "evaluate" / "summary.json").read_text())
+    assert summary["ensemble"] == {"ensemble_size": 2, "propagation": "ts_inf", "disagreement_penalty": 0.5}

@@ -215,9 +215,7 @@ class WorldModelFn:
     def use_fused(self) -> bool:
         if self.fuse != "auto":
             return self.fuse == "yes"
-        S, hL = self.wm.state_dim, self.wm.dyn_hidden[-1]
-        F = self.wm.dyn_hidden[0] + self.wm.rew_hidden[0]
-        return hL * F <= hL * S + S * F
+        return folds_mean_head(self.wm)
 
     def score(self, s0, actions):
         """``s0 [S]``, ``actions [K, H, A]`` -> ``[K]`` sums of predicted rewards over the horizon."""
@@ -278,20 +276,31 @@ class WorldModelFn:
         return total + reward_only(s @ w1s + pre_a[-1])
 
 
+def folds_mean_head(wm: WorldModel) -> bool:
+    """Whether the dynamics' mean head folds into the next step's shared first layer
+    (``u' = h_L (W_mean W1s) + ...``): cheaper exactly when ``h_L F <= h_L S + S F``."""
+    S, hL = wm.state_dim, wm.dyn_hidden[-1]
+    F = wm.dyn_hidden[0] + wm.rew_hidden[0]
+    return hL * F <= hL * S + S * F
+
+
 def default_rollout_layout(wm: WorldModel, backend: str) -> tuple[str, int]:
     """``(layout, chunk)`` of the fastest measured rollout for ``wm`` on ``backend``.
 
-    The rule (``scripts/bench_cem.py`` checks it on every setting: the default must not be
-    slower than ``base``; measurements in docs/performance.md): on the CPU, for the
-    simulation-size networks (hidden width >= 50) ``kf`` in blocks of 2500 candidates,
-    folded mean head or not (a block's activations stay in cache over the horizon; with the
-    centred layers the ``generic`` vmap rollout the |Z| = 8 model used before is 2x slower),
-    and ``fk`` in one block for the experiment-size ones (width 10: the candidates fill the
-    vector lanes). On accelerators one ``kf`` block (a block loop only adds launches)."""
+    The rule (``scripts/bench_cem.py --check-default`` checks it on every setting: the default
+    must not be slower than ``base``; the quiet 2-core CPU runs in docs/performance.md decide
+    it, not loaded ones): on the CPU, for the simulation-size networks (hidden width >= 50)
+    ``kf`` in blocks of 2500 candidates when the mean head folds (|Z| = 50: a block's
+    activations stay in cache over the horizon) and the ``generic`` vmap rollout when it does
+    not (|Z| = 8: quiet, 2026-12-14 and 2026-12-16, ``generic`` ran at ``base``'s speed and
+    ``kf`` blocks of 2500 10-30 % slower), and ``fk`` in one block for the experiment-size ones
+    (width 10: the candidates fill the vector lanes). On accelerators one ``kf`` block (a block
+    loop only adds launches)."""
     if backend != "cpu":
         return "kf", 0
-    wide = max(tuple(wm.dyn_hidden) + tuple(wm.rew_hidden)) >= 50
-    return ("kf", 2500) if wide else ("fk", 0)
+    if max(tuple(wm.dyn_hidden) + tuple(wm.rew_hidden)) < 50:
+        return "fk", 0
+    return ("kf", 2500) if folds_mean_head(wm) else ("generic", 0)
 
 
 def model_fn(wm, fuse: str = "auto", unroll: bool = True, tanh: str = "rational",
@@ -303,9 +312,8 @@ def model_fn(wm, fuse: str = "auto", unroll: bool = True, tanh: str = "rational"
     ``tanh`` / ``dtype`` select the tanh implementation and matmul operand dtype of
     ``score_hak`` (``"bfloat16"`` halves operand traffic on GPUs; accumulation stays float32),
     ``layout`` the hidden-state layout and ``chunk`` the candidate block size (``None`` for
-    either: chosen from the quiet 2-core CPU measurements in docs/performance.md -- on the
-    CPU ``kf`` in blocks of 2500 for the simulation-size networks (hidden width >= 50) and
-    ``fk`` in one block for the experiment-size ones; elsewhere ``kf`` in one block).
+    either: :func:`default_rollout_layout`, chosen from the quiet 2-core CPU measurements in
+    docs/performance.md).
     ``impl="pallas"`` rolls each block of ``block_k`` candidates out over the whole horizon in
     one Pallas kernel (``num_warps`` Triton warps a block; ``tanh="approx"``, the GPU's
     ``tanh.approx.f32``, only there; ``fuse="auto"`` then decides at padded widths).
