@@ -11,17 +11,7 @@ import pytest
 from mqvae_jax import world as W
 from mqvae_jax.experiment import config as C, presets as PR
 from mqvae_jax.plan import cem as P
-
-
-def _linear_system(n, s_dim=3, a_dim=2, seed=0, noise=0.05):
-    rng = np.random.default_rng(seed)
-    A = 0.9 * np.eye(s_dim) + 0.05 * rng.normal(size=(s_dim, s_dim))
-    B = 0.3 * rng.normal(size=(a_dim, s_dim))
-    s = rng.normal(size=(n, s_dim))
-    a = rng.uniform(-1, 1, (n, a_dim))
-    s_next = s @ A + a @ B + noise * rng.normal(size=(n, s_dim))
-    r = -(s ** 2).sum(1) - 0.1 * (a ** 2).sum(1) + noise * rng.normal(size=n)
-    return W.latent_transitions(s, s_next, a, r)
+from test_world_model import _linear_system  # tests/ is on sys.path (pytest prepend import mode)
 
 
 CFG = W.WorldModelConfig(dyn_hidden=(8,), rew_hidden=(8,), epochs=3, batch_size=64)
@@ -55,7 +45,7 @@ _returns = jax.jit(lambda fn, s0, cand: fn.member_returns_hak(s0, cand))
 
 
 def test_members_differ_and_each_equals_a_model_trained_alone_on_its_own_resample():
-    train, val = _linear_system(300, seed=0), _linear_system(60, seed=1)
+    train, val = _linear_system(300, s_dim=3, seed=0), _linear_system(60, s_dim=3, seed=1)
     key = jax.random.PRNGKey(7)
     (ens,), (hists,) = W.train_world_ensembles(train, val, CFG, [key], 2, progress=False)
     assert isinstance(ens, W.WorldEnsemble) and ens.size == 2 and len(hists) == 2
@@ -77,7 +67,7 @@ def test_members_differ_and_each_equals_a_model_trained_alone_on_its_own_resampl
 
 
 def test_one_member_reproduces_the_single_model_training_and_plan_bit_for_bit():
-    train, val = _linear_system(300, seed=0), _linear_system(60, seed=1)
+    train, val = _linear_system(300, s_dim=3, seed=0), _linear_system(60, s_dim=3, seed=1)
     keys = [jax.random.PRNGKey(3)]
     single, h_single = W.train_world_models(train, val, CFG, keys, progress=False)
     got, h_got = W.train_world_ensembles(train, val, CFG, keys, 1, progress=False)

@@ -260,12 +260,3 @@ class EnsembleModelFn:
         per_member = jnp.sum(r, axis=0)  # [E', E, G]
         own = jnp.diagonal(per_member, axis1=0, axis2=1).T  # [E, G]: each group's own member
         return ungroup(own), ungroup(per_member)
-
-
-def ensemble_model_fn(members: WorldModelFn, propagation: str = "expectation",
-                      disagreement_penalty: float = 0.0) -> EnsembleModelFn:
-    """:class:`EnsembleModelFn` over ``members`` (use :func:`mqvae_jax.world.rollout.model_fn`,
-    which checks the options and builds ``members`` from a :class:`WorldEnsemble`)."""
-    if propagation not in PROPAGATIONS:
-        raise ValueError(f"propagation: must be one of {PROPAGATIONS}, got {propagation!r}")
-    return EnsembleModelFn(members=members, propagation=propagation, disagreement_penalty=float(disagreement_penalty))

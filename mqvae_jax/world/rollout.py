@@ -329,7 +329,7 @@ def model_fn(wm, fuse: str = "auto", unroll: bool = True, tanh: str = "rational"
     :class:`WorldModelFn` of that model, whatever the two options say (one member is its own
     expectation and its own trajectory sample, and its spread is 0): the numbers are the single
     model's, bit for bit."""
-    from mqvae_jax.world.ensemble import PROPAGATIONS, WorldEnsemble, ensemble_model_fn
+    from mqvae_jax.world.ensemble import PROPAGATIONS, EnsembleModelFn, WorldEnsemble
 
     if propagation not in PROPAGATIONS:
         raise ValueError(f"propagation: must be one of {PROPAGATIONS}, got {propagation!r}")
@@ -344,7 +344,8 @@ def model_fn(wm, fuse: str = "auto", unroll: bool = True, tanh: str = "rational"
                                  f"needs impl='xla'")
             members = model_fn(wm.stacked, fuse=fuse, unroll=unroll, tanh=tanh, dtype=dtype, layout=layout,
                                chunk=chunk, center=center)
-            return ensemble_model_fn(members, propagation, disagreement_penalty)
+            return EnsembleModelFn(members=members, propagation=propagation,
+                                   disagreement_penalty=float(disagreement_penalty))
     if fuse not in ("auto", "yes", "no"):
         raise ValueError(f"fuse: must be 'auto', 'yes' or 'no', got {fuse!r}")
     if impl not in ("xla", "pallas"):
