@@ -131,11 +131,17 @@ def run_seed(args, seed: int) -> dict:
             records.append(rec)
             print(json.dumps(rec), flush=True)
     out = {"seed": seed, "mean_abs_action": np.abs(train["action"]).mean(0).tolist(), "world_model_seconds": train_s,
-           "val_nll": {"dyn": float(np.mean([h["val_dyn"][-1] for h in hists])),
-                       "rew": float(np.mean([h["val_rew"][-1] for h in hists]))},
+           # the kept parameters are each member's best validation epoch (train_world_models), so
+           # that epoch's NLL is the model's; the last epoch's shows how far a member overfit
+           "val_nll": {"dyn": float(np.mean([h["val_dyn"][h["best_epoch_dyn"]] for h in hists])),
+                       "rew": float(np.mean([h["val_rew"][h["best_epoch_rew"]] for h in hists]))},
+           "val_nll_members": [{"dyn": h["val_dyn"][h["best_epoch_dyn"]], "rew": h["val_rew"][h["best_epoch_rew"]],
+                                "best_epoch_dyn": h["best_epoch_dyn"], "best_epoch_rew": h["best_epoch_rew"],
+                                "last_dyn": h["val_dyn"][-1], "last_rew": h["val_rew"][-1],
+                                "train_rew_last": h["train_rew"][-1]} for h in hists],
            "success_rate": float(np.mean([r["success"] for r in records])), "episodes": records}
     print(f"seed {seed}: success {sum(r['success'] for r in records)}/{len(records)}; val NLL dyn "
-          f"{out['val_nll']['dyn']:.2f} rew {out['val_nll']['rew']:.2f} (member mean)", flush=True)
+          f"{out['val_nll']['dyn']:.2f} rew {out['val_nll']['rew']:.2f} (member mean, best epochs)", flush=True)
     return out
 
 

@@ -101,6 +101,8 @@ def test_bad_override_names_the_key(item, key):
     ("world.maskings=partly", "world.maskings"),
     ("analyze.threshold=-1", "analyze.threshold"),
     ("analyze.split=all", "analyze.split"),
+    ("collect.random_goal_prob=1.5", "collect.random_goal_prob"),
+    ("collect.random_goal_prob=-0.1", "collect.random_goal_prob"),
     ("task=cartpole", "task"),
 ])
 def test_invalid_value_fails_validation_naming_the_key(item, key):
@@ -108,6 +110,14 @@ def test_invalid_value_fails_validation_naming_the_key(item, key):
     with pytest.raises(C.ConfigError) as e:
         C.validate(cfg)
     assert e.value.key == key, str(e.value)
+
+
+def test_random_goals_are_a_stretch_reach_collector_option_only():
+    cfg = C.apply_overrides(PR.make_config("highway", "tiny"), ["collect.random_goal_prob=0.3"])
+    with pytest.raises(C.ConfigError) as e:
+        C.validate(cfg)
+    assert e.value.key == "collect.random_goal_prob"
+    C.validate(C.apply_overrides(PR.make_config("stretch-reach", "tiny"), ["collect.random_goal_prob=0.3"]))
 
 
 def test_qvae_config_breaking_the_sparsity_condition_fails_naming_the_key():

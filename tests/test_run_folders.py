@@ -186,6 +186,20 @@ def test_each_bad_dataset_is_one_line_with_the_dataset_exit_code(dataset_dir, tm
         train_cli.cli_main(argv + ["--debug"])
 
 
+def test_train_cli_with_every_seed_diverged_exits_with_the_training_code_in_one_line(dataset_dir, tmp_path, capsys):
+    argv = ["--data", str(dataset_dir), "--out", str(tmp_path / "run"), "--task", "highway", "--method", "qvae",
+            "--seeds", "2", "--epochs", "1", "--set", "batch_size=8", "--set", "latent_dim=4",
+            "--set", "learning_rate=1e8", "--no-progress"]
+    rc = train_cli.cli_main(argv)
+    err = capsys.readouterr().err.strip()
+    assert rc == E.EXIT_CODES["training"] == 5, err
+    # the divergence guard's per-seed reports come first (progress, not errors); the error is one line
+    errors = [ln for ln in err.splitlines() if ln.startswith("mqvae train: error: ")]
+    assert len(errors) == 1 and err.splitlines()[-1] == errors[0] and "every seed diverged" in errors[0], err
+    assert "Traceback" not in err
+    assert not (tmp_path / "run" / "median").exists()  # no model pretends to be the median
+
+
 def test_config_errors_name_the_key_in_one_line(tmp_path, capsys):
     base = ["--data", str(tmp_path), "--out", str(tmp_path / "run"), "--task", "highway", "--method", "qvae"]
     assert train_cli.cli_main(base + ["--set", "learning_rate=1e-3,2"]) == 2

@@ -309,3 +309,29 @@ def test_exploring_collector_draws_uniform_actions_at_the_given_rate():
     assert np.all(np.abs(a[explored]).max(0) > 0.9) and np.all(np.abs(a[explored].mean(0)) < 0.2)
     with pytest.raises(ValueError, match="explore_prob"):
         collect("/nonexistent", preset="quick", explore_prob=1.5)
+
+
+def test_random_goal_collector_steers_toward_a_workspace_point_in_the_drawn_episodes_only():
+    from envs.stretch_reach.collect import COLLECT_ENV_OPTIONS, make_rollout
+    from envs.stretch_reach.env import Y_RANGE, Z_RANGE
+
+    env = StretchReach(**COLLECT_ENV_OPTIONS)
+    keys = jax.random.split(jax.random.PRNGKey(1), 32)
+    base = jax.device_get(make_rollout(env, noise_std=0.0, explore_prob=0.0)(keys))
+    traj = jax.device_get(make_rollout(env, noise_std=0.0, explore_prob=0.0, random_goal_prob=0.5)(keys))
+    picked = np.asarray(traj["random_goal"])
+    assert 0.2 < picked.mean() < 0.8 and not np.asarray(base["random_goal"]).any()
+    goal = np.asarray(traj["goal"])
+    target = np.stack([np.full(32, env.options["target_y"]), np.asarray(traj["state"])[:, 0, 4] + 0.02], 1)
+    np.testing.assert_allclose(goal[~picked], target[~picked], atol=1e-6)  # the others aim at the target
+    assert np.all((goal[picked, 0] >= Y_RANGE[0]) & (goal[picked, 0] <= Y_RANGE[1]))
+    assert np.all((goal[picked, 1] >= Z_RANGE[0]) & (goal[picked, 1] <= Z_RANGE[1]))
+    # every step's action is the feedback toward the episode's goal (noise and exploration off)
+    valid = np.asarray(traj["valid"])
+    fb = np.asarray(feedback_action(jnp.asarray(traj["vec"]), jnp.asarray(goal)[:, None, :], v_max=env.options["v_max"]))
+    np.testing.assert_allclose(np.asarray(traj["action"])[valid], fb[valid], atol=1e-5)
+    # episodes that aim at the target are the paper collector's, unchanged by the option
+    for k in ("action", "vec", "reward", "valid"):
+        np.testing.assert_array_equal(np.asarray(traj[k])[~picked], np.asarray(base[k])[~picked])
+    with pytest.raises(ValueError, match="random_goal_prob"):
+        collect("/nonexistent", preset="quick", random_goal_prob=-0.1)

@@ -13,6 +13,14 @@ cannot tell what other actions do and the CEM exploits its extrapolation: with t
 the latent, a world model on ``explore_prob=0`` data reached no target in 6 trials, on 0.3 all 6
 (docs/stretch_reach.md). ``explore_prob=0`` reproduces the paper's collector.
 
+Random goals (our addition, ``random_goal_prob``, 0 = the paper's): with this per-episode
+probability the controller steers toward a uniform random point of the workspace instead of the
+object's target point; the reward and the success test stay the env's. The paper's controller
+heads for the target and hovers there, so arm heights and object heights are tied together in
+its data (in the quick preset's training split 1,991 of 2,983 tuples end within 5 cm of the
+target and 174 above it) and a reward model can fit "raised and at rest = at the target";
+episodes aimed elsewhere show raised arms far from the target for every object height.
+
 Every split also stores the true state before and after each transition (``state`` /
 ``next_state``, columns named by ``meta["state_names"]``: y, z, vy, vz, target_z, object_dx), for
 probing what the latent dims hold; the VAE never sees them.
@@ -33,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .env import ENV_VERSION, StretchReach, feedback_action
+from .env import ENV_VERSION, Y_RANGE, Z_RANGE, StretchReach, feedback_action
 
 PRESETS = {
     "quick": {"train": 600, "val": 40, "test": 60},
@@ -48,30 +56,39 @@ SPLIT_INDEX = {"train": 0, "val": 1, "test": 2}
 _ROLLOUTS: dict = {}  # (options, noise) -> (env, jitted rollout): one compile per process
 
 
-def _cached_rollout(options: dict, noise_std: float, explore_prob: float):
-    key = (repr(sorted(options.items())), float(noise_std), float(explore_prob))
+def _cached_rollout(options: dict, noise_std: float, explore_prob: float, random_goal_prob: float = 0.0):
+    key = (repr(sorted(options.items())), float(noise_std), float(explore_prob), float(random_goal_prob))
     if key not in _ROLLOUTS:
         env = StretchReach(**options)
-        _ROLLOUTS[key] = (env, make_rollout(env, noise_std, explore_prob))
+        _ROLLOUTS[key] = (env, make_rollout(env, noise_std, explore_prob, random_goal_prob))
     return _ROLLOUTS[key]
 
 
-def make_rollout(env: StretchReach, noise_std: float = NOISE_STD, explore_prob: float = EXPLORE_PROB):
+def make_rollout(env: StretchReach, noise_std: float = NOISE_STD, explore_prob: float = EXPLORE_PROB,
+                 random_goal_prob: float = 0.0):
     """``rollout(keys [B, 2]) -> dict of [B, T, ...]`` arrays plus ``valid`` [B, T] (step before episode end).
 
     Each step's action is ``clip(feedback + N(0, noise_std^2))``, or with probability ``explore_prob``
-    a uniform draw from [-1, 1]^2."""
+    a uniform draw from [-1, 1]^2. The feedback aims at the env's target point, or, in an episode
+    drawn with probability ``random_goal_prob``, at a uniform random point of the workspace
+    (``goal`` [B, 2] and ``random_goal`` [B] in the output)."""
     v_max = env.options["v_max"]
     horizon = env.options["max_steps"]
 
     def episode(key):
         k_reset, k_noise = jax.random.split(key)
         state = env.reset(k_reset)
+        # Folded off the episode key, so random_goal_prob = 0 leaves every other draw as it was.
+        k_pick, k_gy, k_gz = jax.random.split(jax.random.fold_in(key, 7), 3)
+        random_goal = jax.random.uniform(k_pick) < random_goal_prob
+        workspace_point = jnp.stack([jax.random.uniform(k_gy, (), minval=Y_RANGE[0], maxval=Y_RANGE[1]),
+                                     jax.random.uniform(k_gz, (), minval=Z_RANGE[0], maxval=Z_RANGE[1])])
+        goal = jnp.where(random_goal, workspace_point, state.info["target"])
 
         def body(carry, k):
             s = carry
             k_noise, k_explore, k_uniform = jax.random.split(k, 3)
-            a = feedback_action(s, v_max=v_max) + noise_std * jax.random.normal(k_noise, (2,))
+            a = feedback_action(s, target=goal, v_max=v_max) + noise_std * jax.random.normal(k_noise, (2,))
             explore = jax.random.uniform(k_explore) < explore_prob
             a = jnp.where(explore, jax.random.uniform(k_uniform, (2,), minval=-1.0, maxval=1.0), a)
             a = jnp.clip(a, -1.0, 1.0)
@@ -82,7 +99,7 @@ def make_rollout(env: StretchReach, noise_std: float = NOISE_STD, explore_prob: 
             return s2, out
 
         _, traj = jax.lax.scan(body, state, jax.random.split(k_noise, horizon))
-        return traj
+        return traj | {"goal": goal, "random_goal": random_goal}
 
     return jax.jit(jax.vmap(episode))
 
@@ -137,7 +154,7 @@ def collect_split(rollout, key, n_tuples: int, batch: int, pbar=None) -> tuple[d
 
 def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True, batch: int = 64,
             sizes: dict | None = None, env_options: dict | None = None,
-            explore_prob: float = EXPLORE_PROB) -> dict:
+            explore_prob: float = EXPLORE_PROB, random_goal_prob: float = 0.0) -> dict:
     """Collect a stretch-reach dataset into ``out_dir``; returns the metadata written to ``meta.json``.
 
     Args:
@@ -149,6 +166,8 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
       sizes: optional override of the split sizes ``{"train": n, "val": n, "test": n}``.
       env_options: extra :class:`StretchReach` options (default: half the episodes start at random).
       explore_prob: per-step probability of a uniform random action (0: the paper's collector).
+      random_goal_prob: per-episode probability that the controller aims at a uniform random
+        workspace point instead of the target (0: the paper's collector).
     """
     from mqvae_jax.core.data import save_dataset
 
@@ -158,13 +177,15 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
         raise ValueError(f"batch: must be >= 1, got {batch}")
     if not 0.0 <= explore_prob <= 1.0:
         raise ValueError(f"explore_prob: must be in [0, 1], got {explore_prob}")
+    if not 0.0 <= random_goal_prob <= 1.0:
+        raise ValueError(f"random_goal_prob: must be in [0, 1], got {random_goal_prob}")
     sizes = dict(PRESETS[preset] if sizes is None else sizes)
     for s in ("train", "val", "test"):
         if int(sizes.get(s, 0)) < 1:
             raise ValueError(f"sizes[{s!r}]: must be a positive tuple count, got {sizes.get(s)}")
     opts = {**COLLECT_ENV_OPTIONS, **(env_options or {})}
     t0 = time.time()
-    env, rollout = _cached_rollout(opts, NOISE_STD, explore_prob)
+    env, rollout = _cached_rollout(opts, NOISE_STD, explore_prob, random_goal_prob)
     key = jax.random.PRNGKey(seed)
     pbar = None
     if progress:
@@ -187,7 +208,8 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
         "task": "stretch-reach", "preset": preset, "seed": int(seed), "env_version": ENV_VERSION,
         "options": {k: list(v) if isinstance(v, tuple) else v for k, v in env.options.items()},
         "collector": {"controller": "feedback_action", "gain": FEEDBACK_GAIN, "damping": FEEDBACK_DAMPING,
-                      "noise_std": NOISE_STD, "explore_prob": float(explore_prob), "batch": int(batch)},
+                      "noise_std": NOISE_STD, "explore_prob": float(explore_prob), "batch": int(batch),
+                      **({"random_goal_prob": float(random_goal_prob)} if random_goal_prob else {})},
         "episodes": episodes, "success_rate": {s: _success_rate(splits[s]) for s in splits},
         "vec_names": ["y", "z", "vy", "vz"], "action_names": ["vy_cmd", "vz_cmd"],
         "state_names": state_names(env),
@@ -218,6 +240,8 @@ def collect_main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=64, help="episodes simulated at once")
     p.add_argument("--explore-prob", type=float, default=EXPLORE_PROB,
                    help="per-step probability of a uniform random action (0: the paper's collector)")
+    p.add_argument("--random-goal-prob", type=float, default=0.0,
+                   help="per-episode probability of aiming at a random workspace point (0: the paper's collector)")
     p.add_argument("--option", action="append", default=[], metavar="KEY=NUMBER",
                    help="a StretchReach option, e.g. --option exposure=0.55 --option sensor_noise=0.02")
     p.add_argument("--no-progress", action="store_true")
@@ -232,7 +256,8 @@ def collect_main(argv=None) -> int:
         except ValueError:
             p.error(f"--option {item!r}: expected KEY=NUMBER")
     meta = collect(args.out, preset=args.preset, seed=args.seed, progress=not args.no_progress, batch=args.batch,
-                   explore_prob=args.explore_prob, env_options=env_options)
+                   explore_prob=args.explore_prob, random_goal_prob=args.random_goal_prob,
+                   env_options=env_options)
     print(f"wrote {args.out}: {meta['sizes']} tuples, {meta['episodes']} episodes in {meta['seconds']} s")
     return 0
 

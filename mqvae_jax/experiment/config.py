@@ -264,6 +264,10 @@ def _validate_collect(cfg: RunConfig) -> None:
     _require(0.0 <= c.explore_prob <= 1.0, "collect.explore_prob", f"must be in [0, 1], got {c.explore_prob}")
     _require(cfg.task == "stretch-reach" or c.explore_prob == 0.0, "collect.explore_prob",
              "applies to stretch-reach only (highway's expert adds N(0, I) action noise); must be 0")
+    _require(0.0 <= c.random_goal_prob <= 1.0, "collect.random_goal_prob",
+             f"must be in [0, 1], got {c.random_goal_prob}")
+    _require(cfg.task == "stretch-reach" or c.random_goal_prob == 0.0, "collect.random_goal_prob",
+             "applies to stretch-reach only (highway's expert plans on the true state); must be 0")
     _require(c.preset in ("quick", "paper"), "collect.preset",
              f"must be quick or paper (the environments' collection presets), got {c.preset!r}")
     _require(c.camera_exposure > 0 and math.isfinite(c.camera_exposure), "collect.camera_exposure",
@@ -408,14 +412,16 @@ _LATER_FIELDS = {
     "train": {"compute_dtype": "float32", "vec_standardize": False},
     "analyze": {"probe": True, "probe_mlp_steps": 1500, "probe_seeds": 0, "minimal_max_loss": 0.005,
                 "minimal_steps": 3000},
-    "collect": {"camera_exposure": 1.0, "camera_light_jitter": 0.0, "camera_sensor_noise": 0.0},
+    "collect": {"camera_exposure": 1.0, "camera_light_jitter": 0.0, "camera_sensor_noise": 0.0,
+                "random_goal_prob": 0.0},
     "evaluate": {"budget_scale": 1.0, "iterations_mode": "budget", "fixed_iterations": 0, "replay_from": "",
                  "propagation": "expectation", "disagreement_penalty": 0.0},
     "world": {"ensemble_size": 1},
 }
 #: Of those, the ones added after the report's hash came to cover the whole config (``all``):
 #: at their default they stay out of ``all`` too (the earlier ones are in it, as they were).
-_LATER_REPORT_FIELDS = {"world": ("ensemble_size",), "evaluate": ("propagation", "disagreement_penalty")}
+_LATER_REPORT_FIELDS = {"world": ("ensemble_size",), "evaluate": ("propagation", "disagreement_penalty"),
+                        "collect": ("random_goal_prob",)}
 
 
 def _digest(obj) -> str:

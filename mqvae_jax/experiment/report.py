@@ -129,7 +129,7 @@ def unused_keys(cfg) -> set[str]:
     if cfg.task == "stretch-reach":
         out |= {"evaluate.episodes"}
     else:
-        out |= {"evaluate.target_heights", "evaluate.trials", "collect.explore_prob"}
+        out |= {"evaluate.target_heights", "evaluate.trials", "collect.explore_prob", "collect.random_goal_prob"}
     e = cfg.evaluate
     if e.iterations_mode != "fixed":
         out.add("evaluate.fixed_iterations")
@@ -171,6 +171,11 @@ def dataset_section(run: Run, summary: dict) -> str:
                   + (f", and in {p:.0%} of the steps a uniform random action instead (`collect.explore_prob`, "
                      "ours: without it the world model never sees the actions CEM tries; docs/stretch_reach.md)."
                      if p > 0 else " (the paper's collector, `collect.explore_prob = 0`).") + "\n")
+        g = run.cfg.collect.random_goal_prob
+        if g > 0:
+            md.append(f"In {g:.0%} of the episodes the controller steers toward a uniform random point of the "
+                      "workspace instead of the target (`collect.random_goal_prob`, ours: so that raised arms away "
+                      "from the target appear for every object height; docs/stretch_reach.md).\n")
     return "\n".join(md)
 
 

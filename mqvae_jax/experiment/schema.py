@@ -24,7 +24,9 @@ class CollectConfig:
     (stretch-reach only): per-step probability of a uniform random action instead of the
     feedback controller's (our addition to the paper's collector, see
     ``envs.stretch_reach.collect``; 0 reproduces the paper's; highway's expert has its own
-    N(0, I) action noise, so it must be 0 there). ``workers`` (highway only): worker processes
+    N(0, I) action noise, so it must be 0 there). ``random_goal_prob`` (stretch-reach only):
+    per-episode probability that the controller steers toward a random workspace point instead
+    of the target (ours; 0 is the paper's collector). ``workers`` (highway only): worker processes
     collecting in parallel, 0 for the machine's core count, 1 for the serial collector; it does
     not change the data, so it is left out of the stage's hash (a collection killed by a
     timeout resumes with any value). ``camera_*`` (stretch-reach only): a real camera's
@@ -37,6 +39,7 @@ class CollectConfig:
     sizes: tuple[int, ...] = ()
     seed: int = 0
     explore_prob: float = 0.0
+    random_goal_prob: float = 0.0
     workers: int = 0
     camera_exposure: float = 1.0
     camera_light_jitter: float = 0.0

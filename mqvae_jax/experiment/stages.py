@@ -34,6 +34,7 @@ def stage_collect(ctx: StageContext) -> dict:
     kw = {"sizes": dict(zip(("train", "val", "test"), (int(n) for n in c.sizes)))} if c.sizes else {}
     if ctx.cfg.task == "stretch-reach":
         kw["explore_prob"] = float(c.explore_prob)
+        kw["random_goal_prob"] = float(c.random_goal_prob)
         kw["env_options"] = c.env_options()
     else:
         kw["workers"] = int(c.workers)
