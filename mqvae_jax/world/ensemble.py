@@ -2,7 +2,7 @@
 
 An ensemble is ``E`` world models of one shape, each trained on its own bootstrap resample of
 the training split (with replacement) from its own initialisation, all ``E`` in one compiled
-program (:func:`mqvae_jax.world.model.train_world_models` with ``bootstrap=True``). It is one
+program (:func:`mqvae_jax.world.training.train_world_models` with ``bootstrap=True``). It is one
 pytree, :class:`WorldEnsemble`: a :class:`~mqvae_jax.world.model.WorldModel` whose parameters
 carry a leading ``[E]`` member axis, saved and loaded as one file by
 :func:`~mqvae_jax.world.model.save_world_model` / :func:`~mqvae_jax.world.model.load_world_model`.
@@ -40,8 +40,9 @@ import jax
 import jax.numpy as jnp
 
 from mqvae_jax.world.layers import layer_norm, ln_tanh_fk, mlp_layers, rational_tanh
-from mqvae_jax.world.model import WorldModel, WorldModelConfig, train_world_models
+from mqvae_jax.world.model import WorldModel, WorldModelConfig
 from mqvae_jax.world.rollout import WorldModelFn
+from mqvae_jax.world.training import train_world_models
 
 #: The propagation methods of :class:`EnsembleModelFn` (``evaluate.propagation``).
 PROPAGATIONS = ("expectation", "ts_inf")
@@ -110,7 +111,7 @@ def member_keys(key, size: int) -> list:
 def train_world_ensembles(train, val, cfg: WorldModelConfig, keys, size: int, *, progress: bool = True, mask=None,
                           latent_dim: int | None = None):
     """One world model per key (``size == 1``: exactly what
-    :func:`~mqvae_jax.world.model.train_world_models` trains with these keys, no resample -- the
+    :func:`~mqvae_jax.world.training.train_world_models` trains with these keys, no resample -- the
     paper's models) or one :class:`WorldEnsemble` of ``size`` members per key (member ``e`` of key
     ``k`` trained from :func:`member_keys` ``(k)[e]`` on its own bootstrap resample). Every member
     of every key is one row of one ``vmap``-ed program. Returns ``(models, histories)``: per key a

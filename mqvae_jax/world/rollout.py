@@ -91,107 +91,31 @@ class WorldModelFn:
         the straightforward rollout: ``vmap`` of :meth:`__call__` over the candidates, scanned
         over the horizon (what the planner does for any model)."""
         if self.impl == "xla" and self.layout == "generic":
-
             return generic_scores_hak(self, s0, actions)
         if self.impl == "pallas":
-            from mqvae_jax.world.pallas_rollout import score_hak_pallas
+            return self._score_hak_pallas(s0, actions)
+        if self.chunk and actions.shape[2] > self.chunk:
+            return self._score_hak_chunked(s0, actions)
+        net = _HakRollout(self, actions.shape[1])
+        return net.fused(s0, actions) if self.use_fused() else net.plain(s0, actions)
 
-            fuse = {"auto": None, "yes": True, "no": False}[self.fuse]
-            return score_hak_pallas(self.wm, s0, actions, block_k=self.block_k, num_warps=self.num_warps,
-                                    fuse=fuse, tanh=self.tanh, dtype=self.dtype)
+    def _score_hak_pallas(self, s0, actions):
+        """The whole horizon in one Pallas kernel (:mod:`mqvae_jax.world.pallas_rollout`)."""
+        from mqvae_jax.world.pallas_rollout import score_hak_pallas
+
+        fuse = {"auto": None, "yes": True, "no": False}[self.fuse]
+        return score_hak_pallas(self.wm, s0, actions, block_k=self.block_k, num_warps=self.num_warps,
+                                fuse=fuse, tanh=self.tanh, dtype=self.dtype)
+
+    def _score_hak_chunked(self, s0, actions):
+        """The candidates in sequential blocks of ``chunk`` (the last one padded with its edge)."""
         H, A, K = actions.shape
-        if self.chunk and K > self.chunk:
-            nc = -(-K // self.chunk)
-            pad = nc * self.chunk - K
-            a = jnp.pad(actions, ((0, 0), (0, 0), (0, pad)), mode="edge")
-            a = jnp.moveaxis(a.reshape(H, A, nc, self.chunk), 2, 0)
-            inner = self.replace(chunk=0)
-            return jax.lax.map(lambda blk: inner.score_hak(s0, blk), a).reshape(-1)[:K]
-        wm = self.wm
-        S = wm.state_dim
-        tanh = rational_tanh if self.tanh == "rational" else jnp.tanh
-        cdt = jnp.dtype(self.dtype)
-        fk = self.layout == "fk"
-        dh, (wmean, bmean) = mlp_layers(wm.dyn_params, len(wm.dyn_hidden))
-        rh, (wr, br) = mlp_layers(wm.rew_params, len(wm.rew_hidden))
-        d1 = wm.dyn_hidden[0]
-        if self.center:  # once per call, outside the loops: only mean(x^2) is left to reduce
-            dh, rh = centred(dh), centred(rh)
-        w1 = jnp.concatenate([dh[0][0], rh[0][0]], axis=1)  # shared first layer [S+A, F]
-        b1 = jnp.concatenate([dh[0][1], rh[0][1]])
-        w1s, w1a = w1[:S], w1[S:]
-        center = self.center
-
-        # Everything below is written for one layout through these four helpers.
-        def lin(x, w, b=None):  # x @ w (+ b), f32 accumulation
-            if fk:
-                y = jnp.matmul(w.T.astype(cdt), x.astype(cdt), preferred_element_type=jnp.float32)
-                return y if b is None else y + b[:, None]
-            y = jnp.matmul(x.astype(cdt), w.astype(cdt), preferred_element_type=jnp.float32)
-            return y if b is None else y + b
-
-        def ln(x, g, b):
-            if center:
-                return ln_tanh_centred(x, g, b, tanh, 0 if fk else -1)
-            return ln_tanh_fk(x, g, b, tanh) if fk else tanh(layer_norm(x, g, b))
-
-        def feat(x, lo, hi):
-            return x[lo:hi] if fk else x[:, lo:hi]
-
-        def action_part(a):  # a [A, K] -> first-layer contribution; A is tiny: broadcast FMAs
-            if fk:
-                out = b1[:, None] + w1a[0][:, None] * a[0][None, :]
-                for j in range(1, A):
-                    out = out + w1a[j][:, None] * a[j][None, :]
-            else:
-                out = b1[None, :] + a[0][:, None] * w1a[0][None, :]
-                for j in range(1, A):
-                    out = out + a[j][:, None] * w1a[j][None, :]
-            return out
-
-        def vec(v):  # [n] -> broadcastable state row/column
-            return v[:, None] if fk else v[None, :]
-
-        F = w1.shape[1]
-
-        def rest(pre, with_dyn=True):
-            hr = ln(feat(pre, d1, F), rh[0][2], rh[0][3])
-            for w, b, g, be in rh[1:]:
-                hr = ln(lin(hr, w, b), g, be)
-            r = lin(hr, wr, br)
-            r = r[0] if fk else r[:, 0]
-            if not with_dyn:
-                return None, r
-            hd = ln(feat(pre, 0, d1), dh[0][2], dh[0][3])
-            for w, b, g, be in dh[1:]:
-                hd = ln(lin(hd, w, b), g, be)
-            return hd, r
-
-        zero = jnp.zeros((K,), jnp.float32)
-        if self.use_fused():
-            m = wmean @ w1s  # [hL, F]: the mean head folded into the next first layer
-            c = bmean @ w1s
-            u0 = jnp.broadcast_to(vec(jnp.asarray(s0) @ w1s), (F, K) if fk else (K, F))
-
-            def body(carry, a):
-                u, total = carry
-                hd, r = rest(u + action_part(a))
-                u = lin(hd, m, c) + (u if wm.predict_delta else 0.0)
-                return (u, total + r), None
-
-            (u, total), _ = jax.lax.scan(body, (u0, zero), actions[:-1], unroll=self.unroll)
-            return total + rest(u + action_part(actions[-1]), with_dyn=False)[1]
-
-        s_init = jnp.broadcast_to(vec(jnp.asarray(s0)), (S, K) if fk else (K, S))
-
-        def body(carry, a):
-            s, total = carry
-            hd, r = rest(lin(s, w1s) + action_part(a))
-            s = lin(hd, wmean, bmean) + (s if wm.predict_delta else 0.0)
-            return (s, total + r), None
-
-        (s, total), _ = jax.lax.scan(body, (s_init, zero), actions[:-1], unroll=self.unroll)
-        return total + rest(lin(s, w1s) + action_part(actions[-1]), with_dyn=False)[1]
+        nc = -(-K // self.chunk)
+        pad = nc * self.chunk - K
+        a = jnp.pad(actions, ((0, 0), (0, 0), (0, pad)), mode="edge")
+        a = jnp.moveaxis(a.reshape(H, A, nc, self.chunk), 2, 0)
+        inner = self.replace(chunk=0)
+        return jax.lax.map(lambda blk: inner.score_hak(s0, blk), a).reshape(-1)[:K]
 
     def __call__(self, s, a):
         return self.next_state(s, a), self.reward(s, a)
@@ -274,6 +198,113 @@ class WorldModelFn:
 
         (s, total), _ = jax.lax.scan(body, (s_init, jnp.zeros((K,), w1.dtype)), pre_a[:-1], unroll=self.unroll)
         return total + reward_only(s @ w1s + pre_a[-1])
+
+
+class _HakRollout:
+    """The XLA rollout of :meth:`WorldModelFn.score_hak` in one layout: hidden states ``[K, F]``
+    (``kf``) or ``[F, K]`` (``fk``). Everything is written once, for both layouts, through
+    :meth:`lin`, :meth:`ln`, :meth:`feat` and :meth:`vec`."""
+
+    def __init__(self, fn: WorldModelFn, A: int):
+        wm = self.wm = fn.wm
+        self.A, self.S, self.unroll, self.center = A, wm.state_dim, fn.unroll, fn.center
+        self.tanh = rational_tanh if fn.tanh == "rational" else jnp.tanh
+        self.cdt = jnp.dtype(fn.dtype)
+        self.fk = fn.layout == "fk"
+        dh, (self.wmean, self.bmean) = mlp_layers(wm.dyn_params, len(wm.dyn_hidden))
+        rh, (self.wr, self.br) = mlp_layers(wm.rew_params, len(wm.rew_hidden))
+        self.d1 = wm.dyn_hidden[0]
+        if self.center:  # once per call, outside the loops: only mean(x^2) is left to reduce
+            dh, rh = centred(dh), centred(rh)
+        self.dh, self.rh = dh, rh
+        w1 = jnp.concatenate([dh[0][0], rh[0][0]], axis=1)  # shared first layer [S+A, F]
+        self.b1 = jnp.concatenate([dh[0][1], rh[0][1]])
+        self.w1s, self.w1a = w1[:self.S], w1[self.S:]
+        self.F = w1.shape[1]
+
+    def lin(self, x, w, b=None):
+        """``x @ w (+ b)`` in the layout, operands in the compute dtype, float32 accumulation."""
+        if self.fk:
+            y = jnp.matmul(w.T.astype(self.cdt), x.astype(self.cdt), preferred_element_type=jnp.float32)
+            return y if b is None else y + b[:, None]
+        y = jnp.matmul(x.astype(self.cdt), w.astype(self.cdt), preferred_element_type=jnp.float32)
+        return y if b is None else y + b
+
+    def ln(self, x, g, b):
+        """LayerNorm over the features, then tanh."""
+        if self.center:
+            return ln_tanh_centred(x, g, b, self.tanh, 0 if self.fk else -1)
+        return ln_tanh_fk(x, g, b, self.tanh) if self.fk else self.tanh(layer_norm(x, g, b))
+
+    def feat(self, x, lo, hi):
+        """Features ``lo:hi`` of hidden states."""
+        return x[lo:hi] if self.fk else x[:, lo:hi]
+
+    def action_part(self, a):
+        """``a [A, K]`` -> the first layers' action contribution plus their bias; A is tiny:
+        broadcast FMAs instead of a matmul."""
+        w1a, b1 = self.w1a, self.b1
+        if self.fk:
+            out = b1[:, None] + w1a[0][:, None] * a[0][None, :]
+            for j in range(1, self.A):
+                out = out + w1a[j][:, None] * a[j][None, :]
+        else:
+            out = b1[None, :] + a[0][:, None] * w1a[0][None, :]
+            for j in range(1, self.A):
+                out = out + a[j][:, None] * w1a[j][None, :]
+        return out
+
+    def vec(self, v):
+        """``[n]`` -> a state row (``kf``) or column (``fk``) that broadcasts over the candidates."""
+        return v[:, None] if self.fk else v[None, :]
+
+    def rest(self, pre, with_dyn=True):
+        """First-layer pre-activations -> ``(last dynamics hidden state or None, reward [K])``."""
+        rh, dh, d1 = self.rh, self.dh, self.d1
+        hr = self.ln(self.feat(pre, d1, self.F), rh[0][2], rh[0][3])
+        for w, b, g, be in rh[1:]:
+            hr = self.ln(self.lin(hr, w, b), g, be)
+        r = self.lin(hr, self.wr, self.br)
+        r = r[0] if self.fk else r[:, 0]
+        if not with_dyn:
+            return None, r
+        hd = self.ln(self.feat(pre, 0, d1), dh[0][2], dh[0][3])
+        for w, b, g, be in dh[1:]:
+            hd = self.ln(self.lin(hd, w, b), g, be)
+        return hd, r
+
+    def fused(self, s0, actions):
+        """``[K]`` returns, carrying ``u = s @ W1s`` with the mean head folded into the next
+        step's first layer; the last step computes the reward only."""
+        K = actions.shape[2]
+        zero = jnp.zeros((K,), jnp.float32)
+        m = self.wmean @ self.w1s  # [hL, F]: the mean head folded into the next first layer
+        c = self.bmean @ self.w1s
+        u0 = jnp.broadcast_to(self.vec(jnp.asarray(s0) @ self.w1s), (self.F, K) if self.fk else (K, self.F))
+
+        def body(carry, a):
+            u, total = carry
+            hd, r = self.rest(u + self.action_part(a))
+            u = self.lin(hd, m, c) + (u if self.wm.predict_delta else 0.0)
+            return (u, total + r), None
+
+        (u, total), _ = jax.lax.scan(body, (u0, zero), actions[:-1], unroll=self.unroll)
+        return total + self.rest(u + self.action_part(actions[-1]), with_dyn=False)[1]
+
+    def plain(self, s0, actions):
+        """``[K]`` returns, carrying the state ``s``; the last step computes the reward only."""
+        K = actions.shape[2]
+        zero = jnp.zeros((K,), jnp.float32)
+        s_init = jnp.broadcast_to(self.vec(jnp.asarray(s0)), (self.S, K) if self.fk else (K, self.S))
+
+        def body(carry, a):
+            s, total = carry
+            hd, r = self.rest(self.lin(s, self.w1s) + self.action_part(a))
+            s = self.lin(hd, self.wmean, self.bmean) + (s if self.wm.predict_delta else 0.0)
+            return (s, total + r), None
+
+        (s, total), _ = jax.lax.scan(body, (s_init, zero), actions[:-1], unroll=self.unroll)
+        return total + self.rest(self.lin(s, self.w1s) + self.action_part(actions[-1]), with_dyn=False)[1]
 
 
 def folds_mean_head(wm: WorldModel) -> bool:
