@@ -1,6 +1,7 @@
 """Training the VAE family: many seeds in one jitted, vmapped program (``engine``), its
-configuration (``config``), checkpoints (``checkpoints``), the run driver (``train``) and using
-a trained model (``io``). The public names are re-exported here:
+configuration (``config``), checkpoints (``checkpoints``), the run driver (``train``), what a
+run records (``records``: metrics rows, summary, median model) and using a trained model
+(``io``). The public names are re-exported here:
 ``from mqvae_jax import vae; vae.train_vae(...); vae.load_vae(run_dir)``."""
 
 from mqvae_jax.vae.checkpoints import checkpoint_manager, run_fingerprint  # noqa: F401
@@ -13,4 +14,5 @@ from mqvae_jax.vae.engine import (  # noqa: F401
     select_devices, train_step,
 )
 from mqvae_jax.vae.io import encode_dataset, load_vae, reconstruct  # noqa: F401
-from mqvae_jax.vae.train import read_metrics, train_vae  # noqa: F401
+from mqvae_jax.vae.records import read_metrics  # noqa: F401
+from mqvae_jax.vae.train import train_vae  # noqa: F401

@@ -26,7 +26,8 @@ seeds of one :class:`~mqvae_jax.core.losses.QVAEConfig` at once:
 Outputs in ``out_dir``: ``config.json`` (resolved config), ``metrics.jsonl`` (one line
 per epoch per live seed), ``tensorboard/seed_<s>/`` (the same rows as TensorBoard event files,
 tags ``val/<metric>`` and ``train/<metric>``), ``checkpoints/``, ``summary.json`` and ``median/`` (the median
-model's params + ``model.json``, reloadable alone with :func:`load_vae`).
+model's params + ``model.json``, reloadable alone with :func:`load_vae`); the metrics rows,
+the summary and the median model are written by :mod:`mqvae_jax.vae.records`.
 
 Validation metrics (per epoch, per seed, over the whole validation split). The loss
 terms use a reparameterised ``z`` drawn with a per-seed key that is fixed across epochs
@@ -53,8 +54,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
-import os
 import shutil
 import sys
 import time
@@ -70,11 +69,9 @@ from mqvae_jax.core.data import atomic_write_text
 from mqvae_jax.core.losses import QVAEConfig
 from mqvae_jax.vae.checkpoints import (
     checkpoint_manager, dataset_fingerprint, diff_configs, dumps, restore_checkpoint, run_fingerprint, save_checkpoint,
-    save_median,
 )
 from mqvae_jax.vae.config import (
-    FORMAT_VERSION, GUARD_TERMS, RESUMABLE_FIELDS, VAL_METRICS, CheckpointError, CorruptCheckpointError, TrainConfig,
-    TrainingError,
+    FORMAT_VERSION, RESUMABLE_FIELDS, CheckpointError, CorruptCheckpointError, TrainConfig, TrainingError,  # noqa: F401
     default_label,
 )
 from mqvae_jax.vae.io import model_vec_norm
@@ -82,46 +79,10 @@ from mqvae_jax.vae.engine import (
     Programs, build_programs, make_model, make_optimizer, put_global, seed_inputs, select_devices, to_host,
     vector_norm,
 )
-
-def read_metrics_file(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    rows = []
-    lines = path.read_text().splitlines()
-    for i, line in enumerate(lines):
-        if not line.strip():
-            continue
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            if i == len(lines) - 1:  # a line cut by a kill mid-write
-                break
-            raise TrainingError(f"{path}: line {i + 1} is not valid JSON")
-    return rows
-
-
-def read_metrics(run_dir) -> list[dict]:
-    """The rows of a run's ``metrics.jsonl`` (one per epoch per live seed)."""
-    return read_metrics_file(Path(run_dir) / "metrics.jsonl")
-
-
-def _divergence_record(seed_value, epoch, step, term_idx, steps_per_epoch) -> dict:
-    term = GUARD_TERMS[int(term_idx)]
-    gstep = (int(epoch) - 1) * steps_per_epoch + int(step)
-    return {
-        "seed": int(seed_value), "epoch": int(epoch), "step": int(step), "global_step": gstep, "term": term,
-        "message": (f"seed {int(seed_value)} diverged at epoch {int(epoch)}, step {int(step)} (global step {gstep}): "
-                    f"non-finite {term}; it keeps its last finite parameters and is left out of the median"),
-    }
-
-
-def median_index(values: Mapping[int, float]) -> int | None:
-    """Seed whose final validation loss is the median (lower middle for an even count)."""
-    finite = sorted((v, s) for s, v in values.items() if math.isfinite(v))
-    if not finite:
-        return None
-    return finite[(len(finite) - 1) // 2][1]
-
+from mqvae_jax.vae.records import (  # noqa: F401 - median_index, read_metrics(_file): importable from here as before
+    append_rows, epoch_rows, median_index, read_metrics, read_metrics_file, summarise, tensorboard_logs,
+    tensorboard_tags,
+)
 
 def train_vae(dataset_dir, out_dir, qvae_config: QVAEConfig, train_config: TrainConfig, *, resume: bool = True,
               progress: bool = True, label: str | None = None,
@@ -163,7 +124,7 @@ def train_vae(dataset_dir, out_dir, qvae_config: QVAEConfig, train_config: Train
     dev = _device_data(data, progs, tc)
     del data
     loop = _epochs(run, mngr, state, start_epoch, dev, progress, on_event)
-    summary = _summarise(run, resolved, loop, dev, devices, start_epoch)
+    summary = summarise(run, resolved, loop, dev, devices, start_epoch)
     mngr.close()
     return summary
 
@@ -349,54 +310,6 @@ def _device_data(data: _Data, progs: Programs, tc: TrainConfig) -> dict:
     }
 
 
-def _epoch_rows(run: _Run, host: Mapping, epoch: int, reported_dead: set, write) -> list[dict]:
-    """One metrics row per live seed; a seed that died this epoch is reported once."""
-    rows = []
-    for i, seed in enumerate(run.seeds):
-        if not host["alive"][i]:
-            if i not in reported_dead:
-                reported_dead.add(i)
-                rec = _divergence_record(seed, host["div_epoch"][i], host["div_step"][i], host["div_term"][i],
-                                         run.progs.steps)
-                write(f"[divergence guard] {rec['message']}")
-            continue
-        row = {"epoch": epoch, "seed": seed}
-        for k in VAL_METRICS:
-            v = host["val"][k][i]
-            row[k] = int(v) if k == "active_dims" else float(v)
-        for k, v in host["train"].items():
-            row[k] = int(v[i]) if k == "train_steps_ok" else float(v[i])
-        rows.append(row)
-    return rows
-
-
-def _tensorboard_logs(run: _Run, start_epoch: int) -> dict:
-    """One TensorBoard run folder per seed, ``out_dir/tensorboard/seed_<s>`` (TensorBoard overlays
-    them); on resume the epochs after the checkpoint are purged, as ``metrics.jsonl`` is cut."""
-    from mqvae_jax.core.events import ScalarLog
-
-    purge = start_epoch + 1 if start_epoch else None
-    return {s: ScalarLog(run.out_dir / "tensorboard" / f"seed_{s}", purge_step=purge) for s in run.seeds}
-
-
-def _tensorboard_tags(row: Mapping) -> dict:
-    """A metrics row as TensorBoard tags: ``val/<metric>`` and ``train/<metric>``."""
-    out = {}
-    for k, v in row.items():
-        if k in VAL_METRICS:
-            out[f"val/{k}"] = v
-        elif k.startswith("train_"):
-            out[f"train/{k[len('train_'):]}"] = v
-    return out
-
-
-def _append_rows(path: Path, rows: list[dict]) -> None:
-    with open(path, "a") as f:
-        f.write("".join(json.dumps(r) + "\n" for r in rows))
-        f.flush()
-        os.fsync(f.fileno())
-
-
 def _epochs(run: _Run, mngr, state, start_epoch: int, dev: dict, progress: bool, on_event) -> dict:
     """The epoch loop: train, validate, write metrics, checkpoint; returns the final state and timings."""
     if progress:
@@ -416,7 +329,7 @@ def _epochs(run: _Run, mngr, state, start_epoch: int, dev: dict, progress: bool,
     bar = tqdm(total=tc.epochs, initial=start_epoch, disable=not (progress and run.is_main),
                desc=f"train {run.label}" if run.label else "train-vae", unit="epoch", dynamic_ncols=True)
     write = (lambda m: bar.write(m, file=sys.stderr)) if progress else (lambda m: print(m, file=sys.stderr))
-    logs = _tensorboard_logs(run, start_epoch) if run.is_main else {}
+    logs = tensorboard_logs(run, start_epoch) if run.is_main else {}
     try:
         for epoch0 in range(start_epoch, tc.epochs):
             epoch = epoch0 + 1
@@ -432,11 +345,11 @@ def _epochs(run: _Run, mngr, state, start_epoch: int, dev: dict, progress: bool,
             host = to_host({"train": tm, "val": vm, "alive": state.alive, "div_epoch": state.div_epoch,
                             "div_step": state.div_step, "div_term": state.div_term})
             out["last_val"] = host["val"]
-            rows = _epoch_rows(run, host, epoch, reported_dead, write)
+            rows = epoch_rows(run, host, epoch, reported_dead, write)
             if run.is_main:
-                _append_rows(run.metrics_path, rows)
+                append_rows(run.metrics_path, rows)
                 for r in rows:
-                    logs[r["seed"]].add(epoch, _tensorboard_tags(r))
+                    logs[r["seed"]].add(epoch, tensorboard_tags(r))
             if on_event:
                 on_event("metrics_written", epoch)
             if epoch % tc.checkpoint_every == 0 or epoch == tc.epochs:
@@ -455,63 +368,3 @@ def _epochs(run: _Run, mngr, state, start_epoch: int, dev: dict, progress: bool,
             log.close()
     out["state"] = state
     return out
-
-
-def _summarise(run: _Run, resolved: dict, loop: dict, dev: dict, devices, start_epoch: int) -> dict:
-    """``summary.json`` and the median model (lower middle of the final validation losses)."""
-    tc, progs, seeds, state = run.tc, run.progs, run.seeds, loop["state"]
-    S = tc.num_seeds
-    host = to_host({"alive": state.alive, "div_epoch": state.div_epoch, "div_step": state.div_step,
-                    "div_term": state.div_term})
-    last_val = loop["last_val"]
-    if last_val is None:  # nothing left to train: evaluate the restored state for the summary
-        last_val = to_host(progs.evaluate(state.params, loop["seed_idx"], dev["val_img"], dev["val_vec"]))
-    final_loss = {seeds[i]: float(last_val["loss"][i]) for i in range(S)}
-    diverged = [
-        _divergence_record(seeds[i], host["div_epoch"][i], host["div_step"][i], host["div_term"][i], progs.steps)
-        for i in range(S) if not host["alive"][i]
-    ]
-    median_seed = median_index({seeds[i]: final_loss[seeds[i]] for i in range(S) if host["alive"][i]})
-    epochs_run, train_time, first = loop["epochs_run"], loop["train_time"], loop["first_epoch_s"]
-    ipe = loop["images_per_epoch"]
-    summary = {
-        "label": resolved["label"],
-        "epochs": tc.epochs,
-        "seeds": seeds,
-        "median_seed": median_seed,
-        "median_index": None if median_seed is None else seeds.index(median_seed),
-        "selection": "median of the final validation loss over the seeds that did not diverge "
-                     "(lower middle for an even count)",
-        "final_val_loss": {str(s): v for s, v in final_loss.items()},
-        "final_val": {str(seeds[i]): {k: (int(last_val[k][i]) if k == "active_dims" else float(last_val[k][i]))
-                                      for k in VAL_METRICS} for i in range(S)},
-        "diverged": diverged,
-        "images_per_s": (ipe * (epochs_run - 1) / (train_time - first)) if epochs_run > 1
-        else (ipe / train_time if train_time > 0 else None),
-        "images_per_s_note": "training images/s over all seeds, first epoch of this call (compilation) excluded "
-                             "when more than one epoch ran",
-        "first_epoch_s_incl_compile": first,
-        "train_wall_s": train_time,
-        "epochs_run_this_call": epochs_run,
-        "resumed_from_epoch": start_epoch,
-        "steps_per_epoch": progs.steps,
-        "devices": len(devices),
-        "platform": devices[0].platform,
-    }
-    if median_seed is not None:
-        i = seeds.index(median_seed)
-        params_i = to_host(jax.tree.map(lambda x: x[i], state.params))
-        if run.is_main:
-            mm = resolved["model"]
-            save_median(run.out_dir, params_i, {
-                "format_version": FORMAT_VERSION, "latent_dim": mm["latent_dim"], "vec_dim": mm["vec_dim"],
-                "img_shape": mm["img_shape"], **({"vec_norm": mm["vec_norm"]} if "vec_norm" in mm else {}),
-                "seed": median_seed, "epoch": tc.epochs,
-                "fingerprint": run.fingerprint, "qvae": resolved["qvae"], "label": resolved["label"],
-                "val_loss": final_loss[median_seed],
-            })
-    else:
-        print(f"[train-vae] every seed diverged; no median model saved in {run.out_dir}", file=sys.stderr)
-    if run.is_main:
-        atomic_write_text(run.out_dir / "summary.json", dumps(summary))
-    return summary
