@@ -8,7 +8,8 @@
   stored as a dataset's ``state``.
 * :class:`ExpertPolicy`: CEM on that model (the data-collecting expert); :class:`RandomPolicy`.
 * :func:`collect` / :func:`collect_main`: resumable expert data collection, in parallel worker
-  processes (:mod:`envs.highway.vector`) by default.
+  processes (:mod:`envs.highway.vector`; the episode runners: :mod:`envs.highway.runners`) by
+  default.
 * :func:`evaluate`: closed-loop episodes of any policy ``(img, vec) -> (action, info)``.
 
 highway-env, JAX and the planner are imported lazily where possible (GPU hosts lack highway-env).

@@ -18,8 +18,9 @@ episode is cut if needed). ``chunks/config.json`` pins the options; a rerun with
 options is refused rather than mixing data.
 
 Parallel collection (``workers`` > 1, default: the machine's core count): episodes run
-concurrently in worker processes (:mod:`envs.highway.vector`), chunks finish in any order and
-each is written when its last episode is done. ``planner`` picks where the expert plans:
+concurrently in worker processes (:mod:`envs.highway.vector`, driven by the runners of
+:mod:`envs.highway.runners`), chunks finish in any order and each is written when its last
+episode is done. ``planner`` picks where the expert plans:
 
 * ``"batched"``: the workers only step the simulators; the parent plans every worker's step
   in one jitted call (:class:`envs.highway.expert.BatchedExpert`, ``vmap`` over envs). The
@@ -43,6 +44,9 @@ from pathlib import Path
 
 import numpy as np
 
+from envs.highway.runners import (  # noqa: F401 - LANE_WIDTH, EpisodeRows, collect_episode: importable from here
+    LANE_WIDTH, BatchedRunner, EpisodeRows, EpisodeRunner, SerialRunner, collect_episode,
+)
 from mqvae_jax.core.data import (
     KEYS, SPLITS, DatasetError, atomic_write, save_meta, validate_split,
 )
@@ -60,7 +64,6 @@ DEFAULT_OPTIONS = {
 PLANNERS = ("auto", "batched", "workers")
 #: The optional true-state arrays of a highway split (float32 [N, len(state_names)]).
 STATE_KEYS = ("state", "next_state")
-LANE_WIDTH = 4.0  # highway-env's StraightLane.DEFAULT_WIDTH, the road of highway-v0
 
 
 def resolve_options(preset: str, seed: int, **overrides) -> dict:
@@ -82,7 +85,7 @@ def resolve_options(preset: str, seed: int, **overrides) -> dict:
     return opts
 
 
-# --------------------------------------------------------------------------- tuples
+# --------------------------------------------------------------------------- split files
 
 
 def check_state(arrays, name: str, n_features: int) -> None:
@@ -138,180 +141,6 @@ def load_arrays(path) -> dict:
 def concat(parts) -> dict:
     keys = KEYS + STATE_KEYS
     return {k: np.concatenate([np.asarray(p[k]) for p in parts], axis=0) for k in keys}
-
-
-class EpisodeRows:
-    """Tuples of one episode, in order; :meth:`arrays` gives the dataset's dtypes (one place
-    for the serial and the parallel collectors)."""
-
-    def __init__(self, episode_id: int, lanes_count: int):
-        self.episode_id, self.lanes_count = int(episode_id), int(lanes_count)
-        self.rows = {k: [] for k in ("img", "vec", "action", "next_img", "next_vec", "reward", "done", "s", "next_s")}
-
-    def add(self, obs, s, action, nxt, next_s, reward, done) -> None:
-        for k, v in (("img", obs["img"]), ("vec", obs["vec"]), ("action", action), ("next_img", nxt["img"]),
-                     ("next_vec", nxt["vec"]), ("reward", reward), ("done", done), ("s", s), ("next_s", next_s)):
-            self.rows[k].append(v)
-
-    def __len__(self) -> int:
-        return len(self.rows["reward"])
-
-    def arrays(self) -> dict:
-        from envs.highway.truestate import ego_features
-
-        r, n = self.rows, len(self)
-        feats = ego_features(np.stack(r["s"] + r["next_s"][-1:]), self.lanes_count, LANE_WIDTH)
-        return {
-            "img": np.stack(r["img"]).astype(np.uint8), "vec": np.stack(r["vec"]).astype(np.float32),
-            "action": np.stack(r["action"]).astype(np.float32), "next_img": np.stack(r["next_img"]).astype(np.uint8),
-            "next_vec": np.stack(r["next_vec"]).astype(np.float32), "reward": np.asarray(r["reward"], np.float32),
-            "done": np.asarray(r["done"], bool), "episode": np.full(n, self.episode_id, np.int32),
-            "step": np.arange(n, dtype=np.int32),
-            # consecutive states: next_state of step t is state of step t + 1
-            "state": feats[:-1], "next_state": feats[1:],
-        }
-
-
-def collect_episode(env, expert, episode_seed: int, episode_id: int, num_vehicles: int | None = None) -> dict:
-    """One expert episode on ``env`` (a HighwayAdapter) as a dict of tuple arrays (the serial path)."""
-    from envs.highway.truestate import state_vector_from_env
-
-    obs = env.reset(episode_seed)
-    expert.reset(episode_seed)
-    s = state_vector_from_env(env.env, num_vehicles)
-    rows = EpisodeRows(episode_id, env.config["lanes_count"])
-    while True:
-        action, _ = expert(obs["img"], obs["vec"])
-        nxt, reward, terminated, truncated, _ = env.step(action)
-        s2 = state_vector_from_env(env.env, num_vehicles)
-        done = terminated or truncated
-        rows.add(obs, s, action, nxt, s2, reward, done)
-        obs, s = nxt, s2
-        if done:
-            return rows.arrays()
-
-
-# --------------------------------------------------------------------------- runners
-# A runner runs episodes (split, index, seed) and hands back finished ones, in any order:
-# ``free()`` slots, ``submit(job)``, ``wait() -> [(job, arrays)]``, ``drop()`` (abandon the
-# running episodes), ``close()``.
-
-
-class _SerialRunner:
-    """The serial path: one env and expert in this process, one episode at a time."""
-
-    def __init__(self, env, expert, num_vehicles):
-        self.env, self.expert, self.nv = env, expert, num_vehicles
-        self.job = None
-
-    def free(self) -> int:
-        return 0 if self.job else 1
-
-    def submit(self, job) -> None:
-        self.job = job
-
-    def wait(self) -> list:
-        job, self.job = self.job, None
-        return [(job, collect_episode(self.env, self.expert, job[2], job[1], self.nv))]
-
-    def drop(self) -> None:
-        self.job = None
-
-    def close(self) -> None:
-        self.env.close()
-
-
-class _EpisodeRunner:
-    """Each worker process runs whole episodes with its own expert (planner ``"workers"``)."""
-
-    def __init__(self, workers):
-        self.w = workers
-        self.jobs = [None] * len(workers)      # job running on worker i
-        self.discard = [False] * len(workers)  # its result is to be thrown away (dropped)
-
-    def free(self) -> int:
-        return sum(j is None for j in self.jobs)
-
-    def submit(self, job) -> None:
-        i = self.jobs.index(None)
-        self.jobs[i], self.discard[i] = job, False
-        self.w.send(i, "episode", (job[2], job[1]))
-
-    def wait(self) -> list:
-        """Finished episodes; empty when only dropped ones finished (their workers are free again)."""
-        busy = [i for i, j in enumerate(self.jobs) if j is not None]
-        out = []
-        for i in self.w.ready(busy):
-            arrays = self.w.recv(i)
-            if not self.discard[i]:
-                out.append((self.jobs[i], arrays))
-            self.jobs[i] = None
-        return out
-
-    def drop(self) -> None:
-        # a worker cannot be interrupted mid-episode: its result is received and thrown away
-        for i, j in enumerate(self.jobs):
-            if j is not None:
-                self.discard[i] = True
-
-    def close(self) -> None:
-        self.w.close()
-
-
-class _BatchedRunner:
-    """Workers step the simulators in lockstep; this process plans all of them in one jitted
-    call per control step (planner ``"batched"``)."""
-
-    def __init__(self, workers, expert, lanes_count: int, state_size: int):
-        self.w, self.expert, self.lanes = workers, expert, lanes_count
-        n = len(workers)
-        self.jobs = [None] * n
-        self.rows = [None] * n
-        self.obs = [None] * n
-        self.s0 = np.zeros((n, state_size), np.float32)
-        self.to_reset: list[int] = []
-
-    def free(self) -> int:
-        return sum(j is None for j in self.jobs)
-
-    def submit(self, job) -> None:
-        i = self.jobs.index(None)
-        self.jobs[i] = job
-        self.rows[i] = EpisodeRows(job[1], self.lanes)
-        self.expert.reset(i, job[2])
-        self.w.send(i, "reset", job[2])
-        self.to_reset.append(i)
-
-    def wait(self) -> list:
-        for i in self.to_reset:
-            self.obs[i], self.s0[i] = self.w.recv(i)
-        self.to_reset = []
-        out = []
-        while not out:
-            active = np.array([j is not None for j in self.jobs])
-            actions = self.expert.act(self.s0, active)
-            idx = np.flatnonzero(active)
-            for i in idx:
-                self.w.send(i, "step", actions[i])
-            for i in idx:
-                nxt, reward, terminated, truncated, s2 = self.w.recv(i)
-                done = terminated or truncated
-                self.rows[i].add(self.obs[i], self.s0[i].copy(), actions[i], nxt, s2, reward, done)
-                self.obs[i], self.s0[i] = nxt, s2
-                if done:
-                    out.append((self.jobs[i], self.rows[i].arrays()))
-                    self.jobs[i] = self.rows[i] = None
-        return out
-
-    def drop(self) -> None:
-        for i in self.to_reset:
-            self.w.recv(i)
-        self.to_reset = []
-        self.jobs = [None] * len(self.jobs)
-        self.rows = [None] * len(self.rows)
-
-    def close(self) -> None:
-        self.w.close()
 
 
 # --------------------------------------------------------------------------- scheduling
@@ -463,18 +292,14 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
 
     from envs.highway.adapter import default_env_config
     from envs.highway.expert import _options, cem_config
-    from envs.highway.truestate import STATE_NAMES, state_size
+    from envs.highway.truestate import STATE_NAMES
 
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
     opts = resolve_options(preset, seed, **overrides)
     workers, planner = resolve_parallel(workers, planner)
-    nv = int(opts["vehicles_count"])
-    env_kwargs = {"vehicles_count": nv, "max_steps": opts["max_steps"]}
+    env_kwargs = {"vehicles_count": int(opts["vehicles_count"]), "max_steps": opts["max_steps"]}
     env_config = default_env_config(**env_kwargs)
-    expert_kwargs = {"num_candidates": opts["num_candidates"], "horizon": opts["horizon"],
-                     "iterations": opts["iterations"], "init_std": opts["init_std"],
-                     "smoothing": opts["smoothing"], "noise_std": opts["noise_std"]}
     cem = cem_config(opts["num_candidates"], opts["horizon"], opts["iterations"], None, opts["smoothing"],
                      opts["init_std"])
     chunk_dir = out_dir / "chunks"
@@ -487,6 +312,33 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
     log = _Progress(progress, opts["sizes"])
     on_disk = len(list(chunk_dir.glob("*.npz")))
     log.line(f"{out_dir}: {on_disk} chunks on disk; {workers} worker(s), planner {planner}")
+    runner = _make_runner(planner, workers, seed, env_kwargs, _expert_kwargs(opts), env_config)
+    startup = time.perf_counter() - t_start
+    splits, stats, new_time, cpu = _collect_splits(runner, opts, seed, chunk_dir, log)
+    meta = {
+        "task": "highway", "preset": preset, "seed": int(seed), "env_version": highway_env.__version__,
+        "options": opts, "env_config": config["env_config"], "expert": config["expert"],
+        "img_shape": [64, 64, 3], "vec": ["vx", "vy"], "action": ["acceleration", "steering"],
+        "state_names": list(STATE_NAMES), "stats": stats,
+        "collection": _collection_stats(log.new, new_time, startup, cpu, workers, planner),
+    }
+    for s in SPLITS:
+        save_arrays(out_dir / f"{s}.npz", splits[s])
+    meta["sizes"] = {s: opts["sizes"][s] for s in SPLITS}
+    save_meta(out_dir, meta)  # last: its presence marks a complete dataset
+    return meta
+
+
+def _expert_kwargs(opts: dict) -> dict:
+    """The expert's keyword arguments (the CEM and the action noise) from the options."""
+    return {"num_candidates": opts["num_candidates"], "horizon": opts["horizon"],
+            "iterations": opts["iterations"], "init_std": opts["init_std"],
+            "smoothing": opts["smoothing"], "noise_std": opts["noise_std"]}
+
+
+def _make_runner(planner: str, workers: int, seed: int, env_kwargs: dict, expert_kwargs: dict, env_config: dict):
+    """The runner of ``planner``: serial, worker processes that plan, or workers planned in batch."""
+    nv = env_kwargs["vehicles_count"]
     if planner == "serial":
         from envs.highway.adapter import make_env
         from envs.highway.expert import ExpertPolicy
@@ -494,19 +346,21 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
         env = make_env(**env_kwargs)
         expert = ExpertPolicy(env, seed=seed, **expert_kwargs)
         expert.warm_up()  # compile now, as the workers do: collection speed is measured after start-up
-        runner = _SerialRunner(env, expert, nv)
-    else:
-        from envs.highway.vector import EnvWorkers
+        return SerialRunner(env, expert, nv)
+    from envs.highway.vector import EnvWorkers
 
-        if planner == "workers":
-            runner = _EpisodeRunner(EnvWorkers(workers, env_kwargs, expert_kwargs, nv))
-        else:
-            from envs.highway.expert import BatchedExpert
+    if planner == "workers":
+        return EpisodeRunner(EnvWorkers(workers, env_kwargs, expert_kwargs, nv))
+    from envs.highway.expert import BatchedExpert
+    from envs.highway.truestate import state_size
 
-            runner = _BatchedRunner(EnvWorkers(workers, env_kwargs, None, nv),
-                                    BatchedExpert(env_config, workers, **expert_kwargs),
-                                    env_config["lanes_count"], state_size(nv))
-    startup = time.perf_counter() - t_start
+    return BatchedRunner(EnvWorkers(workers, env_kwargs, None, nv), BatchedExpert(env_config, workers, **expert_kwargs),
+                         env_config["lanes_count"], state_size(nv))
+
+
+def _collect_splits(runner, opts: dict, seed: int, chunk_dir: Path, log: _Progress):
+    """Every split through ``runner`` (closed at the end): ``(splits, stats, seconds, cpu seconds)``
+    of the collection, start-up excluded."""
     t_collect, cpu_collect = time.perf_counter(), time.process_time()
     log.t0 = t_collect
     splits, stats = {}, {}
@@ -516,13 +370,7 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
             parts, k = _collect_split(runner, split, need, opts["chunk_episodes"], seed, chunk_dir, log)
             data = {key: v[:need] for key, v in concat(parts).items()}
             splits[split] = data
-            lengths = np.bincount(data["episode"])
-            lengths = lengths[lengths > 0]
-            stats[split] = {
-                "tuples": need, "episodes": int(len(lengths)), "chunks": k,
-                "mean_episode_length": float(lengths.mean()),
-                "done_fraction": float(data["done"].mean()), "mean_reward": float(data["reward"].mean()),
-            }
+            stats[split] = _split_stats(data, need, k)
             log.line(f"{split}: done, {need:,} tuples from {k} chunks")
         new_time = time.perf_counter() - t_collect
         # CPU time of the collection (this process and the workers' jobs; start-up excluded):
@@ -530,23 +378,27 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
         cpu = time.process_time() - cpu_collect + getattr(getattr(runner, "w", None), "cpu_s", 0.0)
     finally:
         runner.close()
+    return splits, stats, new_time, cpu
 
-    meta = {
-        "task": "highway", "preset": preset, "seed": int(seed), "env_version": highway_env.__version__,
-        "options": opts, "env_config": config["env_config"], "expert": config["expert"],
-        "img_shape": [64, 64, 3], "vec": ["vx", "vy"], "action": ["acceleration", "steering"],
-        "state_names": list(STATE_NAMES), "stats": stats,
-        "collection": {"new_tuples": log.new, "seconds": round(new_time, 2), "startup_s": round(startup, 2),
-                       "tuples_per_s": round(log.new / new_time, 3) if log.new and new_time > 0 else None,
-                       "cpu_s": round(cpu, 2),
-                       "cpu_ms_per_tuple": round(1e3 * cpu / log.new, 2) if log.new else None,
-                       "workers": workers, "planner": planner},
+
+def _split_stats(data: dict, need: int, chunks: int) -> dict:
+    """A split's entry of ``meta["stats"]``: tuples, episodes, chunks, episode length, done rate, reward."""
+    lengths = np.bincount(data["episode"])
+    lengths = lengths[lengths > 0]
+    return {
+        "tuples": need, "episodes": int(len(lengths)), "chunks": chunks,
+        "mean_episode_length": float(lengths.mean()),
+        "done_fraction": float(data["done"].mean()), "mean_reward": float(data["reward"].mean()),
     }
-    for s in SPLITS:
-        save_arrays(out_dir / f"{s}.npz", splits[s])
-    meta["sizes"] = {s: opts["sizes"][s] for s in SPLITS}
-    save_meta(out_dir, meta)  # last: its presence marks a complete dataset
-    return meta
+
+
+def _collection_stats(new: int, new_time: float, startup: float, cpu: float, workers: int, planner: str) -> dict:
+    """``meta["collection"]``: the new tuples of this call, their wall and CPU time, the parallel setup."""
+    return {"new_tuples": new, "seconds": round(new_time, 2), "startup_s": round(startup, 2),
+            "tuples_per_s": round(new / new_time, 3) if new and new_time > 0 else None,
+            "cpu_s": round(cpu, 2),
+            "cpu_ms_per_tuple": round(1e3 * cpu / new, 2) if new else None,
+            "workers": workers, "planner": planner}
 
 
 def collect_main(argv=None) -> int:

@@ -9,7 +9,7 @@
   (:class:`envs.highway.expert.BatchedExpert`): one jitted call plans every env's step.
 * ``episode``: the worker runs a whole expert episode itself with its own
   :class:`~envs.highway.expert.ExpertPolicy` (the serial collector's code,
-  :func:`envs.highway.collect.collect_episode`) on its CPU and returns its tuples. On a CPU-only
+  :func:`envs.highway.runners.collect_episode`) on its CPU and returns its tuples. On a CPU-only
   machine this is what uses every core: XLA runs one plan on one core, batched or not.
 
 Workers run JAX on the CPU only (``JAX_PLATFORMS=cpu``, so they never take the accelerator's
@@ -96,7 +96,7 @@ def _worker(conn, env_kwargs: dict, expert_kwargs: dict | None, num_vehicles: in
                 obs, reward, terminated, truncated, _ = env.step(arg)
                 out = (obs, reward, terminated, truncated, state_vector_from_env(env.env, num_vehicles))
             elif cmd == "episode":
-                from envs.highway.collect import collect_episode
+                from envs.highway.runners import collect_episode
 
                 seed, episode_id = arg
                 out = collect_episode(env, expert, seed, episode_id, num_vehicles)
