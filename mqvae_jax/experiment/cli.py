@@ -25,7 +25,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "report": ("mqvae_jax.experiment.pipeline", "report_main", "report.md and figures"),
     # Low-level tools outside the pipeline's run folder.
     "train": ("mqvae_jax.experiment.train_cli", "cli_main", "train one method on a dataset folder (no pipeline bookkeeping)"),
-    "plot": ("mqvae_jax.experiment.figures", "plot_main", "learning-curve PNGs from a training run's metrics.jsonl"),
+    "plot": ("mqvae_jax.experiment.learning_curves", "plot_main", "learning-curve PNGs from a training run's metrics.jsonl"),
 }
 
 

@@ -4,25 +4,22 @@ Each takes plain arrays / dicts and an output path, so notebooks can call them o
 data. Paper labels: ``learn`` (sim_learn), ``recon_img`` / ``recon_vec`` (sim_recon),
 ``sparse`` (sim_sparse), ``latent`` (sim_latent / exp_latent), ``world_nll`` (sim_world),
 ``pred_img`` / ``pred_vec`` (exp_pred), ``reward`` (exp_reward), ``ctrl`` (sim_ctrl) and
-``result`` (exp_result). ``mqvae plot`` draws the learning curves of training runs.
+``result`` (exp_result). The learning curves of training runs (Fig. sim_learn, ``mqvae plot``)
+are :mod:`mqvae_jax.experiment.learning_curves`.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
 
-from mqvae_jax.vae.config import TrainingError
-from mqvae_jax.vae.train import read_metrics
+from mqvae_jax.experiment.learning_curves import (  # noqa: F401 - the `mqvae plot` names: importable from here
+    YLABELS, build_plot_parser, plot_learning_curves, plot_main,
+)
 
 METHOD_LABEL = {"vae": "VAE", "beta_vae": "β-VAE", "qvae": "q-VAE"}
-#: Axis labels (with units) of metrics.jsonl keys.
-YLABELS = {"img_mse": "validation MSE per pixel (intensity in [0, 1])", "vec_mse": "validation MSE per component",
-           "img_nll": "validation CB NLL per image [nats]", "vec_nll": "validation NLL per vector [nats]"}
 MASK_LABEL = {"masked": "w/ mask", "unmasked": "w/o mask"}
 
 
@@ -156,8 +153,8 @@ def plot_recon_vectors(vec, recons: Mapping[str, np.ndarray], path, dpi: int = 1
 
 
 def plot_learning(run_dirs: Mapping[str, Path], path, dpi: int = 110):
-    """Fig. sim_learn via :func:`mqvae_jax.vae.train.plot_learning_curves` (median and 25-75 %
-    band over seeds of the validation reconstruction errors)."""
+    """Fig. sim_learn via :func:`mqvae_jax.experiment.learning_curves.plot_learning_curves`
+    (median and 25-75 % band over seeds of the validation reconstruction errors)."""
 
     return plot_learning_curves([run_dirs[m] for m in run_dirs], path, metrics=("img_mse", "vec_mse"),
                                 labels=[METHOD_LABEL.get(m, m) for m in run_dirs])
@@ -374,76 +371,6 @@ def plot_result(episodes: Mapping[str, Sequence[Mapping]], heights: Sequence[flo
     ax_sr.legend(fontsize=7, loc="upper right")
     ax_d.legend(fontsize=7, loc="upper left")
     return _save(fig, path, dpi)
-
-
-def plot_learning_curves(run_dirs: Sequence, out_png, metrics: Sequence[str] = ("img_mse", "vec_mse"),
-                         labels: Sequence[str] | None = None):
-    """Fig. ``sim_learn``: validation reconstruction error vs epoch, median over seeds and
-    the 25-75 % band, one line per run (method). Returns the output path."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    titles = {"img_mse": "Image $x_{img}$: MSE", "vec_mse": "Vector $x_{vec}$: MSE",
-              "img_nll": "Image $x_{img}$: CB NLL", "vec_nll": "Vector $x_{vec}$: NLL"}
-    fig, axes = plt.subplots(1, len(metrics), figsize=(5.2 * len(metrics), 3.8), squeeze=False)
-    for j, rd in enumerate(run_dirs):
-        rd = Path(rd)
-        rows = read_metrics(rd)
-        if not rows:
-            raise TrainingError(f"{rd}/metrics.jsonl: no metrics to plot")
-        if labels is not None:
-            name = labels[j]
-        else:
-            try:
-                name = json.loads((rd / "config.json").read_text()).get("label", rd.name)
-            except (OSError, json.JSONDecodeError):
-                name = rd.name
-        epochs = sorted({r["epoch"] for r in rows})
-        for ax, m in zip(axes[0], metrics):
-            if m not in rows[0]:
-                raise TrainingError(f"{rd}/metrics.jsonl: no metric {m!r}; have {sorted(rows[0])}")
-            q = np.array([np.percentile([r[m] for r in rows if r["epoch"] == e], [25, 50, 75]) for e in epochs])
-            line, = ax.plot(epochs, q[:, 1], label=name, marker="o" if len(epochs) < 12 else None, markersize=3)
-            ax.fill_between(epochs, q[:, 0], q[:, 2], color=line.get_color(), alpha=0.25, linewidth=0)
-    for ax, m in zip(axes[0], metrics):
-        ax.set_xlabel("epoch")
-        ax.set_ylabel(YLABELS.get(m, m))
-        ax.set_title(titles.get(m, m))
-        if m.endswith("mse"):
-            ax.set_yscale("log")
-        ax.grid(alpha=0.3)
-        ax.legend()
-    fig.tight_layout()
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=120)
-    plt.close(fig)
-    return out_png
-
-
-def build_plot_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``mqvae plot`` (also read by the docs-command test)."""
-    p = argparse.ArgumentParser(prog="mqvae plot", description="learning curves (Fig. sim_learn) of training runs")
-    p.add_argument("runs", nargs="+", help="run folders written by train-vae")
-    p.add_argument("--out", required=True, help="output PNG")
-    p.add_argument("--metrics", default="img_mse,vec_mse", help="comma-separated metric names (metrics.jsonl keys)")
-    p.add_argument("--labels", default=None, help="comma-separated legend names, one per run")
-    return p
-
-
-def plot_main(argv=None) -> int:
-    """``mqvae plot RUN_DIR [RUN_DIR...] --out PNG [--metrics img_mse,vec_mse]``."""
-    p = build_plot_parser()
-    a = p.parse_args(argv)
-    labels = a.labels.split(",") if a.labels else None
-    if labels is not None and len(labels) != len(a.runs):
-        p.error(f"--labels: {len(labels)} names for {len(a.runs)} runs")
-    out = plot_learning_curves(a.runs, a.out, tuple(a.metrics.split(",")), labels)
-    print(out)
-    return 0
-
 
 
 def _limit_panel(ax, data, limit, ylabel: str, title: str, limit_label: str, what: str):

@@ -198,92 +198,131 @@ def window_starts(split: Mapping, horizon: int) -> np.ndarray:
 
 
 def stage_train_world(ctx: StageContext) -> dict:
-    import jax
-
-    from mqvae_jax import vae as train_mod
-    from mqvae_jax import world as wmod
+    """World models of every method x masking: every seed trained and saved, seed 0 evaluated."""
     from mqvae_jax.core.data import load_dataset
-    from mqvae_jax.core.events import write_curves
 
-    cfg, w = ctx.cfg, ctx.cfg.world
     splits, _ = load_dataset(dataset_dir(ctx.root))
-    test = splits["test"]
+    pred_starts = _prediction_starts(ctx.cfg, splits["test"])
+    out = {}
+    jobs = [(m, k) for m in ctx.cfg.train.methods for k in ctx.cfg.world.maskings]
+    for j, (m, k) in enumerate(_iter(jobs, ctx.progress, "world models")):
+        out[world_name(m, k)] = _train_world_combo(ctx, j, m, k, splits, pred_starts)
+    return out
+
+
+def _prediction_starts(cfg: RunConfig, test: Mapping) -> np.ndarray:
+    """The test windows of the open-loop predictions (Fig. exp_pred), the same for every combination."""
+    w = cfg.world
     starts = window_starts(test, w.horizon)
     rng = np.random.default_rng(run_seed(cfg, "windows"))
-    pred_starts = np.sort(rng.choice(starts, size=min(w.num_pred, len(starts)), replace=False)) if len(starts) else starts
-    out = {}
-    jobs = [(m, k) for m in cfg.train.methods for k in w.maskings]
-    for j, (m, k) in enumerate(_iter(jobs, ctx.progress, "world models")):
-        info, lat = load_analysis(ctx.root, m)
-        mask = np.asarray(info["mask"], bool) if k == "masked" else None
-        if mask is not None and not mask.any():
-            # A fully collapsed latent space leaves no state; record it instead of failing the run.
-            ctx.log(f"{m}/{k}: no active dimension (all std <= {info['threshold']}); world model skipped")
-            out[world_name(m, k)] = {"skipped": "no active latent dimension"}
-            continue
-        data = {s: wmod.latent_transitions(lat[f"{s}_z_mean"], lat[f"{s}_next_z_mean"], splits[s]["action"],
-                                           splits[s]["reward"], mask) for s in ("train", "val", "test")}
-        folder = ctx.dir / world_name(m, k)
-        seeds, trained = [], []
-        # Every world-model seed of the combination (and, with world.ensemble_size > 1, every
-        # member of its ensemble) in one vmapped program; with one model per seed each equals a
-        # model trained alone with its seed (world.model.train_world_models).
-        E = w.ensemble_size
-        wcfgs = [world_model_config(cfg, j, si) for si in range(w.num_seeds)]
-        wms, hists = wmod.train_world_ensembles(data["train"], data["val"], wcfgs[0],
-                                                [jax.random.PRNGKey(c.seed) for c in wcfgs], E,
-                                                progress=ctx.progress, mask=mask,
-                                                latent_dim=lat["train_z_mean"].shape[1])
-        for si, (wcfg_i, wm_i, hist) in enumerate(zip(wcfgs, wms, hists)):
-            sdir = world_seed_dir(folder, si)
-            sdir.mkdir(parents=True, exist_ok=True)
-            wmod.save_world_model(sdir / "world_model.npz", wm_i)  # an ensemble: one file of E members
-            members = wm_i.members() if E > 1 else [wm_i]
-            member_hists = hist if E > 1 else [hist]
-            write_json(sdir / "history.json", {"members": hist} if E > 1 else hist)
-            write_curves(sdir / "tensorboard", {(f"member{e}/" if E > 1 else "") + f"{part}/nll_{net}": h[f"{part}_{net}"]
-                                                for e, h in enumerate(member_hists)
-                                                for part in ("train", "val") for net in ("dyn", "rew")})
-            nlls = [{key: np.asarray(v) for key, v in wmod.nll(mem, data["test"]).items()} for mem in members]
-            dead = [(e, h["diverged_epoch"]) for e, h in enumerate(member_hists) if h["diverged_epoch"] is not None]
-            rec_i = {"seed_index": si, "seed": wcfg_i.seed, "dir": str(sdir.relative_to(folder)),
-                     # an ensemble's: the mean over its members of each member's mean test NLL
-                     "test_nll_dyn_mean": float(np.mean([np.mean(n["dyn"]) for n in nlls])),
-                     "test_nll_rew_mean": float(np.mean([np.mean(n["rew"]) for n in nlls])),
-                     "diverged_epoch": min(d for _, d in dead) if dead else None,
-                     "nll_bound": wmod.divergence_bound(members[0])}
-            if E > 1:
-                rec_i["ensemble_size"] = E
-                rec_i["members"] = [{"member": e, "test_nll_dyn_mean": float(np.mean(n["dyn"])),
-                                     "test_nll_rew_mean": float(np.mean(n["rew"])),
-                                     "diverged_epoch": h["diverged_epoch"]}
-                                    for e, (n, h) in enumerate(zip(nlls, member_hists))]
-            seeds.append(rec_i)
-            trained.append((wcfg_i, members[0], nlls[0]))
-            for e, d in dead:
-                ctx.log(f"{m}/{k} seed {si}{f' member {e}' if E > 1 else ''}: diverged at epoch {d} (non-finite "
-                        f"loss, gradient or update); it keeps its parameters from before")
-        # The figures' data and the summary describe seed 0 (its member 0 for an ensemble).
-        wcfg, wm, nll = trained[0]
-        # One-step reward prediction on the test split (Fig. exp_reward).
-        r_mean, _ = wm.reward(data["test"]["s"], data["test"]["a"])
-        # H-step open-loop predictions from test windows, decoded by the VAE (Fig. exp_pred).
-        model, params = train_mod.load_vae(Path(ctx.root) / "train-vae" / m)
-        pred = _open_loop_predictions(wmod, wm, model, params, test, lat, mask, pred_starts, w.horizon)
-        np.savez(folder / "test_eval.npz", nll_dyn=nll["dyn"], nll_rew=nll["rew"],
-                 reward_pred=np.asarray(r_mean, np.float32), reward_true=data["test"]["r"], **pred)
-        sizes = {"params": wmod.param_count(wm), "io": wmod.layer_sizes(wm), "state_dim": wm.state_dim}
-        rec = {"method": m, "masking": k, "state_dim": int(wm.state_dim), **sizes,
-               "test_nll_dyn_mean": float(np.mean(nll["dyn"])), "test_nll_dyn_max": float(np.max(nll["dyn"])),
-               "test_nll_rew_mean": float(np.mean(nll["rew"])), "test_nll_rew_max": float(np.max(nll["rew"])),
-               "config": wcfg.to_dict(), "world_seeds": seeds}
-        if E > 1:
-            rec["ensemble_size"] = E  # params / io / the figures are one member's
-        write_json(folder / "summary.json", rec)
-        out[world_name(m, k)] = {key: rec[key] for key in ("state_dim", "params", "test_nll_dyn_mean", "test_nll_rew_mean")}
-        ctx.log(f"{m}/{k}: S={wm.state_dim}, params {rec['params']['total']}, test NLL dyn "
-                f"{rec['test_nll_dyn_mean']:.3f} rew {rec['test_nll_rew_mean']:.3f}")
-    return out
+    return np.sort(rng.choice(starts, size=min(w.num_pred, len(starts)), replace=False)) if len(starts) else starts
+
+
+def _train_world_combo(ctx: StageContext, j: int, m: str, k: str, splits: Mapping, pred_starts) -> dict:
+    """Combination ``j`` (method ``m``, masking ``k``): its world models trained, saved and
+    evaluated; returns its entry of the stage's summary."""
+    from mqvae_jax import world as wmod
+
+    info, lat = load_analysis(ctx.root, m)
+    mask = np.asarray(info["mask"], bool) if k == "masked" else None
+    if mask is not None and not mask.any():
+        # A fully collapsed latent space leaves no state; record it instead of failing the run.
+        ctx.log(f"{m}/{k}: no active dimension (all std <= {info['threshold']}); world model skipped")
+        return {"skipped": "no active latent dimension"}
+    data = {s: wmod.latent_transitions(lat[f"{s}_z_mean"], lat[f"{s}_next_z_mean"], splits[s]["action"],
+                                       splits[s]["reward"], mask) for s in ("train", "val", "test")}
+    folder = ctx.dir / world_name(m, k)
+    seeds, trained = _train_world_seeds(ctx, j, f"{m}/{k}", data, mask, lat, folder)
+    # The figures' data and the summary describe seed 0 (its member 0 for an ensemble).
+    wcfg, wm, nll = trained[0]
+    _save_test_eval(ctx, m, wm, nll, data["test"], splits["test"], lat, mask, pred_starts, folder)
+    sizes = {"params": wmod.param_count(wm), "io": wmod.layer_sizes(wm), "state_dim": wm.state_dim}
+    rec = {"method": m, "masking": k, "state_dim": int(wm.state_dim), **sizes,
+           "test_nll_dyn_mean": float(np.mean(nll["dyn"])), "test_nll_dyn_max": float(np.max(nll["dyn"])),
+           "test_nll_rew_mean": float(np.mean(nll["rew"])), "test_nll_rew_max": float(np.max(nll["rew"])),
+           "config": wcfg.to_dict(), "world_seeds": seeds}
+    if ctx.cfg.world.ensemble_size > 1:
+        rec["ensemble_size"] = ctx.cfg.world.ensemble_size  # params / io / the figures are one member's
+    write_json(folder / "summary.json", rec)
+    ctx.log(f"{m}/{k}: S={wm.state_dim}, params {rec['params']['total']}, test NLL dyn "
+            f"{rec['test_nll_dyn_mean']:.3f} rew {rec['test_nll_rew_mean']:.3f}")
+    return {key: rec[key] for key in ("state_dim", "params", "test_nll_dyn_mean", "test_nll_rew_mean")}
+
+
+def _train_world_seeds(ctx: StageContext, j: int, name: str, data: Mapping, mask, lat: Mapping, folder: Path):
+    """Every world-model seed of combination ``j`` trained and saved: ``(seed records,
+    [(config, model, test NLL)] of each seed's first member)``."""
+    import jax
+
+    from mqvae_jax import world as wmod
+
+    cfg, w = ctx.cfg, ctx.cfg.world
+    seeds, trained = [], []
+    # Every world-model seed of the combination (and, with world.ensemble_size > 1, every
+    # member of its ensemble) in one vmapped program; with one model per seed each equals a
+    # model trained alone with its seed (world.training.train_world_models).
+    E = w.ensemble_size
+    wcfgs = [world_model_config(cfg, j, si) for si in range(w.num_seeds)]
+    wms, hists = wmod.train_world_ensembles(data["train"], data["val"], wcfgs[0],
+                                            [jax.random.PRNGKey(c.seed) for c in wcfgs], E,
+                                            progress=ctx.progress, mask=mask,
+                                            latent_dim=lat["train_z_mean"].shape[1])
+    for si, (wcfg_i, wm_i, hist) in enumerate(zip(wcfgs, wms, hists)):
+        rec_i, member0 = _save_world_seed(ctx, folder, si, wcfg_i, wm_i, hist, data["test"], name)
+        seeds.append(rec_i)
+        trained.append(member0)
+    return seeds, trained
+
+
+def _save_world_seed(ctx: StageContext, folder: Path, si: int, wcfg_i, wm_i, hist, test: Mapping, name: str):
+    """Seed ``si``'s model file, history, NLL curves and test NLL: ``(its record, (config,
+    first member, its test NLL))``; a diverged member is logged."""
+    from mqvae_jax import world as wmod
+    from mqvae_jax.core.events import write_curves
+
+    E = ctx.cfg.world.ensemble_size
+    sdir = world_seed_dir(folder, si)
+    sdir.mkdir(parents=True, exist_ok=True)
+    wmod.save_world_model(sdir / "world_model.npz", wm_i)  # an ensemble: one file of E members
+    members = wm_i.members() if E > 1 else [wm_i]
+    member_hists = hist if E > 1 else [hist]
+    write_json(sdir / "history.json", {"members": hist} if E > 1 else hist)
+    write_curves(sdir / "tensorboard", {(f"member{e}/" if E > 1 else "") + f"{part}/nll_{net}": h[f"{part}_{net}"]
+                                        for e, h in enumerate(member_hists)
+                                        for part in ("train", "val") for net in ("dyn", "rew")})
+    nlls = [{key: np.asarray(v) for key, v in wmod.nll(mem, test).items()} for mem in members]
+    dead = [(e, h["diverged_epoch"]) for e, h in enumerate(member_hists) if h["diverged_epoch"] is not None]
+    rec_i = {"seed_index": si, "seed": wcfg_i.seed, "dir": str(sdir.relative_to(folder)),
+             # an ensemble's: the mean over its members of each member's mean test NLL
+             "test_nll_dyn_mean": float(np.mean([np.mean(n["dyn"]) for n in nlls])),
+             "test_nll_rew_mean": float(np.mean([np.mean(n["rew"]) for n in nlls])),
+             "diverged_epoch": min(d for _, d in dead) if dead else None,
+             "nll_bound": wmod.divergence_bound(members[0])}
+    if E > 1:
+        rec_i["ensemble_size"] = E
+        rec_i["members"] = [{"member": e, "test_nll_dyn_mean": float(np.mean(n["dyn"])),
+                             "test_nll_rew_mean": float(np.mean(n["rew"])),
+                             "diverged_epoch": h["diverged_epoch"]}
+                            for e, (n, h) in enumerate(zip(nlls, member_hists))]
+    for e, d in dead:
+        ctx.log(f"{name} seed {si}{f' member {e}' if E > 1 else ''}: diverged at epoch {d} (non-finite "
+                f"loss, gradient or update); it keeps its parameters from before")
+    return rec_i, (wcfg_i, members[0], nlls[0])
+
+
+def _save_test_eval(ctx: StageContext, m: str, wm, nll: Mapping, test_data: Mapping, test: Mapping, lat: Mapping,
+                    mask, pred_starts, folder: Path) -> None:
+    """``test_eval.npz``: the test NLL, one-step reward predictions and decoded open-loop predictions."""
+    from mqvae_jax import vae as train_mod
+    from mqvae_jax import world as wmod
+
+    # One-step reward prediction on the test split (Fig. exp_reward).
+    r_mean, _ = wm.reward(test_data["s"], test_data["a"])
+    # H-step open-loop predictions from test windows, decoded by the VAE (Fig. exp_pred).
+    model, params = train_mod.load_vae(Path(ctx.root) / "train-vae" / m)
+    pred = _open_loop_predictions(wmod, wm, model, params, test, lat, mask, pred_starts, ctx.cfg.world.horizon)
+    np.savez(folder / "test_eval.npz", nll_dyn=nll["dyn"], nll_rew=nll["rew"],
+             reward_pred=np.asarray(r_mean, np.float32), reward_true=test_data["r"], **pred)
 
 
 # --------------------------------------------------------------------------- output checks
