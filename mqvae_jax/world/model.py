@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import importlib
 import json
 import math
 from pathlib import Path
@@ -344,16 +343,3 @@ def load_world_model(path, expect_state_dim: int | None = None, expect_action_di
 
     return WorldEnsemble(stacked=wm)
 
-
-# --------------------------------------------------------------------------- moved names
-
-#: Names this module held before the training moved to :mod:`mqvae_jax.world.training`.
-#: They resolve on first use: ``training`` imports this module, so importing it here at load
-#: time would be circular.
-_TRAINING_NAMES = ("latent_transitions", "train_world_model", "train_world_models", "bootstrap_rows")
-
-
-def __getattr__(name):
-    if name in _TRAINING_NAMES:
-        return getattr(importlib.import_module("mqvae_jax.world.training"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
