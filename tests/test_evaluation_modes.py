@@ -139,3 +139,46 @@ def test_event_files_hold_the_scalars_and_a_resume_purges_the_cut_epochs(tmp_pat
     assert got["train/loss"] == [(1, 1.0), (2, 2.0)]
     write_curves(tmp_path / "w", {"val/nll_dyn": [1.5, 1.25, math.inf]})
     assert read_scalars(tmp_path / "w")["val/nll_dyn"] == [(1, 1.5), (2, 1.25), (3, math.inf)]
+
+
+def test_an_interrupted_evaluate_keeps_its_finished_combos_and_ends_as_an_uninterrupted_one(tmp_path, monkeypatch):
+    """The evaluate stage, killed mid-way (a call's time limit), resumed in its partial folder:
+    combos already written are not run again, and the summary equals that of one clean pass."""
+    from mqvae_jax.experiment import evaluation as EV
+    from mqvae_jax.experiment.context import StageContext
+    from mqvae_jax.experiment.layout import world_name
+
+    cfg = PR.make_config("highway", "tiny")
+    names = [world_name(m, k) for m, k in cfg.combos()]
+    assert len(names) >= 2
+    for n in names:
+        (tmp_path / "train-world" / n).mkdir(parents=True)
+        (tmp_path / "train-world" / n / "world_model.npz").write_bytes(b"")
+    calls, fail_at = [], {"combo": names[1]}
+
+    class FakeTask:
+        @staticmethod
+        def evaluate(policy, episodes, seed, max_steps, progress):
+            if policy == fail_at["combo"]:
+                fail_at["combo"] = None
+                raise KeyboardInterrupt  # the call's time limit
+            calls.append(policy)
+            return [{"steps": 3 + len(policy) + i, "total_reward": float(i), "survived": i % 2 == 0,
+                     "iterations": [2, 3, 4]} for i in range(episodes)]
+
+    monkeypatch.setattr(EV, "task_module", lambda task: FakeTask)
+    monkeypatch.setattr(EV, "world_seeds", lambda root, m, k: [{"seed_index": 0, "dir": "."}])
+    monkeypatch.setattr(EV, "make_policy", lambda cfg, root, m, k, world_seed=0: world_name(m, k))
+
+    def ctx(work):
+        return StageContext(cfg=cfg, root=tmp_path, stage="evaluate", progress=False, workdir=work)
+
+    with pytest.raises(KeyboardInterrupt):
+        EV.stage_evaluate(ctx(tmp_path / ".evaluate.partial"))
+    assert calls == names[:1]
+    resumed = EV.stage_evaluate(ctx(tmp_path / ".evaluate.partial"))
+    assert calls == names  # the first combo was not run again, every other once
+    calls.clear()
+    clean = EV.stage_evaluate(ctx(tmp_path / "clean"))
+    assert calls == names
+    assert resumed["combos"] == clean["combos"]

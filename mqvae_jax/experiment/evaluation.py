@@ -172,6 +172,10 @@ def episode_summary(records: Sequence[Mapping]) -> dict:
     return out
 
 
+# A combo's summary, written after its episodes: its presence says the combo is complete.
+COMBO_DONE = "combo_summary.json"
+
+
 def stage_evaluate(ctx: StageContext) -> dict:
     import jax
 
@@ -196,6 +200,13 @@ def stage_evaluate(ctx: StageContext) -> dict:
             ctx.log(f"{name}: no world model (see train-world), not evaluated")
             out["combos"][name] = {"skipped": "no world model"}
             continue
+        folder = ctx.dir / name
+        if (folder / COMBO_DONE).exists():
+            # an interrupted attempt of this same config already evaluated this combo (the partial
+            # folder is kept only when config and inputs match), so a rerun picks up after it
+            out["combos"][name] = read_json(folder / COMBO_DONE)
+            ctx.log(f"{name} ({j + 1}/{len(cfg.combos())}): evaluated by the interrupted attempt, kept")
+            continue
         ctx.log(f"{name} ({j + 1}/{len(cfg.combos())})")
         # One seed for every combo and world model: all of them face the same targets / scenes.
         seed = run_seed(cfg, "evaluate")
@@ -214,7 +225,6 @@ def stage_evaluate(ctx: StageContext) -> dict:
                 _check_replayed(cfg.evaluate.replay_from, name, int(ws["seed_index"]), recs)
             per_seed.append({"world_seed": int(ws["seed_index"]), **episode_summary(recs)})
             records += recs
-        folder = ctx.dir / name
         folder.mkdir(parents=True, exist_ok=True)
         write_json(folder / "episodes.json", {"method": m, "masking": k, "seed": seed, "records": records})
         summ = episode_summary(records)
@@ -225,6 +235,7 @@ def stage_evaluate(ctx: StageContext) -> dict:
                 f"{h:.2f}": episode_summary([r for r in records if abs(float(r["target_z"]) - h) < 1e-6])
                 for h in e.target_heights}
         out["combos"][name] = summ
+        write_json(folder / COMBO_DONE, summ)  # written last: the combo's marker of completion
         ctx.log(f"{name}: {json.dumps(summ, default=json_default)[:300]}")
     write_json(ctx.dir / "summary.json", out)
     return out
