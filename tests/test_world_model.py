@@ -230,3 +230,48 @@ def test_centred_layers_give_zero_mean_pre_activations_and_the_same_layer_norm()
                                np.asarray(L.ln_tanh(x @ w + b, g, be)), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(L.ln_tanh_centred(pre.T, g, be, jnp.tanh, 0)).T,
                                np.asarray(L.ln_tanh(x @ w + b, g, be)), rtol=1e-5, atol=1e-5)
+
+
+def test_standardized_input_training_equals_a_fit_on_standardized_states_folded_to_raw_latents():
+    """``standardize_input``: the saved model takes raw latents yet predicts exactly what the
+    model fit on ``(s - mean) / std`` predicts from the standardised ones (means and log-stds of
+    both nets), and its NLL on raw data is that model's; a raw fit is a different model."""
+    train, val = _linear_system(600, seed=0), _linear_system(100, seed=1)
+    scale = np.array([0.01, 0.2, 1.0, 5.0], np.float32)  # q-VAE-like tiny and beta-VAE-like wide dims
+    for d in (train, val):
+        d["s"], d["s_next"] = d["s"] * scale + 0.3, d["s_next"] * scale + 0.3
+    base = dict(dyn_hidden=(8, 8), rew_hidden=(8,), epochs=5, batch_size=64)
+    wm, hist = W.train_world_model(train, val, W.WorldModelConfig(**base, standardize_input=True), progress=False)
+    mean, std = W.input_standardization(train["s"])
+    np.testing.assert_allclose(mean, train["s"].mean(0), rtol=1e-5, atol=1e-6)
+    std_data = {k: {**d, "s": (d["s"] - mean) / std} for k, d in (("train", train), ("val", val))}
+    ref, ref_hist = W.train_world_model(std_data["train"], std_data["val"], W.WorldModelConfig(**base), progress=False)
+    s, a = jnp.asarray(val["s"]), jnp.asarray(val["a"])
+    s_std = jnp.asarray(std_data["val"]["s"])
+    for got, want in ((wm.dynamics(s, a), ref.dynamics(s_std, a)), (wm.reward(s, a), ref.reward(s_std, a))):
+        for g, w in zip(got, want):
+            np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=2e-4, atol=2e-4)
+    np.testing.assert_allclose(hist["val_dyn"], ref_hist["val_dyn"], rtol=1e-5)
+    np.testing.assert_allclose(float(W.nll(wm, val)["dyn"].mean()), hist["val_dyn"][hist["best_epoch_dyn"]],
+                               rtol=1e-3)
+    raw, _ = W.train_world_model(train, val, W.WorldModelConfig(**base), progress=False)
+    assert not np.allclose(np.asarray(raw.dynamics(s, a)[0]), np.asarray(wm.dynamics(s, a)[0]), atol=1e-3)
+
+
+def test_fold_input_standardization_is_exact_for_an_ensemble_and_refuses_a_delta_head():
+    cfg = W.WorldModelConfig(dyn_hidden=(6,), rew_hidden=(5, 4))
+    mean, std = np.array([1.0, -2.0, 0.5], np.float32), np.array([0.1, 3.0, 1.0], np.float32)
+    members = [W.init_world_model(3, 2, cfg, jax.random.PRNGKey(i)) for i in range(3)]
+    stacked = members[0].replace(**{k: jax.tree.map(lambda *x: jnp.stack(x), *[getattr(m, k) for m in members])
+                                    for k in ("dyn_params", "rew_params")})
+    folded = W.fold_input_standardization(stacked, mean, std)
+    rng = np.random.default_rng(0)
+    s, a = jnp.asarray(rng.normal(size=(7, 3)) * std + mean, jnp.float32), jnp.asarray(rng.uniform(-1, 1, (7, 2)), jnp.float32)
+    for i, m in enumerate(members):
+        one = folded.replace(**{k: jax.tree.map(lambda x: x[i], getattr(folded, k)) for k in ("dyn_params", "rew_params")})
+        np.testing.assert_allclose(np.asarray(one.dynamics(s, a)[0]), np.asarray(m.dynamics((s - mean) / std, a)[0]),
+                                   rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(one.reward(s, a)[0]), np.asarray(m.reward((s - mean) / std, a)[0]),
+                                   rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="standardize_input"):
+        W.WorldModelConfig(predict_delta=True, standardize_input=True)

@@ -345,6 +345,8 @@ def _validate_world(cfg: RunConfig) -> None:
     for name in ("batch_size", "epochs", "horizon", "num_pred", "num_seeds"):
         v = getattr(w, name)
         _require(v >= 1, f"world.{name}", f"must be >= 1, got {v}")
+    _require(not (w.standardize_input and w.predict_delta), "world.standardize_input",
+             "needs world.predict_delta=false (a delta head would add the standardised state)")
     _require(w.ensemble_size >= 1, "world.ensemble_size",
              f"must be >= 1 (1: one model, the paper), got {w.ensemble_size}")
 
@@ -416,11 +418,11 @@ _LATER_FIELDS = {
                 "random_goal_prob": 0.0},
     "evaluate": {"budget_scale": 1.0, "iterations_mode": "budget", "fixed_iterations": 0, "replay_from": "",
                  "propagation": "expectation", "disagreement_penalty": 0.0},
-    "world": {"ensemble_size": 1},
+    "world": {"ensemble_size": 1, "standardize_input": False},
 }
 #: Of those, the ones added after the report's hash came to cover the whole config (``all``):
 #: at their default they stay out of ``all`` too (the earlier ones are in it, as they were).
-_LATER_REPORT_FIELDS = {"world": ("ensemble_size",), "evaluate": ("propagation", "disagreement_penalty"),
+_LATER_REPORT_FIELDS = {"world": ("ensemble_size", "standardize_input"), "evaluate": ("propagation", "disagreement_penalty"),
                         "collect": ("random_goal_prob",)}
 
 

@@ -139,7 +139,11 @@ class WorldStageConfig:
     its own bootstrap resample of the training split from its own initialisation, all trained as
     one vmapped program and saved as one file (:mod:`mqvae_jax.world.ensemble`); 1 (the default,
     the paper) is one model on the whole split. How the planner uses the members is
-    ``evaluate.propagation`` / ``evaluate.disagreement_penalty``."""
+    ``evaluate.propagation`` / ``evaluate.disagreement_penalty``.
+
+    ``standardize_input`` (ours; the paper is silent): fit on latents standardised per dim with
+    the training split's mean / std, as model-based RL libraries (mbrl-lib) normalise the
+    model's inputs; the saved model takes raw latents (the map is folded into its first layers)."""
 
     maskings: tuple[str, ...] = ("masked", "unmasked")
     dyn_hidden: tuple[int, ...] = (10, 10)
@@ -153,6 +157,7 @@ class WorldStageConfig:
     num_pred: int = 4
     num_seeds: int = 1
     ensemble_size: int = 1
+    standardize_input: bool = False
 
 
 @dataclasses.dataclass

@@ -64,6 +64,10 @@ class WorldModelConfig:
     predict_delta: bool = False
     min_log_std: float = -7.0
     max_log_std: float = 2.0
+    # Fit on states standardised with the training split's per-dim mean / std (the inputs of
+    # both nets only; the targets stay in latent units), then fold the affine map into the first
+    # layers (:func:`fold_input_standardization`): the saved model takes raw latents.
+    standardize_input: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "dyn_hidden", tuple(int(u) for u in self.dyn_hidden))
@@ -82,6 +86,9 @@ class WorldModelConfig:
             raise ValueError(f"batch_size: must be >= 1, got {self.batch_size}")
         if self.epochs < 1:
             raise ValueError(f"epochs: must be >= 1, got {self.epochs}")
+        if self.standardize_input and self.predict_delta:
+            raise ValueError("standardize_input: needs predict_delta=False (a delta head would add the "
+                             "standardised state to a prediction in latent units)")
         if not self.min_log_std < self.max_log_std:
             raise ValueError(f"min_log_std < max_log_std required, got {self.min_log_std}, {self.max_log_std}")
         return self
@@ -200,6 +207,35 @@ def divergence_bound(wm: WorldModel) -> dict:
 
 
 # --------------------------------------------------------------------------- prediction
+
+
+def input_standardization(s) -> tuple[np.ndarray, np.ndarray]:
+    """Per-dimension ``(mean, std)`` of the states ``s [N, S]`` (std floored at 1e-6, so a
+    constant dimension maps to 0 instead of dividing by 0)."""
+    s = np.asarray(s, np.float64)
+    return s.mean(0).astype(np.float32), np.maximum(s.std(0), 1e-6).astype(np.float32)
+
+
+def fold_input_standardization(wm: WorldModel, mean, std) -> WorldModel:
+    """The model ``wm`` trained on ``(s - mean) / std``, rewritten to take ``s`` itself.
+
+    Only the first Dense layer of each net sees ``s``: ``((s - m) / d) W_s + a W_a + b =
+    s (W_s / d) + a W_a + (b - (m / d) W_s)``, exact up to float rounding, so the rollouts, the
+    Pallas kernels and the saved file need nothing new. Works on one model or an ensemble's
+    stacked parameters (leading member axis)."""
+    mean, std = jnp.asarray(mean, jnp.float32), jnp.asarray(std, jnp.float32)
+    S = wm.state_dim
+
+    def fold(params):
+        first = params["params"]["_DenseBlock_0"]["Dense_0"]
+        w, b = first["kernel"], first["bias"]  # [..., S + A, H], [..., H]
+        ws = w[..., :S, :] / std[:, None]
+        b2 = b - jnp.einsum("s,...sh->...h", mean, ws)
+        new_first = {"kernel": jnp.concatenate([ws, w[..., S:, :]], axis=-2), "bias": b2}
+        block = {**params["params"]["_DenseBlock_0"], "Dense_0": new_first}
+        return {**params, "params": {**params["params"], "_DenseBlock_0": block}}
+
+    return wm.replace(dyn_params=fold(wm.dyn_params), rew_params=fold(wm.rew_params))
 
 
 def unmask_latent(s, mask, fill=None):

@@ -27,7 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from mqvae_jax.world.model import WorldModel, WorldModelConfig, nll_terms, init_world_model
+from mqvae_jax.world.model import (WorldModel, WorldModelConfig, fold_input_standardization, init_world_model,
+                                   input_standardization, nll_terms)
 
 # --------------------------------------------------------------------------- data
 
@@ -113,6 +114,13 @@ def train_world_models(train: Mapping, val: Mapping | None, cfg: WorldModelConfi
     keys = [jnp.asarray(k) for k in keys]
     if not keys:
         raise ValueError("keys: at least one member")
+    shift = None
+    if cfg.standardize_input:
+        # the training split's statistics (every bootstrap member shares them), applied to val too
+        shift, scale = input_standardization(train["s"])
+        train = {**train, "s": (np.asarray(train["s"], np.float32) - shift) / scale}
+        if val is not None:
+            val = {**val, "s": (np.asarray(val["s"], np.float32) - shift) / scale}
     splits = [jax.random.split(k) for k in keys]
     members = [init_world_model(s_dim, a_dim, cfg, k_init, mask=mask, latent_dim=latent_dim) for k_init, _ in splits]
     k_shuffle = jnp.stack([k for _, k in splits])
@@ -151,8 +159,9 @@ def train_world_models(train: Mapping, val: Mapping | None, cfg: WorldModelConfi
             "best_epoch_dyn": int(best["dyn_epoch"][i]), "best_epoch_rew": int(best["rew_epoch"][i]),
             "diverged_epoch": int(dead[0]) if dead.size else None,
         })
-        wms.append(m.replace(dyn_params=jax.tree.map(lambda x: jnp.asarray(x[i]), best["dyn"]),
-                             rew_params=jax.tree.map(lambda x: jnp.asarray(x[i]), best["rew"])))
+        wm = m.replace(dyn_params=jax.tree.map(lambda x: jnp.asarray(x[i]), best["dyn"]),
+                       rew_params=jax.tree.map(lambda x: jnp.asarray(x[i]), best["rew"]))
+        wms.append(wm if shift is None else fold_input_standardization(wm, shift, scale))
     return wms, hists
 
 
