@@ -275,3 +275,20 @@ def test_fold_input_standardization_is_exact_for_an_ensemble_and_refuses_a_delta
                                    rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="standardize_input"):
         W.WorldModelConfig(predict_delta=True, standardize_input=True)
+
+
+def test_standardize_input_config_is_validated_in_one_line_and_stays_out_of_old_hashes():
+    from mqvae_jax.experiment import config as C
+    from mqvae_jax.experiment import presets as PR
+
+    base = PR.make_config("stretch-reach", "tiny")
+    with pytest.raises(C.ConfigError) as e:
+        C.validate(C.apply_overrides(base, ["world.standardize_input=true", "world.predict_delta=true"]))
+    assert e.value.key == "world.standardize_input" and "\n" not in str(e.value)
+    assert "standardize_input" not in C.stage_config(base, "train-world")["world"]
+    assert "standardize_input" not in C.stage_config(base, "report")["all"]["world"]
+    on = C.validate(C.apply_overrides(base, ["world.standardize_input=true"]))
+    changed = {s for s in C.STAGES if C.stage_hash(on, s) != C.stage_hash(base, s)}
+    assert changed == {"train-world", "report"}
+    from mqvae_jax.experiment.stages import world_model_config
+    assert world_model_config(on).standardize_input and not world_model_config(base).standardize_input
