@@ -83,6 +83,22 @@ def main(argv=None) -> int:
     return 0
 
 
+def member_spread(ens, val: dict, seed: int) -> dict:
+    """How much the ensemble's members disagree on the validation states, with the collector's
+    actions and with uniform actions in [-1, 1] (what the planner tries): the mean over tuples of
+    the members' std of the predicted reward and of the predicted next state (standardised units,
+    mean over dims). Members that only agree on the data would disagree far more off it."""
+    s, a = jnp.asarray(val["s"]), jnp.asarray(val["a"])
+    off = jax.random.uniform(jax.random.PRNGKey(10_000 + seed), a.shape, minval=-1.0, maxval=1.0)
+    out = {}
+    for name, acts in (("data_actions", a), ("uniform_actions", off)):
+        r = np.asarray(ens.reward(s, acts)[0])  # [E, N]
+        nxt = np.asarray(ens.dynamics(s, acts)[0])  # [E, N, S]
+        out[name] = {"reward_std": float(r.std(0).mean()), "next_state_std": float(nxt.std(0).mean())}
+    out["mean_abs_action"] = {"data": float(np.abs(np.asarray(a)).mean()), "uniform": float(np.abs(np.asarray(off)).mean())}
+    return out
+
+
 def run_seed(args, seed: int) -> dict:
     """Collect, train the world model (or ensemble) and run the trials for one seed."""
     from envs.stretch_reach.collect import COLLECT_ENV_OPTIONS, NOISE_STD, make_rollout
@@ -110,6 +126,7 @@ def run_seed(args, seed: int) -> dict:
                                            progress=False)
     hists = hist if args.ensemble > 1 else [hist]
     train_s = time.time() - t0
+    spread = member_spread(wm, split(val), seed) if args.ensemble > 1 else None
     fn = model_fn(wm, propagation=args.propagation, disagreement_penalty=args.kappa)
     planner = RealtimeCEM(fn, cem_config("stretch-reach", init_std=0.5), budget_s=args.budget, key=seed)
     env = StretchReach()
@@ -139,6 +156,7 @@ def run_seed(args, seed: int) -> dict:
                                 "best_epoch_dyn": h["best_epoch_dyn"], "best_epoch_rew": h["best_epoch_rew"],
                                 "last_dyn": h["val_dyn"][-1], "last_rew": h["val_rew"][-1],
                                 "train_rew_last": h["train_rew"][-1]} for h in hists],
+           "member_spread": spread,
            "success_rate": float(np.mean([r["success"] for r in records])), "episodes": records}
     print(f"seed {seed}: success {sum(r['success'] for r in records)}/{len(records)}; val NLL dyn "
           f"{out['val_nll']['dyn']:.2f} rew {out['val_nll']['rew']:.2f} (member mean, best epochs)", flush=True)
