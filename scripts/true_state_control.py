@@ -122,11 +122,12 @@ def run_seed(args, seed: int) -> dict:
 
     t0 = time.time()
     cfg = world_config("stretch-reach", epochs=args.epochs, batch_size=args.batch, seed=seed)
-    (wm,), (hist,) = train_world_ensembles(split(train), split(val), cfg, [jax.random.PRNGKey(seed)], args.ensemble,
+    val_split = split(val)
+    (wm,), (hist,) = train_world_ensembles(split(train), val_split, cfg, [jax.random.PRNGKey(seed)], args.ensemble,
                                            progress=False)
     hists = hist if args.ensemble > 1 else [hist]
     train_s = time.time() - t0
-    spread = member_spread(wm, split(val), seed) if args.ensemble > 1 else None
+    spread = member_spread(wm, val_split, seed) if args.ensemble > 1 else None
     fn = model_fn(wm, propagation=args.propagation, disagreement_penalty=args.kappa)
     planner = RealtimeCEM(fn, cem_config("stretch-reach", init_std=0.5), budget_s=args.budget, key=seed)
     env = StretchReach()
