@@ -10,7 +10,8 @@
 * :func:`collect` / :func:`collect_main`: resumable expert data collection, in parallel worker
   processes (:mod:`envs.highway.vector`; the episode runners: :mod:`envs.highway.runners`) by
   default.
-* :func:`evaluate`: closed-loop episodes of any policy ``(img, vec) -> (action, info)``.
+* :func:`evaluate`: closed-loop episodes of any policy ``(img, vec) -> (action, info)``;
+  :func:`evaluate_parallel`: many episodes in flight, one batched plan per step.
 
 highway-env, JAX and the planner are imported lazily where possible (GPU hosts lack highway-env).
 """
@@ -20,7 +21,7 @@ from envs.highway.adapter import (
     make_env, resize_frame,
 )
 from envs.highway.collect import PRESETS, collect, collect_main, resolve_options
-from envs.highway.evaluate import evaluate, evaluate_main, run_episode, summarize
+from envs.highway.evaluate import evaluate, evaluate_main, evaluate_parallel, run_episode, summarize
 
 try:  # the gymnasium id (needs gymnasium; highway-env is imported only when the env is made)
     from envs.highway.gym_wrapper import register as _register_gym
@@ -42,5 +43,5 @@ def __getattr__(name):
 __all__ = [
     "FRAME_SHAPE", "IMG_SHAPE", "MAX_STEPS", "VEHICLES_COUNT", "HighwayAdapter", "default_env_config",
     "episode_seed", "make_env", "resize_frame", "PRESETS", "collect", "collect_main", "resolve_options",
-    "evaluate", "evaluate_main", "run_episode", "summarize", "ExpertPolicy", "RandomPolicy",
+    "evaluate", "evaluate_main", "evaluate_parallel", "run_episode", "summarize", "ExpertPolicy", "RandomPolicy",
 ]

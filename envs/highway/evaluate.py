@@ -88,6 +88,142 @@ def evaluate(policy, episodes: int, seed: int = 0, max_steps: int = MAX_STEPS, p
     return records
 
 
+class _LocalEnvs:
+    """``n`` simulators in this process (``envs_reset`` / ``envs_step`` as the workers do)."""
+
+    def __init__(self, n: int, env_kwargs: dict):
+        self.envs = [make_env(**env_kwargs) for _ in range(n)]
+
+    def reset(self, jobs):
+        return [self.envs[b].reset(seed) for b, seed in jobs]
+
+    def step(self, jobs):
+        return [self.envs[b].step(a) for b, a in jobs]
+
+    def close(self):
+        for e in self.envs:
+            e.close()
+
+
+class _WorkerEnvs:
+    """``n`` simulators spread over ``workers`` processes (:class:`envs.highway.vector.EnvWorkers`):
+    slot ``b`` is env ``b % per`` of worker ``b // per``; one message per worker and call."""
+
+    def __init__(self, n: int, workers: int, env_kwargs: dict):
+        from envs.highway.vector import EnvWorkers
+
+        workers = min(workers, n)
+        self.per = -(-n // workers)
+        self.w = EnvWorkers(-(-n // self.per), env_kwargs, None, VEHICLES_COUNT, envs_per_worker=self.per)
+
+    def _run(self, cmd, jobs):
+        by_worker: dict[int, list] = {}
+        for b, x in jobs:
+            by_worker.setdefault(b // self.per, []).append((b % self.per, x))
+        for i, js in by_worker.items():
+            self.w.send(i, cmd, js)
+        out = {i: self.w.recv(i) for i in by_worker}
+        pos = {i: 0 for i in by_worker}
+        res = []
+        for b, _ in jobs:  # back in the jobs' order
+            i = b // self.per
+            res.append(out[i][pos[i]])
+            pos[i] += 1
+        return res
+
+    def reset(self, jobs):
+        return self._run("envs_reset", jobs)
+
+    def step(self, jobs):
+        return self._run("envs_step", jobs)
+
+    def close(self):
+        self.w.close()
+
+
+def evaluate_parallel(policy, episodes: int, counts, seed: int = 0, max_steps: int = MAX_STEPS,
+                      workers: int = 0, vehicles_count: int = VEHICLES_COUNT, progress: bool = True) -> list[dict]:
+    """:func:`evaluate` with ``policy.batch`` episodes in flight at once and one batched plan per step.
+
+    ``policy``: ``batch``, ``reset(slot)`` and ``act(imgs [B], vecs [B], counts [B]) -> (actions
+    [B, A], info)`` (:class:`mqvae_jax.plan.batched.BatchedLatentPolicy`). ``counts(episode, step)``
+    is the CEM iteration count of that step (a batch has no per-episode clock, so the counts are
+    given). Episode ``i`` has the scene seed of :func:`evaluate`'s episode ``i``, starts in the
+    first free slot, and its record is :func:`run_episode`'s (``plan_elapsed_s`` empty: the plan
+    time is the batch's); records come back in episode order. ``workers``: simulator processes
+    (0: the simulators step in this process).
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes: must be >= 1, got {episodes}")
+    if not 1 <= max_steps:
+        raise ValueError(f"max_steps: must be >= 1, got {max_steps}")
+    if workers < 0:
+        raise ValueError(f"workers: must be >= 0, got {workers}")
+    B = int(policy.batch)
+    env_kwargs = {"vehicles_count": vehicles_count, "max_steps": max_steps}
+    pool = _WorkerEnvs(B, workers, env_kwargs) if workers else _LocalEnvs(B, env_kwargs)
+    slot_ep, state, obs = [None] * B, [None] * B, [None] * B
+    records: dict[int, dict] = {}
+    upcoming = iter(range(episodes))
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=episodes, desc=f"highway eval x{B}", unit="ep")
+
+    def start(slots):
+        jobs = []
+        for b in slots:
+            i = next(upcoming, None)
+            if i is None:
+                break
+            s = episode_seed(seed, "eval", i)
+            slot_ep[b], state[b] = i, {"seed": s, "steps": 0, "reward": 0.0, "iterations": [],
+                                       "t0": time.perf_counter()}
+            policy.reset(b)
+            jobs.append((b, s))
+        for (b, _), o in zip(jobs, pool.reset(jobs)):
+            obs[b] = o
+
+    try:
+        start(range(B))
+        img0 = next(o for o in obs if o is not None)
+        blank = {"img": np.zeros_like(img0["img"]), "vec": np.zeros_like(img0["vec"])}
+        while any(ep is not None for ep in slot_ep):
+            active = [b for b in range(B) if slot_ep[b] is not None]
+            view = [obs[b] if slot_ep[b] is not None else blank for b in range(B)]
+            c = np.zeros(B, np.int32)
+            for b in active:
+                c[b] = int(counts(slot_ep[b], state[b]["steps"]))
+            actions, _ = policy.act(np.stack([v["img"] for v in view]), np.stack([v["vec"] for v in view]), c)
+            ended = []
+            for b, (o, reward, terminated, truncated, info) in zip(active, pool.step([(b, actions[b]) for b in active])):
+                st = state[b]
+                st["iterations"].append(int(c[b]))
+                st["steps"] += 1
+                st["reward"] += reward
+                obs[b] = o
+                if terminated or truncated or st["steps"] >= max_steps:
+                    crashed, offroad = (info["crashed"], info["offroad"]) if terminated else (False, False)
+                    i = slot_ep[b]
+                    records[i] = {"seed": st["seed"], "steps": st["steps"], "reward": float(st["reward"]),
+                                  "crashed": bool(crashed), "offroad": bool(offroad and not crashed),
+                                  "survived": st["steps"] >= max_steps, "iterations": st["iterations"],
+                                  "plan_elapsed_s": [], "wall_s": time.perf_counter() - st["t0"], "episode": i,
+                                  "parallel_episodes": B}
+                    slot_ep[b] = state[b] = None
+                    ended.append(b)
+                    if bar is not None:
+                        bar.update(1)
+            if ended:
+                start(ended)
+    finally:
+        if bar is not None:
+            bar.close()
+        pool.close()
+    return [records[i] for i in range(episodes)]
+
+
 def summarize(records: list[dict]) -> dict:
     """Mean / median / std of steps survived and reward, crash and off-road rates."""
     steps = np.array([r["steps"] for r in records], float)

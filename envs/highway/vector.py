@@ -7,6 +7,9 @@
   reward and flags, and the flat true state (:func:`envs.highway.truestate.state_vector_from_env`,
   numpy). The planning happens in the parent, batched over all workers
   (:class:`envs.highway.expert.BatchedExpert`): one jitted call plans every env's step.
+* ``envs_reset`` / ``envs_step``: the same for a worker owning several envs (``envs_per_worker``),
+  a list of ``(env index, seed | action)`` jobs in one message, with the step's flags (crash,
+  off-road) in the reply: the batched closed-loop evaluation (:func:`envs.highway.evaluate.evaluate_parallel`).
 * ``episode``: the worker runs a whole expert episode itself with its own
   :class:`~envs.highway.expert.ExpertPolicy` (the serial collector's code,
   :func:`envs.highway.runners.collect_episode`) on its CPU and returns its tuples. On a CPU-only
@@ -66,12 +69,13 @@ def _environ(values: dict):
                 os.environ[k] = v
 
 
-def _worker(conn, env_kwargs: dict, expert_kwargs: dict | None, num_vehicles: int) -> None:
+def _worker(conn, env_kwargs: dict, expert_kwargs: dict | None, num_vehicles: int, num_envs: int = 1) -> None:
     from envs.highway.adapter import make_env
     from envs.highway.truestate import state_vector_from_env
 
     try:
-        env = make_env(**env_kwargs)
+        envs = [make_env(**env_kwargs) for _ in range(num_envs)]
+        env = envs[0]
         expert = None
         if expert_kwargs is not None:
             from envs.highway.expert import ExpertPolicy
@@ -95,6 +99,10 @@ def _worker(conn, env_kwargs: dict, expert_kwargs: dict | None, num_vehicles: in
             elif cmd == "step":
                 obs, reward, terminated, truncated, _ = env.step(arg)
                 out = (obs, reward, terminated, truncated, state_vector_from_env(env.env, num_vehicles))
+            elif cmd == "envs_reset":
+                out = [envs[j].reset(seed) for j, seed in arg]
+            elif cmd == "envs_step":
+                out = [envs[j].step(a) for j, a in arg]
             elif cmd == "episode":
                 from envs.highway.runners import collect_episode
 
@@ -111,7 +119,8 @@ def _worker(conn, env_kwargs: dict, expert_kwargs: dict | None, num_vehicles: in
             conn.send(reply + (time.process_time() - cpu,))
         except (BrokenPipeError, OSError):  # the parent is gone (killed): stop
             break
-    env.close()
+    for e in envs:
+        e.close()
     conn.close()
 
 
@@ -126,19 +135,25 @@ class EnvWorkers:
     :class:`~envs.highway.expert.ExpertPolicy` arguments for ``episode`` jobs (``None``: the
     workers only step). ``send(i, cmd, arg)`` starts a job on worker ``i``;
     ``recv(i)`` returns its result; ``ready(timeout)`` lists workers whose result is waiting;
-    ``cpu_s`` sums the CPU time of the jobs received so far.
+    ``cpu_s`` sums the CPU time of the jobs received so far. ``envs_per_worker``: envs each
+    worker owns (``envs_reset`` / ``envs_step`` address them by index; the other commands use
+    the first).
     """
 
-    def __init__(self, n: int, env_kwargs: dict, expert_kwargs: dict | None, num_vehicles: int):
+    def __init__(self, n: int, env_kwargs: dict, expert_kwargs: dict | None, num_vehicles: int,
+                 envs_per_worker: int = 1):
         if n < 1:
             raise ValueError(f"workers: must be >= 1, got {n}")
+        if envs_per_worker < 1:
+            raise ValueError(f"envs_per_worker: must be >= 1, got {envs_per_worker}")
         ctx = mp.get_context("spawn")
         self.conns, self.procs = [], []
         self.cpu_s = 0.0  # CPU time the workers spent on jobs (start-up excluded)
         with _environ(_worker_env()):
             for _ in range(n):
                 parent, child = ctx.Pipe()
-                p = ctx.Process(target=_worker, args=(child, env_kwargs, expert_kwargs, num_vehicles), daemon=True)
+                p = ctx.Process(target=_worker, args=(child, env_kwargs, expert_kwargs, num_vehicles, envs_per_worker),
+                               daemon=True)
                 p.start()
                 child.close()
                 self.conns.append(parent)

@@ -397,6 +397,16 @@ def _validate_evaluate(cfg: RunConfig) -> None:
         _require(e.disagreement_penalty == 0, "evaluate.disagreement_penalty",
                  f"applies to ensembles (world.ensemble_size > 1); must be 0 with one model, "
                  f"got {e.disagreement_penalty}")
+    _require(e.parallel_episodes >= 1, "evaluate.parallel_episodes", f"must be >= 1, got {e.parallel_episodes}")
+    if e.parallel_episodes > 1:
+        _require(cfg.task == "highway", "evaluate.parallel_episodes",
+                 f"applies to highway only (stretch-reach runs its trials one at a time), got {e.parallel_episodes}")
+        _require(e.iterations_mode in ("fixed", "replay"), "evaluate.parallel_episodes",
+                 f"> 1 needs iterations_mode fixed or replay (a batch of episodes has no per-episode real-time "
+                 f"clock), got iterations_mode={e.iterations_mode!r}")
+    _require(e.env_workers >= 0, "evaluate.env_workers", f"must be >= 0 (0: in this process), got {e.env_workers}")
+    _require(e.env_workers == 0 or e.parallel_episodes > 1, "evaluate.env_workers",
+             f"applies to evaluate.parallel_episodes > 1 only; must be 0 with one episode at a time, got {e.env_workers}")
     if cfg.task == "stretch-reach":
         _require(len(e.target_heights) > 0, "evaluate.target_heights", "needs at least one height")
         for h in e.target_heights:
@@ -417,12 +427,13 @@ _LATER_FIELDS = {
     "collect": {"camera_exposure": 1.0, "camera_light_jitter": 0.0, "camera_sensor_noise": 0.0,
                 "random_goal_prob": 0.0},
     "evaluate": {"budget_scale": 1.0, "iterations_mode": "budget", "fixed_iterations": 0, "replay_from": "",
-                 "propagation": "expectation", "disagreement_penalty": 0.0},
+                 "propagation": "expectation", "disagreement_penalty": 0.0, "parallel_episodes": 1, "env_workers": 0},
     "world": {"ensemble_size": 1, "standardize_input": False},
 }
 #: Of those, the ones added after the report's hash came to cover the whole config (``all``):
 #: at their default they stay out of ``all`` too (the earlier ones are in it, as they were).
-_LATER_REPORT_FIELDS = {"world": ("ensemble_size", "standardize_input"), "evaluate": ("propagation", "disagreement_penalty"),
+_LATER_REPORT_FIELDS = {"world": ("ensemble_size", "standardize_input"),
+                        "evaluate": ("propagation", "disagreement_penalty", "parallel_episodes", "env_workers"),
                         "collect": ("random_goal_prob",)}
 
 
@@ -447,6 +458,9 @@ def stage_config(cfg: RunConfig, stage: str) -> dict:
         # how many processes collect does not change the data (tested), so a collection
         # resumes across calls with any value
         out["collect"] = {k: v for k, v in out["collect"].items() if k != "workers"}
+    if isinstance(out.get("evaluate"), dict):
+        # nor how many processes step the evaluation's simulators
+        out["evaluate"] = {k: v for k, v in out["evaluate"].items() if k != "env_workers"}
     if stage == "train-vae":
         # Only the trained methods' hyperparameters matter.
         out["methods"] = {m: d["methods"][m] for m in cfg.train.methods}

@@ -55,6 +55,23 @@ def make_policy(cfg: RunConfig, root, method: str, masking: str, world_seed: int
                            disagreement_penalty=cfg.evaluate.disagreement_penalty)
 
 
+def make_batched_policy(cfg: RunConfig, root, method: str, masking: str, world_seed: int = 0):
+    """:func:`make_policy` for ``evaluate.parallel_episodes`` episodes at once
+    (:class:`~mqvae_jax.plan.batched.BatchedLatentPolicy`: same encoder, mask, rollout and CEM
+    per episode; the iteration counts are given, see ``evaluate.iterations_mode``)."""
+    from mqvae_jax import vae as train_mod
+    from mqvae_jax.plan.batched import BatchedLatentPolicy
+    from mqvae_jax.world import load_world_model
+
+    root = Path(root)
+    model, params = train_mod.load_vae(root / "train-vae" / method)
+    folder = world_seed_dir(root / "train-world" / world_name(method, masking), world_seed)
+    wm = load_world_model(folder / "world_model.npz")
+    return BatchedLatentPolicy(model, params, wm, cem_config_for(cfg), batch=cfg.evaluate.parallel_episodes,
+                               cpu_constrained=cfg.evaluate.cpu_constrained, propagation=cfg.evaluate.propagation,
+                               disagreement_penalty=cfg.evaluate.disagreement_penalty)
+
+
 class StepIterations:
     """A policy whose CEM runs a given number of iterations at each step, not the budget's:
     ``counts[episode][step]`` for the ``episode``-th :meth:`reset` since construction (the
@@ -96,12 +113,12 @@ def replay_counts(replay_from, name: str, world_seed: int) -> list[list[int]]:
     return [[int(n) for n in r["iterations"]] for r in recs]
 
 
-def _iteration_policy(cfg: RunConfig, policy, name: str, world_seed: int):
-    """``policy`` as ``evaluate.iterations_mode`` asks: budgeted, fixed or replayed counts;
-    the replayed episodes (or None) come back too, for checking what was replayed."""
+def iteration_counts(cfg: RunConfig, name: str, world_seed: int):
+    """``(counts(episode, step) -> int, replayed)`` of ``evaluate.iterations_mode`` fixed or
+    replay (``replayed``: the recorded counts, or None); ``(None, None)`` for the budget."""
     e = cfg.evaluate
     if e.iterations_mode == "fixed":
-        return StepIterations(policy, lambda ep, t: e.fixed_iterations), None
+        return (lambda ep, t: e.fixed_iterations), None
     if e.iterations_mode == "replay":
         counts = replay_counts(e.replay_from, name, world_seed)
 
@@ -112,8 +129,15 @@ def _iteration_policy(cfg: RunConfig, policy, name: str, world_seed: int):
                                  f"seed, targets or platform)")
             return counts[ep][t]
 
-        return StepIterations(policy, at), counts
-    return policy, None
+        return at, counts
+    return None, None
+
+
+def _iteration_policy(cfg: RunConfig, policy, name: str, world_seed: int):
+    """``policy`` as ``evaluate.iterations_mode`` asks: budgeted, fixed or replayed counts;
+    the replayed episodes (or None) come back too, for checking what was replayed."""
+    at, replayed = iteration_counts(cfg, name, world_seed)
+    return (policy, None) if at is None else (StepIterations(policy, at), replayed)
 
 
 def iteration_stats(records: Sequence[Mapping]) -> dict | None:
@@ -190,7 +214,7 @@ def stage_evaluate(ctx: StageContext) -> dict:
            "backend": jax.default_backend(), "iterations_mode": e.iterations_mode,
            "fixed_iterations": e.fixed_iterations if e.iterations_mode == "fixed" else None,
            "replay_from": str(Path(e.replay_from).resolve()) if e.iterations_mode == "replay" else None,
-           "combos": {}}
+           "parallel_episodes": e.parallel_episodes, "combos": {}}
     if cfg.world.ensemble_size > 1:
         out["ensemble"] = {"ensemble_size": cfg.world.ensemble_size, "propagation": e.propagation,
                            "disagreement_penalty": e.disagreement_penalty}
@@ -212,12 +236,18 @@ def stage_evaluate(ctx: StageContext) -> dict:
         seed = run_seed(cfg, "evaluate")
         records, per_seed = [], []
         for ws in world_seeds(ctx.root, m, k):
-            policy, replayed = _iteration_policy(cfg, make_policy(cfg, ctx.root, m, k, world_seed=int(ws["seed_index"])),
-                                                 name, int(ws["seed_index"]))
-            if cfg.task == "stretch-reach":
+            w_i = int(ws["seed_index"])
+            if e.parallel_episodes > 1:  # highway only (config validation)
+                counts, replayed = iteration_counts(cfg, name, w_i)
+                recs = env.evaluate_parallel(make_batched_policy(cfg, ctx.root, m, k, world_seed=w_i), e.episodes,
+                                             counts, seed=seed, max_steps=e.max_steps, workers=e.env_workers,
+                                             progress=ctx.progress)
+            elif cfg.task == "stretch-reach":
+                policy, replayed = _iteration_policy(cfg, make_policy(cfg, ctx.root, m, k, world_seed=w_i), name, w_i)
                 recs = env.evaluate(policy, target_heights=tuple(e.target_heights), trials=e.trials, seed=seed,
                                     progress=ctx.progress, env=sim)
             else:
+                policy, replayed = _iteration_policy(cfg, make_policy(cfg, ctx.root, m, k, world_seed=w_i), name, w_i)
                 recs = env.evaluate(policy, episodes=e.episodes, seed=seed, max_steps=e.max_steps,
                                     progress=ctx.progress)
             recs = [{**normalize_record(r), "world_seed": int(ws["seed_index"])} for r in recs]

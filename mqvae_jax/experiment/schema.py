@@ -188,6 +188,14 @@ class EvalConfig:
     ``disagreement_penalty`` ``kappa`` scores a candidate ``return - kappa * std`` of the members'
     returns along its trajectory (definitions: :mod:`mqvae_jax.world.ensemble`). With one model
     they must keep their defaults.
+
+    ``parallel_episodes`` (highway, ours; default 1, the paper's one episode at a time): that many
+    episodes in flight, every step of all of them planned by one batched CEM call
+    (:mod:`mqvae_jax.plan.batched`); each episode's plan is the serial one's for the same
+    iteration counts, so it needs ``iterations_mode`` fixed or replay (a batch has no
+    per-episode clock). What makes the paper's 300 episodes per policy affordable.
+    ``env_workers``: simulator processes for those episodes (0: they step in this process);
+    it does not change the results.
     """
 
     combos: tuple[str, ...] = ("beta_vae:unmasked", "qvae:masked")
@@ -209,6 +217,8 @@ class EvalConfig:
     replay_from: str = ""
     propagation: str = "expectation"
     disagreement_penalty: float = 0.0
+    parallel_episodes: int = 1
+    env_workers: int = 0
 
 
 #: ``evaluate.iterations_mode`` values (EvalConfig).

@@ -1,0 +1,142 @@
+"""Many episodes at once: the batched CEM / latent policy against the serial ones, and the
+parallel highway evaluation against the serial evaluation."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mqvae_jax.experiment.presets import cem_config, world_config
+from mqvae_jax.plan import cem as P
+from mqvae_jax.plan.batched import BatchedCEM, BatchedLatentPolicy
+from mqvae_jax.plan.realtime import RealtimeCEM
+
+
+def toy_step(s, a):
+    s2 = 0.9 * s + 0.1 * jnp.concatenate([a, a[:1]])
+    return s2, -jnp.sum(jnp.square(s2 - 0.5))
+
+
+def _raw(states):
+    """The state's leaves as numpy arrays (keys as their raw data)."""
+    return [np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
+            for x in jax.tree.leaves(states)]
+
+
+def test_each_slot_follows_the_serial_driver_with_its_own_counts_resets_and_idle_steps():
+    cfg = P.CEMConfig(horizon=4, max_iterations=5, action_dim=2, num_candidates=256, elite_ratio=0.05)
+    B = 3
+    serial = [RealtimeCEM(toy_step, cfg, budget_s=10.0, key=7) for _ in range(B)]
+    batched = BatchedCEM(toy_step, cfg, B, key=7)
+    rng = np.random.default_rng(0)
+    # slot 2 idle at first (its first plan is then a fresh one), slot 1 restarted after step 1
+    schedule = [[2, 3, 0], [5, 1, 4], [1, 4, 2], [3, 3, 3]]
+    for t, counts in enumerate(schedule):
+        s0 = rng.normal(size=(B, 3)).astype(np.float32)
+        before = _raw(batched.states)
+        got, info = batched.act(s0, counts)
+        assert got.shape == (B, 2) and info["best_score"].shape == (B,)
+        for b in range(B):
+            if counts[b] == 0:  # an idle slot is left exactly as it was
+                for x, y in zip(_raw(batched.states), before):
+                    np.testing.assert_array_equal(x[b], y[b])
+                continue
+            want, _ = serial[b].act(s0[b], iterations=counts[b])
+            np.testing.assert_allclose(got[b], want, rtol=1e-5, atol=1e-6)
+        if t == 1:
+            batched.reset(1)
+            serial[1].reset()
+
+
+def test_counts_outside_0_to_max_iterations_or_of_the_wrong_length_are_refused():
+    cfg = P.CEMConfig(horizon=3, max_iterations=4, action_dim=2, num_candidates=64)
+    b = BatchedCEM(toy_step, cfg, 2)
+    s0 = np.zeros((2, 3), np.float32)
+    for bad, match in (([1, 5], "max_iterations"), ([-1, 1], "max_iterations"), ([1, 1, 1], "one per slot")):
+        with pytest.raises(ValueError, match=match):
+            b.act(s0, bad)
+
+
+def _tiny_policy_parts():
+    from mqvae_jax import world as W
+    from mqvae_jax.core.networks import VAE
+
+    vae = VAE(latent_dim=6, vec_dim=2)
+    params = jax.jit(lambda k: vae.init(k, jnp.zeros((1, 64, 64, 3)), jnp.zeros((1, 2)), method=vae.encode))(
+        jax.random.PRNGKey(0))
+    mask = np.array([True, False, True, False, False, True])
+    wm = W.init_world_model(3, 2, world_config("highway"), jax.random.PRNGKey(2), mask=mask)
+    return vae, params, wm
+
+
+def test_the_batched_latent_policy_plans_each_observation_as_the_serial_policy_does():
+    from mqvae_jax.plan.policy import LatentCEMPolicy
+
+    vae, params, wm = _tiny_policy_parts()
+    cfg = cem_config("highway", num_candidates=128, max_iterations=3)
+    rng = np.random.default_rng(1)
+    imgs = rng.integers(0, 255, (2, 64, 64, 3), dtype=np.uint8)
+    vecs = rng.normal(size=(2, 2)).astype(np.float32)
+    batched = BatchedLatentPolicy(vae, params, wm, cfg, batch=2, cpu_constrained=True)
+    np.testing.assert_allclose(batched.encode(imgs, vecs)[1],
+                               LatentCEMPolicy(vae, params, wm, cfg, 1.0, cpu_constrained=True).encode(imgs[1], vecs[1]),
+                               rtol=1e-5, atol=1e-6)
+    for step in range(2):
+        got, _ = batched.act(imgs, vecs, [2, 3])
+        for b, n in enumerate((2, 3)):
+            if step == 0:
+                serial = LatentCEMPolicy(vae, params, wm, cfg, 1.0, cpu_constrained=True)
+                setattr(batched, f"_serial{b}", serial)
+            want, info = getattr(batched, f"_serial{b}")(imgs[b], vecs[b], iterations=n)
+            assert info["iterations"] == n
+            np.testing.assert_allclose(got[b], want, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="imgs_uint8"):
+        batched.encode(imgs[:1], vecs[:1])
+
+
+class _VecPolicy:
+    """A deterministic stand-in planner: the action is a function of the observation and the count."""
+
+    @staticmethod
+    def action(img, vec, n):
+        return np.array([np.tanh(0.3 * n - float(img.mean()) / 128.0), np.tanh(0.05 * float(vec[1]))], np.float32)
+
+
+class _Serial(_VecPolicy):
+    def __init__(self, counts):
+        self.counts, self.ep, self.t = counts, -1, 0
+
+    def reset(self):
+        self.ep, self.t = self.ep + 1, 0
+
+    def __call__(self, img, vec):
+        n = self.counts(self.ep, self.t)
+        self.t += 1
+        return self.action(img, vec, n), {"iterations": n}
+
+
+class _Batched(_VecPolicy):
+    def __init__(self, batch):
+        self.batch, self.resets = batch, []
+
+    def reset(self, slot):
+        self.resets.append(slot)
+
+    def act(self, imgs, vecs, counts):
+        assert imgs.shape == (self.batch, 64, 64, 3) and imgs.dtype == np.uint8
+        return np.stack([self.action(i, v, n) for i, v, n in zip(imgs, vecs, counts)]), {}
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_parallel_evaluation_runs_the_serial_episodes_record_for_record(workers):
+    pytest.importorskip("highway_env")
+    from envs.highway import evaluate, evaluate_parallel
+
+    counts = lambda ep, t: 1 + (3 * ep + t) % 4  # noqa: E731
+    serial = evaluate(_Serial(counts), 5, seed=3, max_steps=8, progress=False)
+    pol = _Batched(2)
+    par = evaluate_parallel(pol, 5, counts, seed=3, max_steps=8, workers=workers, progress=False)
+    assert len(pol.resets) == 5  # one reset per episode, in the slot it ran in
+    keys = ("seed", "steps", "reward", "crashed", "offroad", "survived", "iterations")
+    assert [{k: r[k] for k in keys} for r in par] == [{k: r[k] for k in keys} for r in serial]
+    assert [r["episode"] for r in par] == list(range(5)) and all(r["parallel_episodes"] == 2 for r in par)
