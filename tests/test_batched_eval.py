@@ -59,35 +59,34 @@ def test_counts_outside_0_to_max_iterations_or_of_the_wrong_length_are_refused()
 
 def _tiny_policy_parts():
     from mqvae_jax import world as W
-    from mqvae_jax.core.networks import VAE
 
-    vae = VAE(latent_dim=6, vec_dim=2)
-    params = jax.jit(lambda k: vae.init(k, jnp.zeros((1, 64, 64, 3)), jnp.zeros((1, 2)), method=vae.encode))(
-        jax.random.PRNGKey(0))
+    from test_planning import tiny_encoder  # tests/ is on sys.path (pytest prepend import mode)
+
+    vae, params = tiny_encoder()
     mask = np.array([True, False, True, False, False, True])
-    wm = W.init_world_model(3, 2, world_config("highway"), jax.random.PRNGKey(2), mask=mask)
+    wm = W.init_world_model(3, 2, world_config("stretch-reach"), jax.random.PRNGKey(2), mask=mask)
     return vae, params, wm
 
 
-def test_the_batched_latent_policy_plans_each_observation_as_the_serial_policy_does():
+def test_the_batched_latent_policy_encodes_and_plans_each_observation_as_the_serial_policy_does():
     from mqvae_jax.plan.policy import LatentCEMPolicy
 
     vae, params, wm = _tiny_policy_parts()
-    cfg = cem_config("highway", num_candidates=128, max_iterations=3)
+    cfg = cem_config("stretch-reach", num_candidates=128, max_iterations=3)
     rng = np.random.default_rng(1)
     imgs = rng.integers(0, 255, (2, 64, 64, 3), dtype=np.uint8)
     vecs = rng.normal(size=(2, 2)).astype(np.float32)
     batched = BatchedLatentPolicy(vae, params, wm, cfg, batch=2, cpu_constrained=True)
-    np.testing.assert_allclose(batched.encode(imgs, vecs)[1],
-                               LatentCEMPolicy(vae, params, wm, cfg, 1.0, cpu_constrained=True).encode(imgs[1], vecs[1]),
-                               rtol=1e-5, atol=1e-6)
+    serial = LatentCEMPolicy(vae, params, wm, cfg, 1.0, cpu_constrained=True)
+    s = np.asarray(batched.encode(imgs, vecs))
+    for b in range(2):  # the masked encoder mean of each observation
+        np.testing.assert_allclose(s[b], serial.encode(imgs[b], vecs[b]), rtol=1e-5, atol=1e-6)
+    # each slot's plan: the serial real-time driver's, on the same rollout, for the same counts
+    planners = [RealtimeCEM(serial.planner.model_fn, cfg, budget_s=1.0) for _ in range(2)]
     for step in range(2):
         got, _ = batched.act(imgs, vecs, [2, 3])
         for b, n in enumerate((2, 3)):
-            if step == 0:
-                serial = LatentCEMPolicy(vae, params, wm, cfg, 1.0, cpu_constrained=True)
-                setattr(batched, f"_serial{b}", serial)
-            want, info = getattr(batched, f"_serial{b}")(imgs[b], vecs[b], iterations=n)
+            want, info = planners[b].act(s[b], iterations=n)
             assert info["iterations"] == n
             np.testing.assert_allclose(got[b], want, rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="imgs_uint8"):
@@ -140,3 +139,71 @@ def test_parallel_evaluation_runs_the_serial_episodes_record_for_record(workers)
     keys = ("seed", "steps", "reward", "crashed", "offroad", "survived", "iterations")
     assert [{k: r[k] for k in keys} for r in par] == [{k: r[k] for k in keys} for r in serial]
     assert [r["episode"] for r in par] == list(range(5)) and all(r["parallel_episodes"] == 2 for r in par)
+
+
+@pytest.mark.parametrize("task, sets, key", [
+    ("highway", ["evaluate.parallel_episodes=4"], "evaluate.parallel_episodes"),  # budget mode
+    ("stretch-reach", ["evaluate.parallel_episodes=4", "evaluate.iterations_mode=fixed",
+                       "evaluate.fixed_iterations=2"], "evaluate.parallel_episodes"),
+    ("highway", ["evaluate.parallel_episodes=0"], "evaluate.parallel_episodes"),
+    ("highway", ["evaluate.env_workers=2"], "evaluate.env_workers"),  # one episode at a time
+    ("highway", ["evaluate.parallel_episodes=4", "evaluate.iterations_mode=fixed", "evaluate.fixed_iterations=2",
+                 "evaluate.env_workers=-1"], "evaluate.env_workers"),
+])
+def test_parallel_episode_settings_are_checked_naming_the_key(task, sets, key):
+    from mqvae_jax.experiment import config as C
+    from mqvae_jax.experiment import presets as PR
+
+    with pytest.raises(C.ConfigError) as e:
+        C.validate(C.apply_overrides(PR.make_config(task, "quick"), sets))
+    assert e.value.key == key
+
+
+def test_parallel_episodes_enter_the_evaluate_hash_and_the_simulator_processes_do_not():
+    from mqvae_jax.experiment import config as C
+    from mqvae_jax.experiment import presets as PR
+
+    base = PR.make_config("highway", "quick")
+    fixed = C.apply_overrides(base, ["evaluate.iterations_mode=fixed", "evaluate.fixed_iterations=3"])
+    par = C.apply_overrides(fixed, ["evaluate.parallel_episodes=8"])
+    par_w = C.validate(C.apply_overrides(par, ["evaluate.env_workers=4"]))
+    assert "parallel_episodes" not in C.stage_config(base, "evaluate")["evaluate"]
+    assert C.stage_hash(par, "evaluate") != C.stage_hash(fixed, "evaluate")
+    assert C.stage_hash(par_w, "evaluate") == C.stage_hash(par, "evaluate")
+
+
+def test_the_evaluate_stage_runs_highway_in_parallel_with_the_fixed_counts(tmp_path, monkeypatch):
+    from mqvae_jax.experiment import config as C
+    from mqvae_jax.experiment import evaluation as EV
+    from mqvae_jax.experiment import presets as PR
+    from mqvae_jax.experiment.context import StageContext
+    from mqvae_jax.experiment.layout import world_name
+
+    cfg = C.validate(C.apply_overrides(PR.make_config("highway", "tiny"), [
+        "evaluate.parallel_episodes=3", "evaluate.iterations_mode=fixed", "evaluate.fixed_iterations=2",
+        "evaluate.episodes=4", "evaluate.env_workers=2"]))
+    for m, k in cfg.combos():
+        (tmp_path / "train-world" / world_name(m, k)).mkdir(parents=True)
+        (tmp_path / "train-world" / world_name(m, k) / "world_model.npz").write_bytes(b"")
+    calls = []
+
+    class FakeTask:
+        @staticmethod
+        def evaluate(*a, **k):
+            raise AssertionError("the serial evaluation ran")
+
+        @staticmethod
+        def evaluate_parallel(policy, episodes, counts, seed, max_steps, workers, progress):
+            calls.append((policy, episodes, workers))
+            return [{"steps": 2, "reward": 1.0, "survived": False, "seed": i,
+                     "iterations": [counts(i, t) for t in range(2)]} for i in range(episodes)]
+
+    monkeypatch.setattr(EV, "task_module", lambda task: FakeTask)
+    monkeypatch.setattr(EV, "world_seeds", lambda root, m, k: [{"seed_index": 0, "dir": "."}])
+    monkeypatch.setattr(EV, "make_batched_policy", lambda cfg, root, m, k, world_seed=0: (world_name(m, k), 3))
+    out = EV.stage_evaluate(StageContext(cfg=cfg, root=tmp_path, stage="evaluate", progress=False,
+                                         workdir=tmp_path / "ev"))
+    assert out["parallel_episodes"] == 3
+    assert [c[1:] for c in calls] == [(4, 2)] * len(cfg.combos())
+    for summ in out["combos"].values():
+        assert summ["episodes"] == 4 and summ["iterations_per_step"]["histogram"] == {"2": 8}

@@ -1,5 +1,6 @@
 """CEM planner: optimum of a linear-quadratic problem, real-time budget, warm start, policy."""
 
+import functools
 import math
 
 import jax
@@ -151,18 +152,26 @@ def test_pipelined_driver_and_plan_and_act_give_the_plain_iterations_numbers():
         P.plan_and_act(cfg, lq_step, S0, iterations=-1)
 
 
-def test_latent_policy_plans_on_masked_encoder_mean():
-    from mqvae_jax import world as W
+@functools.lru_cache(maxsize=None)
+def tiny_encoder():
+    """A VAE of 6 latent dims and its encoder's parameters (initialised once per test process:
+    compiling the init takes ~12 s on the 2-core CPU)."""
     from mqvae_jax.core.networks import VAE
-    from mqvae_jax.plan.policy import LatentCEMPolicy
 
     vae = VAE(latent_dim=6, vec_dim=2)
+    # Only the encoder's parameters are needed (init of the full VAE compiles the decoder too).
+    params = jax.jit(lambda k: vae.init(k, jnp.zeros((1, 64, 64, 3)), jnp.zeros((1, 2)), method=vae.encode))(
+        jax.random.PRNGKey(0))
+    return vae, params
+
+
+def test_latent_policy_plans_on_masked_encoder_mean():
+    from mqvae_jax import world as W
+    from mqvae_jax.plan.policy import LatentCEMPolicy
+
+    vae, params = tiny_encoder()
     img = np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)
     vec = np.array([0.3, -0.1], np.float32)
-    # Only the encoder's parameters are needed (init of the full VAE compiles the decoder too).
-    enc_params = jax.jit(lambda k: vae.init(k, jnp.zeros((1, 64, 64, 3)), jnp.zeros((1, 2)), method=vae.encode))(
-        jax.random.PRNGKey(0))
-    params = enc_params
     mask = np.array([True, False, True, False, False, True])
     wm = W.init_world_model(3, 2, world_config("stretch-reach"), jax.random.PRNGKey(2), mask=mask)
     cfg = cem_config("stretch-reach", num_candidates=64, max_iterations=2)
