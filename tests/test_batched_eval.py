@@ -23,11 +23,12 @@ def _raw(states):
             for x in jax.tree.leaves(states)]
 
 
-def test_each_slot_follows_the_serial_driver_with_its_own_counts_resets_and_idle_steps():
+@pytest.mark.parametrize("vectorize", ["vmap", "map"])
+def test_each_slot_follows_the_serial_driver_with_its_own_counts_resets_and_idle_steps(vectorize):
     cfg = P.CEMConfig(horizon=4, max_iterations=5, action_dim=2, num_candidates=256, elite_ratio=0.05)
     B = 3
     serial = [RealtimeCEM(toy_step, cfg, budget_s=10.0, key=7) for _ in range(B)]
-    batched = BatchedCEM(toy_step, cfg, B, key=7)
+    batched = BatchedCEM(toy_step, cfg, B, key=7, vectorize=vectorize)
     rng = np.random.default_rng(0)
     # slot 2 idle at first (its first plan is then a fresh one), slot 1 restarted after step 1
     schedule = [[2, 3, 0], [5, 1, 4], [1, 4, 2], [3, 3, 3]]
@@ -55,6 +56,8 @@ def test_counts_outside_0_to_max_iterations_or_of_the_wrong_length_are_refused()
     for bad, match in (([1, 5], "max_iterations"), ([-1, 1], "max_iterations"), ([1, 1, 1], "one per slot")):
         with pytest.raises(ValueError, match=match):
             b.act(s0, bad)
+    with pytest.raises(ValueError, match="vectorize"):
+        BatchedCEM(toy_step, cfg, 2, vectorize="pmap")
 
 
 def _tiny_policy_parts():

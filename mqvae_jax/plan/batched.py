@@ -4,8 +4,7 @@ The paper evaluates highway-env over 300 episodes per method, 200 steps each; pl
 at a time that is 60,000 real-time plans per policy. :class:`BatchedCEM` keeps one
 :class:`~mqvae_jax.plan.cem.CEMState` per *slot* (an episode in flight) and runs, in one jitted
 program, ``counts[b]`` iterations of :func:`~mqvae_jax.plan.cem.iteration` for every slot ``b``
-(a ``vmap`` over slots inside a loop to ``max(counts)``; a slot whose count is reached keeps its
-state). So each slot follows exactly the serial driver's recipe
+(a ``vmap`` over slots, or a ``lax.map`` on the CPU). So each slot follows exactly the serial driver's recipe
 (:class:`~mqvae_jax.plan.realtime.RealtimeCEM` with a given count): a fresh slot starts from
 ``init_state(key)``, a running one is warm-started, then its count of iterations runs. Only the
 counts come from outside: a batch has no per-episode wall clock, so the real-time budget's
@@ -26,36 +25,31 @@ import numpy as np
 from mqvae_jax.plan.cem import CEMConfig, CEMState, as_pytree, init_state, iteration, solution, warm_start
 
 
-def _select(flags, new: CEMState, old: CEMState) -> CEMState:
-    """Per slot, ``new`` where ``flags [B]`` else ``old`` (keys through their raw data)."""
-    def pick(a, b):
-        is_key = jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key)
-        if is_key:
-            impl = jax.random.key_impl(a)
-            a, b = jax.random.key_data(a), jax.random.key_data(b)
-        f = flags.reshape(flags.shape + (1,) * (a.ndim - 1))
-        out = jnp.where(f, a, b)
-        return jax.random.wrap_key_data(out, impl=impl) if is_key else out
-
-    return jax.tree.map(pick, new, old)
+def _slot_step(config: CEMConfig, model_fn, state: CEMState, s0, count, fresh):
+    """One slot: warm start unless ``fresh`` or idle (``count`` 0), then ``count`` iterations."""
+    state = jax.lax.cond((count > 0) & ~fresh, lambda st: warm_start(config, st), lambda st: st, state)
+    state = jax.lax.fori_loop(0, count, lambda i, st: iteration(config, model_fn, st, s0), state)
+    return state, solution(config, state)[0], state.best_score
 
 
-def _batched_step(config: CEMConfig, model_fn, states: CEMState, s0, counts, fresh):
+def _batched_step(config: CEMConfig, model_fn, states: CEMState, s0, counts, fresh, vectorize: str):
     """``counts [B]`` iterations per slot from ``s0 [B, S]``; ``fresh [B]``: the slot's first
-    step of an episode (no warm start). Slots with count 0 are left exactly as they were."""
-    run = counts > 0
-    states = _select(run & ~fresh, jax.vmap(lambda st: warm_start(config, st))(states), states)
-    step = jax.vmap(lambda st, s: iteration(config, model_fn, st, s))
+    step of an episode (no warm start). Slots with count 0 are left exactly as they were.
+    ``vectorize="vmap"`` rolls every slot's candidates out together (the accelerator's choice:
+    one wide program), ``"map"`` one slot after another inside the program (the CPU's: each
+    slot's rollout keeps the cache blocking of the serial one, and runs only its own count)."""
+    def one(args):
+        return _slot_step(config, model_fn, *args)
 
-    def body(i, st):
-        return _select(i < counts, step(st, s0), st)
-
-    states = jax.lax.fori_loop(0, jnp.max(counts), body, states)
-    first = jax.vmap(lambda st: solution(config, st)[0])(states)
-    return states, first, states.best_score
+    if vectorize == "map":
+        return jax.lax.map(one, (states, s0, counts, fresh))
+    return jax.vmap(one)((states, s0, counts, fresh))
 
 
-_batched_step_jit = jax.jit(_batched_step, static_argnums=0)
+_batched_step_jit = jax.jit(_batched_step, static_argnums=(0, 6))
+
+#: How :class:`BatchedCEM` spreads the slots over the program (``_batched_step``).
+VECTORIZE = ("auto", "vmap", "map")
 
 
 class BatchedCEM:
@@ -66,11 +60,19 @@ class BatchedCEM:
     slot ``b`` (0: the slot is idle this call, its state untouched) and returns the first
     actions ``[B, A]`` and ``info`` with ``elapsed_s`` (the whole batch's call) and
     ``best_score [B]``. ``device``: where the weights, states and computation live.
+    ``vectorize``: ``"vmap"`` / ``"map"`` (see ``_batched_step``); ``"auto"`` is ``"map"`` on a
+    CPU, ``"vmap"`` elsewhere.
     """
 
-    def __init__(self, model_fn, config: CEMConfig, batch: int, key=0, device=None):
+    def __init__(self, model_fn, config: CEMConfig, batch: int, key=0, device=None, vectorize: str = "auto"):
         if batch < 1:
             raise ValueError(f"batch: must be >= 1, got {batch}")
+        if vectorize not in VECTORIZE:
+            raise ValueError(f"vectorize: must be one of {VECTORIZE}, got {vectorize!r}")
+        if vectorize == "auto":
+            platform = device.platform if device is not None else jax.default_backend()
+            vectorize = "map" if platform == "cpu" else "vmap"
+        self.vectorize = vectorize
         self.config = config.validate()
         self.batch = int(batch)
         self.device = device
@@ -97,7 +99,8 @@ class BatchedCEM:
         t0 = time.perf_counter()
         s0 = self._put(jnp.asarray(s0, jnp.float32))
         self.states, first, best = _batched_step_jit(self.config, self.model_fn, self.states, s0,
-                                                     self._put(jnp.asarray(counts)), self._put(jnp.asarray(self.fresh)))
+                                                     self._put(jnp.asarray(counts)), self._put(jnp.asarray(self.fresh)),
+                                                     self.vectorize)
         first, best = jax.device_get((first, best))
         self.fresh &= counts == 0
         return np.asarray(first), {"elapsed_s": time.perf_counter() - t0, "best_score": np.asarray(best)}
@@ -110,7 +113,8 @@ class BatchedLatentPolicy:
     :class:`BatchedCEM`). ``reset(b)``: slot ``b`` starts an episode."""
 
     def __init__(self, vae_model, vae_params, wm, cem_config: CEMConfig, batch: int, cpu_constrained: bool = False,
-                 key=0, propagation: str = "expectation", disagreement_penalty: float = 0.0):
+                 key=0, propagation: str = "expectation", disagreement_penalty: float = 0.0,
+                 vectorize: str = "auto"):
         from mqvae_jax.plan.policy import LatentCEMPolicy
 
         # The single-episode policy builds the encoder, mask and rollout; its planner is unused.
@@ -119,7 +123,8 @@ class BatchedLatentPolicy:
                                       disagreement_penalty=disagreement_penalty)
         self.device = self.single.device
         self._encode = jax.jit(jax.vmap(self.single._encode.__wrapped__, in_axes=(None, 0, 0)))
-        self.planner = BatchedCEM(self.single.planner.model_fn, cem_config, batch, key=key, device=self.device)
+        self.planner = BatchedCEM(self.single.planner.model_fn, cem_config, batch, key=key, device=self.device,
+                                  vectorize=vectorize)
         self.batch = self.planner.batch
 
     def reset(self, slot: int):
