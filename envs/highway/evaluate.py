@@ -141,6 +141,15 @@ class _WorkerEnvs:
         self.w.close()
 
 
+def _parallel_record(st: dict, episode: int, terminated: bool, info: dict, max_steps: int, batch: int) -> dict:
+    """:func:`run_episode`'s record of a finished episode of :func:`evaluate_parallel`."""
+    crashed, offroad = (info["crashed"], info["offroad"]) if terminated else (False, False)
+    return {"seed": st["seed"], "steps": st["steps"], "reward": float(st["reward"]), "crashed": bool(crashed),
+            "offroad": bool(offroad and not crashed), "survived": st["steps"] >= max_steps,
+            "iterations": st["iterations"], "plan_elapsed_s": [], "wall_s": time.perf_counter() - st["t0"],
+            "episode": episode, "parallel_episodes": batch}
+
+
 def evaluate_parallel(policy, episodes: int, counts, seed: int = 0, max_steps: int = MAX_STEPS,
                       workers: int = 0, vehicles_count: int = VEHICLES_COUNT, progress: bool = True) -> list[dict]:
     """:func:`evaluate` with ``policy.batch`` episodes in flight at once and one batched plan per step.
@@ -204,13 +213,7 @@ def evaluate_parallel(policy, episodes: int, counts, seed: int = 0, max_steps: i
                 st["reward"] += reward
                 obs[b] = o
                 if terminated or truncated or st["steps"] >= max_steps:
-                    crashed, offroad = (info["crashed"], info["offroad"]) if terminated else (False, False)
-                    i = slot_ep[b]
-                    records[i] = {"seed": st["seed"], "steps": st["steps"], "reward": float(st["reward"]),
-                                  "crashed": bool(crashed), "offroad": bool(offroad and not crashed),
-                                  "survived": st["steps"] >= max_steps, "iterations": st["iterations"],
-                                  "plan_elapsed_s": [], "wall_s": time.perf_counter() - st["t0"], "episode": i,
-                                  "parallel_episodes": B}
+                    records[slot_ep[b]] = _parallel_record(st, slot_ep[b], terminated, info, max_steps, B)
                     slot_ep[b] = state[b] = None
                     ended.append(b)
                     if bar is not None:
