@@ -150,6 +150,12 @@ def test_parallel_evaluation_runs_the_serial_episodes_record_for_record(workers)
                        "evaluate.fixed_iterations=2"], "evaluate.parallel_episodes"),
     ("highway", ["evaluate.parallel_episodes=0"], "evaluate.parallel_episodes"),
     ("highway", ["evaluate.env_workers=2"], "evaluate.env_workers"),  # one episode at a time
+    ("highway", ["evaluate.iterations_mode=calibrate"], "evaluate.calibration_episodes"),
+    ("highway", ["evaluate.iterations_mode=calibrate", "evaluate.calibration_episodes=4"],
+     "evaluate.calibration_episodes"),  # more than the quick preset's 3 episodes
+    ("highway", ["evaluate.calibration_episodes=2"], "evaluate.calibration_episodes"),  # budget mode
+    ("stretch-reach", ["evaluate.iterations_mode=calibrate", "evaluate.calibration_episodes=1"],
+     "evaluate.iterations_mode"),
     ("highway", ["evaluate.parallel_episodes=4", "evaluate.iterations_mode=fixed", "evaluate.fixed_iterations=2",
                  "evaluate.env_workers=-1"], "evaluate.env_workers"),
 ])
@@ -196,17 +202,74 @@ def test_the_evaluate_stage_runs_highway_in_parallel_with_the_fixed_counts(tmp_p
             raise AssertionError("the serial evaluation ran")
 
         @staticmethod
-        def evaluate_parallel(policy, episodes, counts, seed, max_steps, workers, progress):
+        def evaluate_parallel(policy, episodes, counts, seed, max_steps, workers, progress, first):
             calls.append((policy, episodes, workers))
             return [{"steps": 2, "reward": 1.0, "survived": False, "seed": i,
-                     "iterations": [counts(i, t) for t in range(2)]} for i in range(episodes)]
+                     "iterations": [counts(i, t) for t in range(2)]} for i in range(first, first + episodes)]
 
     monkeypatch.setattr(EV, "task_module", lambda task: FakeTask)
     monkeypatch.setattr(EV, "world_seeds", lambda root, m, k: [{"seed_index": 0, "dir": "."}])
-    monkeypatch.setattr(EV, "make_batched_policy", lambda cfg, root, m, k, world_seed=0: (world_name(m, k), 3))
+    monkeypatch.setattr(EV, "make_batched_policy", lambda cfg, root, m, k, world_seed=0, cpu_constrained=None:
+                        (world_name(m, k), 3))
     out = EV.stage_evaluate(StageContext(cfg=cfg, root=tmp_path, stage="evaluate", progress=False,
                                          workdir=tmp_path / "ev"))
     assert out["parallel_episodes"] == 3
     assert [c[1:] for c in calls] == [(4, 2)] * len(cfg.combos())
     for summ in out["combos"].values():
         assert summ["episodes"] == 4 and summ["iterations_per_step"]["histogram"] == {"2": 8}
+
+
+def test_the_calibrated_count_is_the_rounded_median_of_the_budgeted_steps_within_bounds():
+    from mqvae_jax.experiment.evaluation import calibrated_iterations
+
+    assert calibrated_iterations([{"iterations": [3, 4, 4]}, {"iterations": [9]}], 10) == 4
+    assert calibrated_iterations([{"iterations": [3, 4]}], 10) == 4  # median 3.5, half up
+    assert calibrated_iterations([{"iterations": [2, 3]}, {"iterations": [1, 1]}], 10) == 2  # 1.5 -> 2
+    assert calibrated_iterations([{"iterations": [12, 12]}], 10) == 10
+
+
+@pytest.mark.parametrize("parallel", [1, 2])
+def test_calibrate_runs_budgeted_episodes_first_then_the_rest_at_their_median_count(tmp_path, monkeypatch, parallel):
+    from mqvae_jax.experiment import config as C
+    from mqvae_jax.experiment import evaluation as EV
+    from mqvae_jax.experiment import presets as PR
+    from mqvae_jax.experiment.context import StageContext
+    from mqvae_jax.experiment.layout import world_name
+
+    cfg = C.validate(C.apply_overrides(PR.make_config("highway", "tiny"), [
+        f"evaluate.parallel_episodes={parallel}", "evaluate.iterations_mode=calibrate",
+        "evaluate.calibration_episodes=2", "evaluate.episodes=5", "evaluate.max_iterations=10"]))
+    for m, k in cfg.combos():
+        (tmp_path / "train-world" / world_name(m, k)).mkdir(parents=True)
+        (tmp_path / "train-world" / world_name(m, k) / "world_model.npz").write_bytes(b"")
+    seen = []
+
+    class FakeTask:
+        @staticmethod
+        def evaluate(policy, episodes, seed, max_steps, progress, first=0):
+            seen.append(("serial", type(policy).__name__, first, episodes))
+            out = []
+            for i in range(first, first + episodes):
+                its = [3, 4, 5] if first == 0 else [policy.counts(i, t) for t in range(3)]  # budgeted, then given
+                out.append({"steps": 3, "reward": 0.5, "survived": False, "seed": i, "iterations": its})
+            return out
+
+        @staticmethod
+        def evaluate_parallel(policy, episodes, counts, seed, max_steps, workers, progress, first):
+            seen.append(("parallel", policy[1], first, episodes))
+            return [{"steps": 3, "reward": 0.5, "survived": False, "seed": i,
+                     "iterations": [counts(i, t) for t in range(3)]} for i in range(first, first + episodes)]
+
+    monkeypatch.setattr(EV, "task_module", lambda task: FakeTask)
+    monkeypatch.setattr(EV, "world_seeds", lambda root, m, k: [{"seed_index": 0, "dir": "."}])
+    monkeypatch.setattr(EV, "make_policy", lambda cfg, root, m, k, world_seed=0: world_name(m, k))
+    monkeypatch.setattr(EV, "make_batched_policy", lambda cfg, root, m, k, world_seed=0, cpu_constrained=None:
+                        (world_name(m, k), cpu_constrained))
+    out = EV.stage_evaluate(StageContext(cfg=cfg, root=tmp_path, stage="evaluate", progress=False,
+                                         workdir=tmp_path / "ev"))
+    rest = ("parallel", False, 2, 3) if parallel > 1 else ("serial", "StepIterations", 2, 3)
+    assert seen == [("serial", "str", 0, 2), rest] * len(cfg.combos())
+    for summ in out["combos"].values():
+        assert summ["per_world_seed"][0]["calibrated_iterations"] == 4
+        assert summ["calibration"]["episodes"] == 2 and summ["calibration"]["iterations_per_step"]["median"] == 4
+        assert summ["episodes"] == 5 and summ["iterations_per_step"]["histogram"] == {"3": 2, "4": 11, "5": 2}

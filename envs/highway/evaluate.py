@@ -51,8 +51,9 @@ def run_episode(env, policy, seed: int, max_steps: int = MAX_STEPS) -> dict:
 
 
 def evaluate(policy, episodes: int, seed: int = 0, max_steps: int = MAX_STEPS, progress: bool = True,
-             env=None, vehicles_count: int = VEHICLES_COUNT) -> list[dict]:
-    """Run ``episodes`` episodes; returns one record per episode (see :func:`run_episode`).
+             env=None, vehicles_count: int = VEHICLES_COUNT, first: int = 0) -> list[dict]:
+    """Run ``episodes`` episodes, ``first .. first + episodes - 1``; returns one record per
+    episode (see :func:`run_episode`).
 
     Episode ``i`` uses simulator seed ``episode_seed(seed, "eval", i)``, so every method is
     evaluated on the same scenes, none of them seen in the collected data.
@@ -73,7 +74,7 @@ def evaluate(policy, episodes: int, seed: int = 0, max_steps: int = MAX_STEPS, p
 
         bar = tqdm(total=episodes, desc="highway eval", unit="ep")
     try:
-        for i in range(episodes):
+        for i in range(first, first + episodes):
             rec = run_episode(env, policy, episode_seed(seed, "eval", i), max_steps)
             rec["episode"] = i
             records.append(rec)
@@ -151,7 +152,8 @@ def _parallel_record(st: dict, episode: int, terminated: bool, info: dict, max_s
 
 
 def evaluate_parallel(policy, episodes: int, counts, seed: int = 0, max_steps: int = MAX_STEPS,
-                      workers: int = 0, vehicles_count: int = VEHICLES_COUNT, progress: bool = True) -> list[dict]:
+                      workers: int = 0, vehicles_count: int = VEHICLES_COUNT, progress: bool = True,
+                      first: int = 0) -> list[dict]:
     """:func:`evaluate` with ``policy.batch`` episodes in flight at once and one batched plan per step.
 
     ``policy``: ``batch``, ``reset(slot)`` and ``act(imgs [B], vecs [B], counts [B]) -> (actions
@@ -159,8 +161,8 @@ def evaluate_parallel(policy, episodes: int, counts, seed: int = 0, max_steps: i
     is the CEM iteration count of that step (a batch has no per-episode clock, so the counts are
     given). Episode ``i`` has the scene seed of :func:`evaluate`'s episode ``i``, starts in the
     first free slot, and its record is :func:`run_episode`'s (``plan_elapsed_s`` empty: the plan
-    time is the batch's); records come back in episode order. ``workers``: simulator processes
-    (0: the simulators step in this process).
+    time is the batch's); records come back in episode order, ``first .. first + episodes - 1``.
+    ``workers``: simulator processes (0: the simulators step in this process).
     """
     if episodes < 1:
         raise ValueError(f"episodes: must be >= 1, got {episodes}")
@@ -173,7 +175,7 @@ def evaluate_parallel(policy, episodes: int, counts, seed: int = 0, max_steps: i
     pool = _WorkerEnvs(B, workers, env_kwargs) if workers else _LocalEnvs(B, env_kwargs)
     slot_ep, state, obs = [None] * B, [None] * B, [None] * B
     records: dict[int, dict] = {}
-    upcoming = iter(range(episodes))
+    upcoming = iter(range(first, first + episodes))
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -224,7 +226,7 @@ def evaluate_parallel(policy, episodes: int, counts, seed: int = 0, max_steps: i
         if bar is not None:
             bar.close()
         pool.close()
-    return [records[i] for i in range(episodes)]
+    return [records[i] for i in range(first, first + episodes)]
 
 
 def summarize(records: list[dict]) -> dict:

@@ -401,9 +401,19 @@ def _validate_evaluate(cfg: RunConfig) -> None:
     if e.parallel_episodes > 1:
         _require(cfg.task == "highway", "evaluate.parallel_episodes",
                  f"applies to highway only (stretch-reach runs its trials one at a time), got {e.parallel_episodes}")
-        _require(e.iterations_mode in ("fixed", "replay"), "evaluate.parallel_episodes",
-                 f"> 1 needs iterations_mode fixed or replay (a batch of episodes has no per-episode real-time "
-                 f"clock), got iterations_mode={e.iterations_mode!r}")
+        _require(e.iterations_mode in ("fixed", "replay", "calibrate"), "evaluate.parallel_episodes",
+                 f"> 1 needs iterations_mode fixed, replay or calibrate (a batch of episodes has no per-episode "
+                 f"real-time clock), got iterations_mode={e.iterations_mode!r}")
+    if e.iterations_mode == "calibrate":
+        _require(cfg.task == "highway", "evaluate.iterations_mode",
+                 "calibrate applies to highway only (stretch-reach's trials are ordered by target height)")
+        _require(1 <= e.calibration_episodes <= e.episodes, "evaluate.calibration_episodes",
+                 f"must be in [1, evaluate.episodes = {e.episodes}] with iterations_mode=calibrate, "
+                 f"got {e.calibration_episodes}")
+    else:
+        _require(e.calibration_episodes == 0, "evaluate.calibration_episodes",
+                 f"applies to iterations_mode=calibrate only; must be 0 with {e.iterations_mode!r}, "
+                 f"got {e.calibration_episodes}")
     _require(e.env_workers >= 0, "evaluate.env_workers", f"must be >= 0 (0: in this process), got {e.env_workers}")
     _require(e.env_workers == 0 or e.parallel_episodes > 1, "evaluate.env_workers",
              f"applies to evaluate.parallel_episodes > 1 only; must be 0 with one episode at a time, got {e.env_workers}")
@@ -427,13 +437,15 @@ _LATER_FIELDS = {
     "collect": {"camera_exposure": 1.0, "camera_light_jitter": 0.0, "camera_sensor_noise": 0.0,
                 "random_goal_prob": 0.0},
     "evaluate": {"budget_scale": 1.0, "iterations_mode": "budget", "fixed_iterations": 0, "replay_from": "",
-                 "propagation": "expectation", "disagreement_penalty": 0.0, "parallel_episodes": 1, "env_workers": 0},
+                 "propagation": "expectation", "disagreement_penalty": 0.0, "parallel_episodes": 1, "env_workers": 0,
+                 "calibration_episodes": 0},
     "world": {"ensemble_size": 1, "standardize_input": False},
 }
 #: Of those, the ones added after the report's hash came to cover the whole config (``all``):
 #: at their default they stay out of ``all`` too (the earlier ones are in it, as they were).
 _LATER_REPORT_FIELDS = {"world": ("ensemble_size", "standardize_input"),
-                        "evaluate": ("propagation", "disagreement_penalty", "parallel_episodes", "env_workers"),
+                        "evaluate": ("propagation", "disagreement_penalty", "parallel_episodes", "env_workers",
+                                     "calibration_episodes"),
                         "collect": ("random_goal_prob",)}
 
 

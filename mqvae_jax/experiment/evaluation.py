@@ -55,10 +55,12 @@ def make_policy(cfg: RunConfig, root, method: str, masking: str, world_seed: int
                            disagreement_penalty=cfg.evaluate.disagreement_penalty)
 
 
-def make_batched_policy(cfg: RunConfig, root, method: str, masking: str, world_seed: int = 0):
+def make_batched_policy(cfg: RunConfig, root, method: str, masking: str, world_seed: int = 0,
+                        cpu_constrained: bool | None = None):
     """:func:`make_policy` for ``evaluate.parallel_episodes`` episodes at once
     (:class:`~mqvae_jax.plan.batched.BatchedLatentPolicy`: same encoder, mask, rollout and CEM
-    per episode; the iteration counts are given, see ``evaluate.iterations_mode``)."""
+    per episode; the iteration counts are given, see ``evaluate.iterations_mode``).
+    ``cpu_constrained``: None for ``evaluate.cpu_constrained``."""
     from mqvae_jax import vae as train_mod
     from mqvae_jax.plan.batched import BatchedLatentPolicy
     from mqvae_jax.world import load_world_model
@@ -67,8 +69,9 @@ def make_batched_policy(cfg: RunConfig, root, method: str, masking: str, world_s
     model, params = train_mod.load_vae(root / "train-vae" / method)
     folder = world_seed_dir(root / "train-world" / world_name(method, masking), world_seed)
     wm = load_world_model(folder / "world_model.npz")
+    cpu = cfg.evaluate.cpu_constrained if cpu_constrained is None else cpu_constrained
     return BatchedLatentPolicy(model, params, wm, cem_config_for(cfg), batch=cfg.evaluate.parallel_episodes,
-                               cpu_constrained=cfg.evaluate.cpu_constrained, propagation=cfg.evaluate.propagation,
+                               cpu_constrained=cpu, propagation=cfg.evaluate.propagation,
                                disagreement_penalty=cfg.evaluate.disagreement_penalty)
 
 
@@ -214,7 +217,8 @@ def stage_evaluate(ctx: StageContext) -> dict:
            "backend": jax.default_backend(), "iterations_mode": e.iterations_mode,
            "fixed_iterations": e.fixed_iterations if e.iterations_mode == "fixed" else None,
            "replay_from": str(Path(e.replay_from).resolve()) if e.iterations_mode == "replay" else None,
-           "parallel_episodes": e.parallel_episodes, "combos": {}}
+           "parallel_episodes": e.parallel_episodes,
+           "calibration_episodes": e.calibration_episodes if e.iterations_mode == "calibrate" else None, "combos": {}}
     if cfg.world.ensemble_size > 1:
         out["ensemble"] = {"ensemble_size": cfg.world.ensemble_size, "propagation": e.propagation,
                            "disagreement_penalty": e.disagreement_penalty}
@@ -237,29 +241,25 @@ def stage_evaluate(ctx: StageContext) -> dict:
         records, per_seed = [], []
         for ws in world_seeds(ctx.root, m, k):
             w_i = int(ws["seed_index"])
-            if e.parallel_episodes > 1:  # highway only (config validation)
-                counts, replayed = iteration_counts(cfg, name, w_i)
-                recs = env.evaluate_parallel(make_batched_policy(cfg, ctx.root, m, k, world_seed=w_i), e.episodes,
-                                             counts, seed=seed, max_steps=e.max_steps, workers=e.env_workers,
-                                             progress=ctx.progress)
-            elif cfg.task == "stretch-reach":
+            extra = {}
+            if cfg.task == "stretch-reach":
                 policy, replayed = _iteration_policy(cfg, make_policy(cfg, ctx.root, m, k, world_seed=w_i), name, w_i)
                 recs = env.evaluate(policy, target_heights=tuple(e.target_heights), trials=e.trials, seed=seed,
                                     progress=ctx.progress, env=sim)
             else:
-                policy, replayed = _iteration_policy(cfg, make_policy(cfg, ctx.root, m, k, world_seed=w_i), name, w_i)
-                recs = env.evaluate(policy, episodes=e.episodes, seed=seed, max_steps=e.max_steps,
-                                    progress=ctx.progress)
+                recs, replayed, extra = _highway_records(ctx, env, m, k, w_i, seed)
             recs = [{**normalize_record(r), "world_seed": int(ws["seed_index"])} for r in recs]
             if replayed is not None:
                 _check_replayed(cfg.evaluate.replay_from, name, int(ws["seed_index"]), recs)
-            per_seed.append({"world_seed": int(ws["seed_index"]), **episode_summary(recs)})
+            per_seed.append({"world_seed": w_i, **episode_summary(recs), **extra})
             records += recs
         folder.mkdir(parents=True, exist_ok=True)
         write_json(folder / "episodes.json", {"method": m, "masking": k, "seed": seed, "records": records})
         summ = episode_summary(records)
         summ["world_seeds"] = len(per_seed)
         summ["per_world_seed"] = per_seed
+        if e.iterations_mode == "calibrate":
+            summ["calibration"] = episode_summary([r for r in records if r.get("calibration")])
         if cfg.task == "stretch-reach":
             summ["per_height"] = {
                 f"{h:.2f}": episode_summary([r for r in records if abs(float(r["target_z"]) - h) < 1e-6])
@@ -269,6 +269,50 @@ def stage_evaluate(ctx: StageContext) -> dict:
         ctx.log(f"{name}: {json.dumps(summ, default=json_default)[:300]}")
     write_json(ctx.dir / "summary.json", out)
     return out
+
+
+def calibrated_iterations(records: Sequence[Mapping], max_iterations: int) -> int:
+    """The fixed count that ``iterations_mode=calibrate`` gives the episodes after the budgeted
+    calibration ``records``: the median of their per-step counts, rounded half up, in
+    ``[1, max_iterations]``."""
+    its = [int(n) for r in records for n in r["iterations"]]
+    return int(min(max(np.floor(np.median(its) + 0.5), 1), max_iterations))
+
+
+def _highway_records(ctx: StageContext, env, m: str, k: str, w_i: int, seed: int):
+    """``(records, replayed, extra)`` of one highway policy and world-model seed: one episode at
+    a time or ``parallel_episodes`` together, the counts as ``iterations_mode`` says (with
+    ``calibrate``: budgeted calibration episodes first, ``extra`` the count they gave)."""
+    cfg, e = ctx.cfg, ctx.cfg.evaluate
+    name = world_name(m, k)
+    first, extra, cal = 0, {}, []
+    if e.iterations_mode == "calibrate":
+        policy = make_policy(cfg, ctx.root, m, k, world_seed=w_i)
+        cal = env.evaluate(policy, episodes=e.calibration_episodes, seed=seed, max_steps=e.max_steps,
+                           progress=ctx.progress)
+        cal = [{**r, "calibration": True} for r in cal]
+        n = calibrated_iterations(cal, e.max_iterations)
+        counts, replayed, first, extra = (lambda ep, t: n), None, len(cal), {"calibrated_iterations": n}
+        ctx.log(f"{name} world seed {w_i}: {len(cal)} budgeted calibration episodes, median {n} iterations per step")
+        if first == e.episodes:
+            return cal, None, extra
+    else:
+        counts, replayed = iteration_counts(cfg, name, w_i)
+    if e.parallel_episodes > 1:
+        # After a calibration the count is all the clock decided: the episodes plan on the default
+        # device (the CPU-constrained controller's count, the accelerator's speed).
+        cpu = False if e.iterations_mode == "calibrate" else None
+        recs = env.evaluate_parallel(make_batched_policy(cfg, ctx.root, m, k, world_seed=w_i, cpu_constrained=cpu),
+                                     e.episodes - first,
+                                     counts, seed=seed, max_steps=e.max_steps, workers=e.env_workers,
+                                     progress=ctx.progress, first=first)
+    else:
+        if not cal:
+            policy = make_policy(cfg, ctx.root, m, k, world_seed=w_i)
+        policy = policy if counts is None else StepIterations(policy, counts)
+        recs = env.evaluate(policy, episodes=e.episodes - first, seed=seed, max_steps=e.max_steps,
+                            progress=ctx.progress, first=first)
+    return cal + recs, replayed, extra
 
 
 def _check_replayed(replay_from, name: str, world_seed: int, recs: Sequence[Mapping]) -> None:

@@ -98,6 +98,10 @@ def _mode_words(ev: dict) -> str:
     mode = ev.get("iterations_mode", "budget")
     if mode == "fixed":
         return f"fixed at {ev.get('fixed_iterations')} (`evaluate.iterations_mode=fixed`; reproducible, not the paper's)"
+    if mode == "calibrate":
+        return (f"as many as fit the {ev['budget_s']} s budget in the first {ev.get('calibration_episodes')} "
+                "episodes of each policy and world model (`evaluate.iterations_mode=calibrate`; only they measure "
+                "the iterations per step), then fixed at their median per-step count for the others")
     if mode == "replay":
         return (f"replayed from the run `{ev.get('replay_from')}` (`evaluate.iterations_mode=replay`: that run's "
                 "budgeted counts, step by step, so its episodes are reproduced without its clock)")
@@ -135,8 +139,12 @@ def unused_keys(cfg) -> set[str]:
         out.add("evaluate.fixed_iterations")
     if e.iterations_mode != "replay":
         out.add("evaluate.replay_from")
-    if e.iterations_mode != "budget":
+    if e.iterations_mode not in ("budget", "calibrate"):
         out.add("evaluate.budget_s")
+    if e.iterations_mode != "calibrate":
+        out.add("evaluate.calibration_episodes")
+    if e.parallel_episodes == 1:
+        out.add("evaluate.env_workers")
     return out
 
 

@@ -49,8 +49,11 @@ def _prediction_claim(run: Run) -> CL.Claim:
 
 
 def _iters(run: Run, combo: str) -> list[list[int]]:
+    # with iterations_mode=calibrate only the calibration episodes ran under the budget
+    calibrated = (run.ev or {}).get("iterations_mode") == "calibrate"
     return [r.get("iterations") or [r["mean_iterations"]] for r in run.episodes.get(combo, [])
-            if r.get("iterations") or r.get("mean_iterations") is not None]
+            if (r.get("iterations") or r.get("mean_iterations") is not None)
+            and (not calibrated or r.get("calibration"))]
 
 
 def _iteration_claim(run: Run, a: str, b: str, bound: float, paper_note: str) -> CL.Claim:
@@ -67,8 +70,8 @@ def _iteration_claim(run: Run, a: str, b: str, bound: float, paper_note: str) ->
     if min(flat) >= cfg.evaluate.max_iterations:
         return CL.unmeasured(name, paper_note, f"every step ran all {cfg.evaluate.max_iterations} iterations: the "
                              f"{cfg.evaluate.budget_s} s budget never bound on this machine", "ratio 1 (capped)")
-    note = f"episodes resampled, n = {len(ia)} / {len(ib)} episodes" + (" (counts replayed from a budgeted run)"
-                                                                         if mode == "replay" else "")
+    note = f"episodes resampled, n = {len(ia)} / {len(ib)} episodes" + {
+        "replay": " (counts replayed from a budgeted run)", "calibrate": " (the budgeted calibration episodes)"}.get(mode, "")
     return CL.ratio_claim(name, paper_note, CL.bootstrap_ratio(ia, ib), bound, "above", "iterations ratio",
                           "needs >= 2 episodes per policy", note)
 

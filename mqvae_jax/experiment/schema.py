@@ -180,7 +180,11 @@ class EvalConfig:
     on the machine and its load. ``"fixed"``: exactly ``fixed_iterations`` every step.
     ``"replay"``: at each step the count that run ``replay_from`` (a run folder) recorded at
     the same step of the same episode, so a budgeted run's episodes are reproduced bit for
-    bit without its clock. The last two ignore ``budget_s``.
+    bit without its clock. The last two ignore ``budget_s``. ``"calibrate"`` (highway, ours): the
+    first ``calibration_episodes`` episodes of each policy and world-model seed run one at a time
+    under the budget (the paper's protocol; they alone measure the iterations per step), and
+    the median of their per-step counts is the fixed count of the remaining episodes (which
+    ``parallel_episodes`` can then run together).
 
     With ensemble world models (``world.ensemble_size > 1``): ``propagation`` is how a candidate
     travels through the members, ``"expectation"`` (the members' mean state each step) or
@@ -219,10 +223,11 @@ class EvalConfig:
     disagreement_penalty: float = 0.0
     parallel_episodes: int = 1
     env_workers: int = 0
+    calibration_episodes: int = 0
 
 
 #: ``evaluate.iterations_mode`` values (EvalConfig).
-ITERATIONS_MODES = ("budget", "fixed", "replay")
+ITERATIONS_MODES = ("budget", "fixed", "replay", "calibrate")
 
 
 @dataclasses.dataclass
