@@ -61,7 +61,6 @@ def main(argv=None) -> int:
         if getattr(a, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
     import jax
-    import numpy as np
 
     from envs.highway import evaluate, evaluate_parallel
     from mqvae_jax.experiment.evaluation import StepIterations
