@@ -158,7 +158,7 @@ def test_an_interrupted_evaluate_keeps_its_finished_combos_and_ends_as_an_uninte
 
     class FakeTask:
         @staticmethod
-        def evaluate(policy, episodes, seed, max_steps, progress):
+        def evaluate(policy, episodes, seed, max_steps, progress, first=0):
             if policy == fail_at["combo"]:
                 fail_at["combo"] = None
                 raise KeyboardInterrupt  # the call's time limit
