@@ -148,3 +148,30 @@ def test_minimal_realization_claim_counts_seeds_whose_active_dims_carry_the_mini
     assert realization_claim(probe([misses_target] * 25), minimal).verdict == "does not hold"
     assert realization_claim(probe([good, misses_target]), minimal).verdict == "not measured at this scale"
     assert realization_claim({}, minimal).verdict == "not measured at this scale"
+
+
+def test_with_calibrate_the_iteration_claim_reads_the_budgeted_calibration_episodes_only():
+    # the later episodes ran every policy at one given count: were they read, the ratio would be 1
+    def eps(cal_iters, fixed_iters):
+        cal = [{**e, "calibration": True} for e in _highway_episodes([50, 48, 50], cal_iters)]
+        return cal + _highway_episodes([50] * 20, fixed_iters)
+
+    episodes = {"qvae_masked": eps(4, 3), "qvae_unmasked": eps(2, 3)}
+    c = next(c for c in R.claims(_run("highway", episodes, mode="calibrate"))
+             if c.claim.startswith("iterations gained"))
+    assert c.verdict == CL.HOLDS and "calibration" in c.why and "n = 3 / 3" in c.why
+    budget = next(c for c in R.claims(_run("highway", episodes)) if c.claim.startswith("iterations gained"))
+    assert "n = 23 / 23" in budget.why
+
+
+def test_the_report_names_the_command_of_each_stage_when_they_differ():
+    cfg = PR.make_config("highway", "quick")
+    env = {"node": "n", "machine": "x86_64", "cpus": 2, "jax": "0", "backend": "cpu", "devices": ["cpu:0"],
+           "python": "3"}
+    rec = {"wall_s": 1.0, "config_hash": "h", "command": "mqvae run highway --preset quick --out R", "environment": env}
+    stages = {"collect": rec, "train-vae": rec, "evaluate": {**rec, "command": "mqvae run ... --stages evaluate"}}
+    text = R.stages_section(R.Run(Path("."), cfg, stages, {}, {}, {}, {}, None, {}))
+    assert "- collect, train-vae: `mqvae run highway --preset quick --out R`" in text
+    assert "- evaluate: `mqvae run ... --stages evaluate`" in text
+    one = R.stages_section(R.Run(Path("."), cfg, {"collect": rec}, {}, {}, {}, {}, None, {}))
+    assert "Command: `mqvae run highway --preset quick --out R`" in one

@@ -115,9 +115,14 @@ def stages_section(run: Run) -> str:
     if env:
         md.append(f"Machine: {env['node']} ({env['machine']}, {env['cpus']} CPUs), JAX {env['jax']} backend "
                   f"`{env['backend']}` ({', '.join(env['devices'])}), Python {env['python']}.\n")
-    cmd = next((s.get("command") for s in run.stages.values() if s and s.get("command")), None)
-    if cmd:
-        md.append(f"Command: `{cmd}`\n")
+    cmds: dict[str, list[str]] = {}  # command -> the stages it ran (a stage rerun alone has its own)
+    for name, rec in run.stages.items():
+        if rec and rec.get("command"):
+            cmds.setdefault(rec["command"], []).append(name)
+    if len(cmds) == 1:
+        md.append(f"Command: `{next(iter(cmds))}`\n")
+    elif cmds:
+        md.append("Commands:\n\n" + "\n".join(f"- {', '.join(st)}: `{c}`" for c, st in cmds.items()) + "\n")
     md.append(f"Generated {time.strftime('%Y-%m-%d %H:%M:%S %Z')}.\n")
     rows = [[s, "done" if rec else "not run", _fmt(rec["wall_s"], 4) + " s" if rec else "–",
              rec["config_hash"] if rec else "–"] for s, rec in run.stages.items()]
