@@ -175,3 +175,20 @@ def test_the_report_names_the_command_of_each_stage_when_they_differ():
     assert "- evaluate: `mqvae run ... --stages evaluate`" in text
     one = R.stages_section(R.Run(Path("."), cfg, {"collect": rec}, {}, {}, {}, {}, None, {}))
     assert "Command: `mqvae run highway --preset quick --out R`" in one
+
+
+def test_with_calibrate_the_iteration_table_and_figure_show_the_calibration_steps(tmp_path):
+    def stats(hist):
+        its = [int(k) for k, v in hist.items() for _ in range(v)]
+        return {"steps": len(its), "min": min(its), "median": float(np.median(its)), "max": max(its),
+                "histogram": hist}
+
+    run = _run("highway", {"qvae_masked": [{**e, "calibration": i < 2} for i, e in
+                                           enumerate(_highway_episodes([50, 48, 50, 50], 4))]}, mode="calibrate")
+    run.ev["combos"] = {"qvae_masked": {"episodes": 4, "iterations_per_step": stats({"3": 100}),
+                                        "calibration": {"iterations_per_step": stats({"4": 90, "5": 8})}}}
+    table = R._iteration_table(run)
+    assert "calibration" in table and "4: 90, 5: 8" in table and "3: 100" not in table
+    p = F.plot_ctrl(run.episodes, tmp_path / "ctrl.png", dpi=40, max_steps=50, max_iterations=10,
+                    calibration_only=True)
+    assert p.stat().st_size > 0

@@ -275,19 +275,21 @@ def _flat_note(ax, data, value, what):
 
 
 def plot_ctrl(episodes: Mapping[str, Sequence[Mapping]], path, dpi: int = 110, max_steps: int | None = None,
-              max_iterations: int | None = None):
+              max_iterations: int | None = None, calibration_only: bool = False):
     """Fig. sim_ctrl: per policy, the rate of episodes that survived every step (Wilson 95 %
     interval), the steps survived per episode (one dot per episode, mean and t interval; the
     axis spans 0 .. ``max_steps``) and the CEM iterations per control step (mean of each
-    episode, t interval; the axis spans 0 .. ``max_iterations``, the most a step may run)."""
+    episode, t interval; the axis spans 0 .. ``max_iterations``, the most a step may run).
+    ``calibration_only``: the iterations of the episodes marked ``calibration`` only (the
+    budgeted ones of ``evaluate.iterations_mode=calibrate``; the others ran a given count)."""
     plt = _plt()
     names = list(episodes)
     colors = [f"C{i}" for i in range(len(names))]
     fig, axes = plt.subplots(1, 3, figsize=(3.0 + 2.4 * len(names) * 1.5, 3.8), squeeze=False)
     ax_s, ax_st, ax_it = axes[0]
     steps = [np.asarray([r["steps"] for r in episodes[n]], float) for n in names]
-    iters = [np.asarray([r["mean_iterations"] for r in episodes[n] if r.get("mean_iterations") is not None], float)
-             for n in names]
+    iters = [np.asarray([r["mean_iterations"] for r in episodes[n] if r.get("mean_iterations") is not None
+                         and (r.get("calibration") or not calibration_only)], float) for n in names]
     for i, n in enumerate(names):
         ok = sum(bool(r.get("success", r.get("survived"))) for r in episodes[n])
         _rate_ci(ax_s, i, ok, len(episodes[n]), colors[i])
@@ -301,7 +303,8 @@ def plot_ctrl(episodes: Mapping[str, Sequence[Mapping]], path, dpi: int = 110, m
     _limit_panel(ax_st, steps, max_steps, "steps survived per episode",
                  "#Step (dots: episodes; square: mean, t 95 %)", "episode limit", "episode")
     _limit_panel(ax_it, iters, max_iterations, "CEM iterations per step (episode mean)",
-                 "#Iteration (axis: 0 .. the most a step may run)", "max_iterations",
+                 "#Iteration" + (", budgeted calibration episodes" if calibration_only else "")
+                 + " (axis: 0 .. the most a step may run)", "max_iterations",
                  "step's iterations (the budget never bound)")
     for ax in axes[0]:
         ax.set_xticks(np.arange(len(names)), [combo_label(n) for n in names], rotation=20, ha="right", fontsize=8)

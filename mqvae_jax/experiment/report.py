@@ -332,7 +332,8 @@ def control_section(run: Run, fig: Figures, summary: dict) -> str:
           + f" Iterations per step: {_mode_words(ev)}.\n"]
     if cfg.task == "stretch-reach":
         md.append(_stretch_control(run, fig))
-    elif (p := fig("ctrl", plot_ctrl, run.episodes, max_steps=e.max_steps, max_iterations=e.max_iterations)):
+    elif (p := fig("ctrl", plot_ctrl, run.episodes, max_steps=e.max_steps, max_iterations=e.max_iterations,
+                   calibration_only=ev.get("iterations_mode") == "calibrate")):
         md.append(f"Fig. sim_ctrl — {e.episodes} episode(s) per policy (paper: 300), at most {e.max_steps} steps:"
                   f"\n\n![control]({p})\n")
     md.append(_iteration_table(run))
@@ -391,8 +392,10 @@ def _stretch_control(run: Run, fig: Figures) -> str:
 
 def _iteration_table(run: Run) -> str:
     rows = []
+    calibrated = run.ev.get("iterations_mode") == "calibrate"
     for n, s in run.ev["combos"].items():
-        it = s.get("iterations_per_step")
+        # with calibrate, the budgeted calibration episodes' steps (the others ran a given count)
+        it = (s.get("calibration") or {}).get("iterations_per_step") if calibrated else s.get("iterations_per_step")
         if it:
             hist = ", ".join(f"{k}: {v}" for k, v in sorted(it["histogram"].items(), key=lambda kv: int(kv[0])))
             rows.append([combo_label(n), it["steps"], it["min"], it["median"], it["max"], hist])
@@ -405,7 +408,8 @@ def _iteration_table(run: Run) -> str:
             "budget on this machine, so the budget did not bind and the counts cannot show what masking saves; the "
             "paper's controller was slower (`--set evaluate.budget_scale=...` below 1 emulates a slower one).\n"
             if capped else "")
-    return ("CEM iterations per control step (distribution over every step; histogram `iterations: steps`):\n\n"
+    over = "the budgeted calibration episodes' steps" if calibrated else "every step"
+    return (f"CEM iterations per control step (distribution over {over}; histogram `iterations: steps`):\n\n"
             + _table(["policy", "steps", "min", "median", "max", "histogram"], rows) + "\n" + note)
 
 
