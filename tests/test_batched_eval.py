@@ -181,19 +181,33 @@ def test_parallel_episodes_enter_the_evaluate_hash_and_the_simulator_processes_d
     assert C.stage_hash(par_w, "evaluate") == C.stage_hash(par, "evaluate")
 
 
+def _evaluate_with(root, monkeypatch, cfg, task, batched):
+    """The evaluate stage of ``cfg`` on stand-ins: ``task`` for the task module, one world-model
+    seed per combo (an empty file), the policy of a combo its name, the batched one
+    ``batched(method, masking, cpu_constrained)``."""
+    from mqvae_jax.experiment import evaluation as EV
+    from mqvae_jax.experiment.context import StageContext
+    from mqvae_jax.experiment.layout import world_name
+
+    for m, k in cfg.combos():
+        (root / "train-world" / world_name(m, k)).mkdir(parents=True)
+        (root / "train-world" / world_name(m, k) / "world_model.npz").write_bytes(b"")
+    monkeypatch.setattr(EV, "task_module", lambda t: task)
+    monkeypatch.setattr(EV, "world_seeds", lambda r, m, k: [{"seed_index": 0, "dir": "."}])
+    monkeypatch.setattr(EV, "make_policy", lambda c, r, m, k, world_seed=0: world_name(m, k))
+    monkeypatch.setattr(EV, "make_batched_policy", lambda c, r, m, k, world_seed=0, cpu_constrained=None:
+                        batched(m, k, cpu_constrained))
+    return EV.stage_evaluate(StageContext(cfg=cfg, root=root, stage="evaluate", progress=False, workdir=root / "ev"))
+
+
 def test_the_evaluate_stage_runs_highway_in_parallel_with_the_fixed_counts(tmp_path, monkeypatch):
     from mqvae_jax.experiment import config as C
-    from mqvae_jax.experiment import evaluation as EV
     from mqvae_jax.experiment import presets as PR
-    from mqvae_jax.experiment.context import StageContext
     from mqvae_jax.experiment.layout import world_name
 
     cfg = C.validate(C.apply_overrides(PR.make_config("highway", "tiny"), [
         "evaluate.parallel_episodes=3", "evaluate.iterations_mode=fixed", "evaluate.fixed_iterations=2",
         "evaluate.episodes=4", "evaluate.env_workers=2"]))
-    for m, k in cfg.combos():
-        (tmp_path / "train-world" / world_name(m, k)).mkdir(parents=True)
-        (tmp_path / "train-world" / world_name(m, k) / "world_model.npz").write_bytes(b"")
     calls = []
 
     class FakeTask:
@@ -207,12 +221,7 @@ def test_the_evaluate_stage_runs_highway_in_parallel_with_the_fixed_counts(tmp_p
             return [{"steps": 2, "reward": 1.0, "survived": False, "seed": i,
                      "iterations": [counts(i, t) for t in range(2)]} for i in range(first, first + episodes)]
 
-    monkeypatch.setattr(EV, "task_module", lambda task: FakeTask)
-    monkeypatch.setattr(EV, "world_seeds", lambda root, m, k: [{"seed_index": 0, "dir": "."}])
-    monkeypatch.setattr(EV, "make_batched_policy", lambda cfg, root, m, k, world_seed=0, cpu_constrained=None:
-                        (world_name(m, k), 3))
-    out = EV.stage_evaluate(StageContext(cfg=cfg, root=tmp_path, stage="evaluate", progress=False,
-                                         workdir=tmp_path / "ev"))
+    out = _evaluate_with(tmp_path, monkeypatch, cfg, FakeTask, batched=lambda m, k, cpu: (world_name(m, k), 3))
     assert out["parallel_episodes"] == 3
     assert [c[1:] for c in calls] == [(4, 2)] * len(cfg.combos())
     for summ in out["combos"].values():
@@ -231,17 +240,12 @@ def test_the_calibrated_count_is_the_rounded_median_of_the_budgeted_steps_within
 @pytest.mark.parametrize("parallel", [1, 2])
 def test_calibrate_runs_budgeted_episodes_first_then_the_rest_at_their_median_count(tmp_path, monkeypatch, parallel):
     from mqvae_jax.experiment import config as C
-    from mqvae_jax.experiment import evaluation as EV
     from mqvae_jax.experiment import presets as PR
-    from mqvae_jax.experiment.context import StageContext
     from mqvae_jax.experiment.layout import world_name
 
     cfg = C.validate(C.apply_overrides(PR.make_config("highway", "tiny"), [
         f"evaluate.parallel_episodes={parallel}", "evaluate.iterations_mode=calibrate",
         "evaluate.calibration_episodes=2", "evaluate.episodes=5", "evaluate.max_iterations=10"]))
-    for m, k in cfg.combos():
-        (tmp_path / "train-world" / world_name(m, k)).mkdir(parents=True)
-        (tmp_path / "train-world" / world_name(m, k) / "world_model.npz").write_bytes(b"")
     seen = []
 
     class FakeTask:
@@ -260,13 +264,7 @@ def test_calibrate_runs_budgeted_episodes_first_then_the_rest_at_their_median_co
             return [{"steps": 3, "reward": 0.5, "survived": False, "seed": i,
                      "iterations": [counts(i, t) for t in range(3)]} for i in range(first, first + episodes)]
 
-    monkeypatch.setattr(EV, "task_module", lambda task: FakeTask)
-    monkeypatch.setattr(EV, "world_seeds", lambda root, m, k: [{"seed_index": 0, "dir": "."}])
-    monkeypatch.setattr(EV, "make_policy", lambda cfg, root, m, k, world_seed=0: world_name(m, k))
-    monkeypatch.setattr(EV, "make_batched_policy", lambda cfg, root, m, k, world_seed=0, cpu_constrained=None:
-                        (world_name(m, k), cpu_constrained))
-    out = EV.stage_evaluate(StageContext(cfg=cfg, root=tmp_path, stage="evaluate", progress=False,
-                                         workdir=tmp_path / "ev"))
+    out = _evaluate_with(tmp_path, monkeypatch, cfg, FakeTask, batched=lambda m, k, cpu: (world_name(m, k), cpu))
     rest = ("parallel", False, 2, 3) if parallel > 1 else ("serial", "StepIterations", 2, 3)
     assert seen == [("serial", "str", 0, 2), rest] * len(cfg.combos())
     for summ in out["combos"].values():

@@ -50,6 +50,14 @@ def run_episode(env, policy, seed: int, max_steps: int = MAX_STEPS) -> dict:
     }
 
 
+def _check_episodes(episodes: int, max_steps: int) -> None:
+    """The arguments :func:`evaluate` and :func:`evaluate_parallel` share."""
+    if episodes < 1:
+        raise ValueError(f"episodes: must be >= 1, got {episodes}")
+    if not 1 <= max_steps:
+        raise ValueError(f"max_steps: must be >= 1, got {max_steps}")
+
+
 def evaluate(policy, episodes: int, seed: int = 0, max_steps: int = MAX_STEPS, progress: bool = True,
              env=None, vehicles_count: int = VEHICLES_COUNT, first: int = 0) -> list[dict]:
     """Run ``episodes`` episodes, ``first .. first + episodes - 1``; returns one record per
@@ -59,10 +67,7 @@ def evaluate(policy, episodes: int, seed: int = 0, max_steps: int = MAX_STEPS, p
     evaluated on the same scenes, none of them seen in the collected data.
     ``policy`` has ``reset()`` and ``__call__(img, vec) -> (action, info)``.
     """
-    if episodes < 1:
-        raise ValueError(f"episodes: must be >= 1, got {episodes}")
-    if not 1 <= max_steps:
-        raise ValueError(f"max_steps: must be >= 1, got {max_steps}")
+    _check_episodes(episodes, max_steps)
     own = env is None
     env = env if env is not None else make_env(vehicles_count=vehicles_count, max_steps=max_steps)
     if env.max_steps < max_steps:
@@ -164,10 +169,7 @@ def evaluate_parallel(policy, episodes: int, counts, seed: int = 0, max_steps: i
     time is the batch's); records come back in episode order, ``first .. first + episodes - 1``.
     ``workers``: simulator processes (0: the simulators step in this process).
     """
-    if episodes < 1:
-        raise ValueError(f"episodes: must be >= 1, got {episodes}")
-    if not 1 <= max_steps:
-        raise ValueError(f"max_steps: must be >= 1, got {max_steps}")
+    _check_episodes(episodes, max_steps)
     if workers < 0:
         raise ValueError(f"workers: must be >= 0, got {workers}")
     B = int(policy.batch)

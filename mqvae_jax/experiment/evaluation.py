@@ -37,22 +37,29 @@ def planner_budget_s(cfg: RunConfig) -> float:
     return cfg.evaluate.budget_s * cfg.evaluate.budget_scale
 
 
-def make_policy(cfg: RunConfig, root, method: str, masking: str, world_seed: int = 0):
-    """The closed-loop policy of ``method`` / ``masking``: encoder -> (mask) -> real-time CEM
-    on the learned world model (world-model seed ``world_seed``; an ensemble, propagated and
-    scored as ``evaluate.propagation`` / ``evaluate.disagreement_penalty`` say, when
-    ``train-world`` trained one)."""
+def _policy_parts(root, method: str, masking: str, world_seed: int):
+    """``(vae_model, vae_params, world_model)`` of a policy: the method's VAE and the world model
+    of ``world_seed`` (which carries the mask it was trained with)."""
     from mqvae_jax import vae as train_mod
-    from mqvae_jax.plan.policy import LatentCEMPolicy
     from mqvae_jax.world import load_world_model
 
     root = Path(root)
     model, params = train_mod.load_vae(root / "train-vae" / method)
     folder = world_seed_dir(root / "train-world" / world_name(method, masking), world_seed)
-    wm = load_world_model(folder / "world_model.npz")  # carries the mask it was trained with
-    return LatentCEMPolicy(model, params, wm, cem_config_for(cfg), budget_s=planner_budget_s(cfg),
-                           cpu_constrained=cfg.evaluate.cpu_constrained, propagation=cfg.evaluate.propagation,
-                           disagreement_penalty=cfg.evaluate.disagreement_penalty)
+    return model, params, load_world_model(folder / "world_model.npz")
+
+
+def make_policy(cfg: RunConfig, root, method: str, masking: str, world_seed: int = 0):
+    """The closed-loop policy of ``method`` / ``masking``: encoder -> (mask) -> real-time CEM
+    on the learned world model (world-model seed ``world_seed``; an ensemble, propagated and
+    scored as ``evaluate.propagation`` / ``evaluate.disagreement_penalty`` say, when
+    ``train-world`` trained one)."""
+    from mqvae_jax.plan.policy import LatentCEMPolicy
+
+    e = cfg.evaluate
+    return LatentCEMPolicy(*_policy_parts(root, method, masking, world_seed), cem_config_for(cfg),
+                           budget_s=planner_budget_s(cfg), cpu_constrained=e.cpu_constrained,
+                           propagation=e.propagation, disagreement_penalty=e.disagreement_penalty)
 
 
 def make_batched_policy(cfg: RunConfig, root, method: str, masking: str, world_seed: int = 0,
@@ -61,18 +68,13 @@ def make_batched_policy(cfg: RunConfig, root, method: str, masking: str, world_s
     (:class:`~mqvae_jax.plan.batched.BatchedLatentPolicy`: same encoder, mask, rollout and CEM
     per episode; the iteration counts are given, see ``evaluate.iterations_mode``).
     ``cpu_constrained``: None for ``evaluate.cpu_constrained``."""
-    from mqvae_jax import vae as train_mod
     from mqvae_jax.plan.batched import BatchedLatentPolicy
-    from mqvae_jax.world import load_world_model
 
-    root = Path(root)
-    model, params = train_mod.load_vae(root / "train-vae" / method)
-    folder = world_seed_dir(root / "train-world" / world_name(method, masking), world_seed)
-    wm = load_world_model(folder / "world_model.npz")
-    cpu = cfg.evaluate.cpu_constrained if cpu_constrained is None else cpu_constrained
-    return BatchedLatentPolicy(model, params, wm, cem_config_for(cfg), batch=cfg.evaluate.parallel_episodes,
-                               cpu_constrained=cpu, propagation=cfg.evaluate.propagation,
-                               disagreement_penalty=cfg.evaluate.disagreement_penalty)
+    e = cfg.evaluate
+    return BatchedLatentPolicy(*_policy_parts(root, method, masking, world_seed), cem_config_for(cfg),
+                               batch=e.parallel_episodes,
+                               cpu_constrained=e.cpu_constrained if cpu_constrained is None else cpu_constrained,
+                               propagation=e.propagation, disagreement_penalty=e.disagreement_penalty)
 
 
 class StepIterations:
@@ -248,9 +250,9 @@ def stage_evaluate(ctx: StageContext) -> dict:
                                     progress=ctx.progress, env=sim)
             else:
                 recs, replayed, extra = _highway_records(ctx, env, m, k, w_i, seed)
-            recs = [{**normalize_record(r), "world_seed": int(ws["seed_index"])} for r in recs]
+            recs = [{**normalize_record(r), "world_seed": w_i} for r in recs]
             if replayed is not None:
-                _check_replayed(cfg.evaluate.replay_from, name, int(ws["seed_index"]), recs)
+                _check_replayed(cfg.evaluate.replay_from, name, w_i, recs)
             per_seed.append({"world_seed": w_i, **episode_summary(recs), **extra})
             records += recs
         folder.mkdir(parents=True, exist_ok=True)

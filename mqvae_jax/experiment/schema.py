@@ -196,7 +196,7 @@ class EvalConfig:
     ``parallel_episodes`` (highway, ours; default 1, the paper's one episode at a time): that many
     episodes in flight, every step of all of them planned by one batched CEM call
     (:mod:`mqvae_jax.plan.batched`); each episode's plan is the serial one's for the same
-    iteration counts, so it needs ``iterations_mode`` fixed or replay (a batch has no
+    iteration counts, so it needs ``iterations_mode`` fixed, replay or calibrate (a batch has no
     per-episode clock). What makes the paper's 300 episodes per policy affordable.
     ``env_workers``: simulator processes for those episodes (0: they step in this process);
     it does not change the results.

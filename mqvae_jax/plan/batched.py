@@ -4,11 +4,12 @@ The paper evaluates highway-env over 300 episodes per method, 200 steps each; pl
 at a time that is 60,000 real-time plans per policy. :class:`BatchedCEM` keeps one
 :class:`~mqvae_jax.plan.cem.CEMState` per *slot* (an episode in flight) and runs, in one jitted
 program, ``counts[b]`` iterations of :func:`~mqvae_jax.plan.cem.iteration` for every slot ``b``
-(a ``vmap`` over slots, or a ``lax.map`` on the CPU). So each slot follows exactly the serial driver's recipe
-(:class:`~mqvae_jax.plan.realtime.RealtimeCEM` with a given count): a fresh slot starts from
-``init_state(key)``, a running one is warm-started, then its count of iterations runs. Only the
+(a ``vmap`` over slots, or a ``lax.map`` on the CPU). So each slot follows exactly the serial
+driver's recipe (:class:`~mqvae_jax.plan.realtime.RealtimeCEM` with a given count): a fresh slot
+starts from ``init_state(key)``, a running one is warm-started, then its count of iterations runs. Only the
 counts come from outside: a batch has no per-episode wall clock, so the real-time budget's
-counts are given (fixed, or replayed from a budgeted run), never measured here.
+counts are given (fixed, replayed from a budgeted run, or calibrated on budgeted episodes), never
+measured here.
 
 :class:`BatchedLatentPolicy` is :class:`~mqvae_jax.plan.policy.LatentCEMPolicy` for a batch:
 encoder means of every slot's observation, the world model's mask, then :class:`BatchedCEM`.
