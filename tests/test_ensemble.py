@@ -21,10 +21,10 @@ def _leaves(wm):
     return [np.asarray(x) for x in jax.tree.leaves((wm.dyn_params, wm.rew_params))]
 
 
-def _random_members(E, S=3, A=2, seed=0, mask=None):
+def _random_members(E, S=3, A=2, seed=0, mask=None, predict_delta=False):
     """``E`` distinguishable models: random weights of the model's shapes (LayerNorm affines
     around 1 and 0, so no unit passes by symmetry). Built from the shapes alone, nothing compiles."""
-    cfg = W.WorldModelConfig(dyn_hidden=(8, 8), rew_hidden=(6,))
+    cfg = W.WorldModelConfig(dyn_hidden=(8, 8), rew_hidden=(6,), predict_delta=predict_delta)
     tmpl = jax.eval_shape(lambda: W.init_world_model(S, A, cfg, jax.random.PRNGKey(0), mask=mask))
     out = []
     for e in range(E):
@@ -142,10 +142,10 @@ def test_ts_inf_assigns_each_candidate_one_member_for_the_whole_horizon():
     np.testing.assert_allclose(np.asarray(_returns(kf, s0, cand)[1]), per_member, rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("layout, chunk", [("fk", 0), ("kf", 0), ("kf", 2)])  # chunk 2 of K = 5: blocks, padded
-def test_expectation_propagates_the_members_mean_state_and_averages_their_rewards(layout, chunk):
+@pytest.mark.parametrize("layout, chunk, delta", [("fk", 0, False), ("kf", 0, True), ("kf", 2, False)])  # chunk 2 of K = 5: blocks, padded
+def test_expectation_propagates_the_members_mean_state_and_averages_their_rewards(layout, chunk, delta):
     E, H, K = 3, 4, 5
-    members = _random_members(E, seed=10)
+    members = _random_members(E, seed=10, predict_delta=delta)
     ens = W.stack_world_models(members)
     s0 = jnp.asarray([0.1, 0.4, -0.3], jnp.float32)
     cand = jax.random.uniform(jax.random.PRNGKey(2), (H, 2, K), minval=-1, maxval=1)

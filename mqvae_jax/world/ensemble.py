@@ -39,7 +39,7 @@ import flax.struct as struct
 import jax
 import jax.numpy as jnp
 
-from mqvae_jax.world.layers import layer_norm, ln_tanh_fk, mlp_layers, rational_tanh
+from mqvae_jax.world.layers import LN_EPS, centred, layer_norm, ln_tanh_fk, mlp_layers, rational_tanh
 from mqvae_jax.world.model import WorldModel, WorldModelConfig
 from mqvae_jax.world.rollout import WorldModelFn
 from mqvae_jax.world.training import train_world_models
@@ -214,18 +214,23 @@ class EnsembleModelFn:
         return r[0] if self._fk() else r[..., 0]
 
     def _expectation(self, s0, actions):
+        """Expectation propagation with the ``E`` members as one wide network
+        (:class:`_WideMembers`): every member predicts from the shared state, the members' mean
+        next state is carried, and each member's reward sum is kept. The same function as
+        evaluating the members one by one and averaging (to float rounding), with their first
+        layers and heads as single matmuls (measured: docs/performance.md). Hidden states are
+        ``[features, K]`` (the vector lanes run over the candidates) whatever the members' layout."""
         K = actions.shape[2]
-        fk = self._fk()
-        s0 = jnp.asarray(s0)
-        s = jnp.broadcast_to(s0[:, None], (s0.shape[0], K)) if fk else jnp.broadcast_to(s0, (K, s0.shape[0]))
+        E = self.size
+        wide = _WideMembers(self.members, E)
+        s = jnp.broadcast_to(jnp.asarray(s0)[:, None], (wide.S, K))
 
-        def body(s, a):  # s [S, K] / [K, S], shared by the members; a [A, K]
-            a = a if fk else a.T
-            s_e, r_e = jax.vmap(lambda f: (self._next_state(f, s, a), self._reward(f, s, a)))(self.members)
-            return jnp.mean(s_e, axis=0), r_e  # the members' mean state; r_e [E, K]
+        def body(s, a):  # s [S, K], the members' shared (mean) state; a [A, K]
+            pre = wide.first(s, a)
+            return wide.next_state(pre, s), wide.reward(pre)  # r [E, K]
 
-        _, r = jax.lax.scan(body, s, actions, unroll=self.members.unroll)  # [H, E, K]
-        per_member = jnp.sum(r, axis=0)
+        s, r = jax.lax.scan(body, s, actions[:-1], unroll=self.members.unroll)  # r [H-1, E, K]
+        per_member = jnp.sum(r, axis=0) + wide.reward(wide.first(s, actions[-1]))  # [E, K]
         return jnp.mean(per_member, axis=0), per_member
 
     def _ts_inf(self, s0, actions, with_all: bool):
@@ -261,3 +266,76 @@ class EnsembleModelFn:
         per_member = jnp.sum(r, axis=0)  # [E', E, G]
         own = jnp.diagonal(per_member, axis1=0, axis2=1).T  # [E, G]: each group's own member
         return ungroup(own), ungroup(per_member)
+
+
+def _block_diagonal(w):
+    """``[E, n, m]`` -> the ``[E n, E m]`` block-diagonal matrix of the ``E`` blocks."""
+    E, n, m = w.shape
+    return jnp.einsum("eij,ef->eifj", w, jnp.eye(E, dtype=w.dtype)).reshape(E * n, E * m)
+
+
+class _WideMembers:
+    """The ``E`` members' stacked weights as one wide network for
+    :meth:`EnsembleModelFn._expectation`, hidden states ``[E h, K]`` (member ``e``'s units in rows
+    ``e h : (e + 1) h``, candidates minor), built once per call outside the rollout's loop:
+
+    * first layers, dynamics and reward of every member, side by side: one ``[E (d_1 + r_1), S + A]``
+      matrix, so the shared state enters every member in one product;
+    * deeper layers per member, ``[E, h', h]`` batched products (a block-diagonal matrix measured
+      no faster for the narrow networks and is ``E`` times the FLOPs);
+    * the dynamics mean heads divided by ``E`` side by side, ``[S, E d_L]``: one product gives the
+      members' mean next state; the reward heads block-diagonal, ``[E, E r_L]``: one reward a member.
+
+    Hidden layers are centred per member (:func:`~mqvae_jax.world.layers.centred`), so each
+    member's LayerNorm reduces only ``mean(x^2)`` over its own units."""
+
+    def __init__(self, members: WorldModelFn, E: int):
+        wm = members.wm
+        self.E, self.S = E, wm.state_dim
+        self.tanh = rational_tanh if members.tanh == "rational" else jnp.tanh
+        self.delta = wm.predict_delta
+        dh, (wmean, bmean) = mlp_layers(wm.dyn_params, len(wm.dyn_hidden))  # leading [E] on every array
+        rh, (wr, br) = mlp_layers(wm.rew_params, len(wm.rew_hidden))
+        dh, rh = jax.vmap(centred)(dh), jax.vmap(centred)(rh)
+        self.d1 = E * wm.dyn_hidden[0]
+
+        def cols(w):  # [E, n, h] -> [n, E h]: member e's units in columns e h : (e + 1) h
+            return jnp.moveaxis(w, 0, 1).reshape(w.shape[1], -1)
+
+        w1 = jnp.concatenate([cols(dh[0][0]), cols(rh[0][0])], axis=1).T  # [E (d_1 + r_1), S + A]
+        self.w1s, self.w1a = w1[:, :self.S], w1[:, self.S:]
+        self.b1 = jnp.concatenate([dh[0][1].reshape(-1), rh[0][1].reshape(-1)])
+        self.norm_d, self.norm_r = (dh[0][2], dh[0][3]), (rh[0][2], rh[0][3])
+        # every matrix transposed once here: the loop multiplies from the left
+        self.deep_d = [(jnp.swapaxes(w, 1, 2), b.reshape(-1), g, be) for w, b, g, be in dh[1:]]
+        self.deep_r = [(jnp.swapaxes(w, 1, 2), b.reshape(-1), g, be) for w, b, g, be in rh[1:]]
+        self.wmean = wmean.reshape(-1, self.S).T / E  # [S, E d_L]: the members' mean head
+        self.bmean = jnp.mean(bmean, axis=0)
+        self.wr, self.br = _block_diagonal(wr).T, br.reshape(-1)  # [E, E r_L], [E]: one row a member
+
+    def ln(self, x, g, be):
+        """Each member's LayerNorm + tanh over its own units of ``x [E h, K]`` (centred)."""
+        K = x.shape[-1]
+        x = x.reshape(self.E, -1, K)
+        r = jax.lax.rsqrt(jnp.mean(x * x, axis=1, keepdims=True) + LN_EPS)
+        return self.tanh(x * r * g[..., None] + be[..., None]).reshape(-1, K)
+
+    def first(self, s, a):
+        """First-layer pre-activations of every member, dynamics then reward: ``[E (d_1 + r_1), K]``."""
+        return self.w1s @ s + self.w1a @ a + self.b1[:, None]
+
+    def _deep(self, x, layers):
+        K = x.shape[-1]
+        for w, b, g, be in layers:  # per member: [E, h', h] @ [E, h, K]
+            x = self.ln(jnp.matmul(w, x.reshape(self.E, -1, K)).reshape(-1, K) + b[:, None], g, be)
+        return x
+
+    def next_state(self, pre, s):
+        """The members' mean predicted next state ``[S, K]``."""
+        h = self._deep(self.ln(pre[:self.d1], *self.norm_d), self.deep_d)
+        return self.wmean @ h + self.bmean[:, None] + (s if self.delta else 0.0)
+
+    def reward(self, pre):
+        """Every member's predicted reward ``[E, K]``."""
+        h = self._deep(self.ln(pre[self.d1:], *self.norm_r), self.deep_r)
+        return self.wr @ h + self.br[:, None]
