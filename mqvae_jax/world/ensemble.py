@@ -207,12 +207,6 @@ class EnsembleModelFn:
         x = jnp.concatenate([s, a], axis=0 if self._fk() else -1)
         return self._mlp(wm.dyn_params, len(wm.dyn_hidden), x) + (s if wm.predict_delta else 0.0)
 
-    def _reward(self, f, s, a):  # one member: [K]
-        wm = f.wm
-        x = jnp.concatenate([s, a], axis=0 if self._fk() else -1)
-        r = self._mlp(wm.rew_params, len(wm.rew_hidden), x)
-        return r[0] if self._fk() else r[..., 0]
-
     def _expectation(self, s0, actions):
         """Expectation propagation with the ``E`` members as one wide network
         (:class:`_WideMembers`): every member predicts from the shared state, the members' mean
@@ -227,10 +221,10 @@ class EnsembleModelFn:
 
         def body(s, a):  # s [S, K], the members' shared (mean) state; a [A, K]
             pre = wide.first(s, a)
-            return wide.next_state(pre, s), wide.reward(pre)  # r [E, K]
+            return wide.next_state(pre, s), wide.reward(pre[wide.d1:])  # r [E, K]
 
         s, r = jax.lax.scan(body, s, actions[:-1], unroll=self.members.unroll)  # r [H-1, E, K]
-        per_member = jnp.sum(r, axis=0) + wide.reward(wide.first(s, actions[-1]))  # [E, K]
+        per_member = jnp.sum(r, axis=0) + wide.rewards_at(s, actions[-1])  # [E, K]
         return jnp.mean(per_member, axis=0), per_member
 
     def _ts_inf(self, s0, actions, with_all: bool):
@@ -248,6 +242,7 @@ class EnsembleModelFn:
             own = jax.vmap(lambda f, g: f.score_hak(s0, g))(self.members, groups)  # [E, G]
             return ungroup(own), None
         fk = self._fk()
+        wide = _WideMembers(self.members, E)
         s0 = jnp.asarray(s0)
         S = s0.shape[0]
         s = jnp.broadcast_to(s0[None, :, None], (E, S, G)) if fk else jnp.broadcast_to(s0, (E, G, S))
@@ -257,8 +252,9 @@ class EnsembleModelFn:
 
         def body(s, a):  # s: group e's states [E, S, G] / [E, G, S]; a [E, A, G]
             a = a if fk else jnp.swapaxes(a, 1, 2)
-            # every member's reward at every group's states: [E', E, G]
-            r_all = jax.vmap(lambda f: self._reward(f, flat(s), flat(a)))(self.members).reshape(E, E, G)
+            # every member's reward at every group's states, the reward networks as one wide one: [E', E, G]
+            fs, fa = flat(s), flat(a)
+            r_all = (wide.rewards_at(fs, fa) if fk else wide.rewards_at(fs.T, fa.T)).reshape(E, E, G)
             s_next = jax.vmap(self._next_state)(self.members, s, a)  # each group by its own member
             return s_next, r_all
 
@@ -335,7 +331,13 @@ class _WideMembers:
         h = self._deep(self.ln(pre[:self.d1], *self.norm_d), self.deep_d)
         return self.wmean @ h + self.bmean[:, None] + (s if self.delta else 0.0)
 
-    def reward(self, pre):
-        """Every member's predicted reward ``[E, K]``."""
-        h = self._deep(self.ln(pre[self.d1:], *self.norm_r), self.deep_r)
+    def reward(self, pre_r):
+        """Every member's predicted reward ``[E, K]`` from the reward rows of :meth:`first`."""
+        h = self._deep(self.ln(pre_r, *self.norm_r), self.deep_r)
         return self.wr @ h + self.br[:, None]
+
+    def rewards_at(self, s, a):
+        """Every member's predicted reward ``[E, N]`` at states ``s [S, N]``, actions ``a [A, N]``
+        (the reward networks alone)."""
+        d1 = self.d1
+        return self.reward(self.w1s[d1:] @ s + self.w1a[d1:] @ a + self.b1[d1:, None])
