@@ -39,7 +39,7 @@ import flax.struct as struct
 import jax
 import jax.numpy as jnp
 
-from mqvae_jax.world.layers import LN_EPS, centred, layer_norm, ln_tanh_fk, mlp_layers, rational_tanh
+from mqvae_jax.world.layers import centred, layer_norm, ln_tanh_centred, ln_tanh_fk, mlp_layers, rational_tanh
 from mqvae_jax.world.model import WorldModel, WorldModelConfig
 from mqvae_jax.world.rollout import WorldModelFn
 from mqvae_jax.world.training import train_world_models
@@ -272,7 +272,8 @@ def _block_diagonal(w):
 
 class _WideMembers:
     """The ``E`` members' stacked weights as one wide network for
-    :meth:`EnsembleModelFn._expectation`, hidden states ``[E h, K]`` (member ``e``'s units in rows
+    :meth:`EnsembleModelFn._expectation` (and the disagreement penalty's rewards under TS-inf),
+    hidden states ``[E h, K]`` (member ``e``'s units in rows
     ``e h : (e + 1) h``, candidates minor), built once per call outside the rollout's loop:
 
     * first layers, dynamics and reward of every member, side by side: one ``[E (d_1 + r_1), S + A]``
@@ -312,13 +313,12 @@ class _WideMembers:
     def ln(self, x, g, be):
         """Each member's LayerNorm + tanh over its own units of ``x [E h, K]`` (centred)."""
         K = x.shape[-1]
-        x = x.reshape(self.E, -1, K)
-        r = jax.lax.rsqrt(jnp.mean(x * x, axis=1, keepdims=True) + LN_EPS)
-        return self.tanh(x * r * g[..., None] + be[..., None]).reshape(-1, K)
+        return ln_tanh_centred(x.reshape(self.E, -1, K), g, be, self.tanh, 1).reshape(-1, K)
 
-    def first(self, s, a):
-        """First-layer pre-activations of every member, dynamics then reward: ``[E (d_1 + r_1), K]``."""
-        return self.w1s @ s + self.w1a @ a + self.b1[:, None]
+    def first(self, s, a, rows=slice(None)):
+        """First-layer pre-activations of every member, dynamics then reward, ``[E (d_1 + r_1), K]``
+        (``rows`` of them only)."""
+        return self.w1s[rows] @ s + self.w1a[rows] @ a + self.b1[rows, None]
 
     def _deep(self, x, layers):
         K = x.shape[-1]
@@ -339,5 +339,4 @@ class _WideMembers:
     def rewards_at(self, s, a):
         """Every member's predicted reward ``[E, N]`` at states ``s [S, N]``, actions ``a [A, N]``
         (the reward networks alone)."""
-        d1 = self.d1
-        return self.reward(self.w1s[d1:] @ s + self.w1a[d1:] @ a + self.b1[d1:, None])
+        return self.reward(self.first(s, a, slice(self.d1, None)))

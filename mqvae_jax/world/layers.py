@@ -80,10 +80,12 @@ def centred(layers):
 
 def ln_tanh_centred(x, g, b, tanh, axis):
     """LayerNorm + tanh over ``axis`` (the units) of pre-activations whose mean over the units
-    is already zero (:func:`centred`)."""
+    is already zero (:func:`centred`). ``g`` / ``b`` span the axes up to and including ``axis``
+    (``[units]``, or ``[members, units]`` for an ensemble's ``[E, h, K]``)."""
+    axis = axis % x.ndim
     r = jax.lax.rsqrt(jnp.mean(x * x, axis=axis, keepdims=True) + LN_EPS)
-    gg, bb = (g[:, None], b[:, None]) if axis == 0 else (g, b)
-    return tanh(x * r * gg + bb)
+    trail = (None,) * (x.ndim - 1 - axis)  # broadcast over the axes after the units
+    return tanh(x * r * g[(..., *trail)] + b[(..., *trail)])
 
 
 def check_pallas_options(block_k: int, num_warps: int, tanh: str) -> None:
