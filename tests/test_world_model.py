@@ -9,6 +9,7 @@ from mqvae_jax.plan import cem as planning
 from mqvae_jax import world as W
 from mqvae_jax.experiment.presets import world_config
 from mqvae_jax.world import layers as L
+from mqvae_jax.core.distributions import gaussian_log_prob
 
 
 def _linear_system(n, s_dim=4, a_dim=2, seed=0, noise=0.05):
@@ -292,3 +293,49 @@ def test_standardize_input_config_is_validated_in_one_line_and_stays_out_of_old_
     assert changed == {"train-world", "report"}
     from mqvae_jax.experiment.stages import world_model_config
     assert world_model_config(on).standardize_input and not world_model_config(base).standardize_input
+
+
+def test_beta_nll_is_the_nll_at_beta_0_and_gives_the_means_the_squared_error_gradient_at_beta_1():
+    """``nll_beta``: at 0 the training loss is the NLL (same values); at 1 the gradient reaching
+    each predicted mean is that of 0.5 (x - mean)^2, whatever the predicted std, so a large
+    variance no longer discounts the mean's error (Seitzer et al. 2022)."""
+    d = _linear_system(64, seed=2)
+    cfg = W.WorldModelConfig(dyn_hidden=(8,), rew_hidden=(8,))
+    wm = W.init_world_model(4, 2, cfg, jax.random.PRNGKey(3))
+    args = tuple(jnp.asarray(d[k]) for k in ("s", "a", "s_next", "r"))
+    for got, want in zip(W.beta_nll_terms(wm, *args, 0.0), W.nll_terms(wm, *args)):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6)
+    rng = np.random.default_rng(0)
+    x, mean = rng.normal(size=(5, 3)), rng.normal(size=(5, 3))
+    for log_std in (-2.0, 0.0, 1.5):
+        def loss(m, beta):
+            w = jax.lax.stop_gradient(jnp.exp(2.0 * beta * log_std))
+            return jnp.sum(w * -gaussian_log_prob(jnp.asarray(x), m, jnp.full_like(m, log_std), event_ndim=0))
+        g1 = jax.grad(loss)(jnp.asarray(mean), 1.0)
+        np.testing.assert_allclose(np.asarray(g1), mean - x, rtol=1e-5, atol=1e-6)
+        g0 = jax.grad(loss)(jnp.asarray(mean), 0.0)
+        np.testing.assert_allclose(np.asarray(g0), (mean - x) * np.exp(-2.0 * log_std), rtol=1e-5, atol=1e-6)
+    # the same gradient through the model's own loss: beta = 1 ignores the predicted reward std
+    def rew_loss(rew_p, beta):
+        return jnp.mean(W.beta_nll_terms(wm.replace(rew_params=rew_p), *args, beta)[1])
+    g_b1 = jax.grad(rew_loss)(wm.rew_params, 1.0)
+    g_b0 = jax.grad(rew_loss)(wm.rew_params, 0.0)
+    assert not np.allclose(np.asarray(jax.tree.leaves(g_b1)[0]), np.asarray(jax.tree.leaves(g_b0)[0]))
+    with pytest.raises(ValueError, match="nll_beta"):
+        W.WorldModelConfig(nll_beta=1.5)
+
+
+def test_nll_beta_config_is_validated_in_one_line_and_stays_out_of_old_hashes():
+    from mqvae_jax.experiment import config as C
+    from mqvae_jax.experiment import presets as PR
+    from mqvae_jax.experiment.stages import world_model_config
+
+    base = PR.make_config("stretch-reach", "tiny")
+    with pytest.raises(C.ConfigError) as e:
+        C.validate(C.apply_overrides(base, ["world.nll_beta=2"]))
+    assert e.value.key == "world.nll_beta" and "\n" not in str(e.value)
+    assert "nll_beta" not in C.stage_config(base, "train-world")["world"]
+    assert "nll_beta" not in C.stage_config(base, "report")["all"]["world"]
+    on = C.validate(C.apply_overrides(base, ["world.nll_beta=0.5"]))
+    assert {s for s in C.STAGES if C.stage_hash(on, s) != C.stage_hash(base, s)} == {"train-world", "report"}
+    assert world_model_config(on).nll_beta == 0.5 and world_model_config(base).nll_beta == 0.0

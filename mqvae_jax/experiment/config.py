@@ -259,11 +259,11 @@ _LATER_FIELDS = {
     "evaluate": {"budget_scale": 1.0, "iterations_mode": "budget", "fixed_iterations": 0, "replay_from": "",
                  "propagation": "expectation", "disagreement_penalty": 0.0, "parallel_episodes": 1, "env_workers": 0,
                  "calibration_episodes": 0},
-    "world": {"ensemble_size": 1, "standardize_input": False},
+    "world": {"ensemble_size": 1, "standardize_input": False, "nll_beta": 0.0},
 }
 #: Of those, the ones added after the report's hash came to cover the whole config (``all``):
 #: at their default they stay out of ``all`` too (the earlier ones are in it, as they were).
-_LATER_REPORT_FIELDS = {"world": ("ensemble_size", "standardize_input"),
+_LATER_REPORT_FIELDS = {"world": ("ensemble_size", "standardize_input", "nll_beta"),
                         "evaluate": ("propagation", "disagreement_penalty", "parallel_episodes", "env_workers",
                                      "calibration_episodes"),
                         "collect": ("random_goal_prob",)}

@@ -143,7 +143,11 @@ class WorldStageConfig:
 
     ``standardize_input`` (ours; the paper is silent): fit on latents standardised per dim with
     the training split's mean / std, as model-based RL libraries (mbrl-lib) normalise the
-    model's inputs; the saved model takes raw latents (the map is folded into its first layers)."""
+    model's inputs; the saved model takes raw latents (the map is folded into its first layers).
+
+    ``nll_beta`` (ours; default 0, the paper's NLL): train with beta-NLL (Seitzer et al. 2022),
+    each dimension's NLL weighted by ``stop_gradient(sigma^(2 beta))``, so that a large predicted
+    variance no longer discounts the mean's error in rarely visited states."""
 
     maskings: tuple[str, ...] = ("masked", "unmasked")
     dyn_hidden: tuple[int, ...] = (10, 10)
@@ -158,6 +162,7 @@ class WorldStageConfig:
     num_seeds: int = 1
     ensemble_size: int = 1
     standardize_input: bool = False
+    nll_beta: float = 0.0
 
 
 @dataclasses.dataclass

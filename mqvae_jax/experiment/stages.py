@@ -184,7 +184,7 @@ def world_model_config(cfg: RunConfig, index: int = 0, seed_index: int = 0):
     return WorldModelConfig(dyn_hidden=tuple(w.dyn_hidden), rew_hidden=tuple(w.rew_hidden), dyn_lr=w.dyn_lr,
                             rew_lr=w.rew_lr, batch_size=w.batch_size, epochs=w.epochs,
                             seed=run_seed(cfg, "world", combo_index=index, world_seed=seed_index), predict_delta=w.predict_delta,
-                            standardize_input=w.standardize_input)
+                            standardize_input=w.standardize_input, nll_beta=w.nll_beta)
 
 
 def window_starts(split: Mapping, horizon: int) -> np.ndarray:

@@ -119,6 +119,8 @@ def _validate_world(cfg: RunConfig) -> None:
         _require(v >= 1, f"world.{name}", f"must be >= 1, got {v}")
     _require(not (w.standardize_input and w.predict_delta), "world.standardize_input",
              "needs world.predict_delta=false (a delta head would add the standardised state)")
+    _require(math.isfinite(w.nll_beta) and 0.0 <= w.nll_beta <= 1.0, "world.nll_beta",
+             f"must be in [0, 1] (0: the paper's NLL, 1: the means' squared-error gradient), got {w.nll_beta}")
     _require(w.ensemble_size >= 1, "world.ensemble_size",
              f"must be >= 1 (1: one model, the paper), got {w.ensemble_size}")
 

@@ -68,6 +68,12 @@ class WorldModelConfig:
     # both nets only; the targets stay in latent units), then fold the affine map into the first
     # layers (:func:`fold_input_standardization`): the saved model takes raw latents.
     standardize_input: bool = False
+    # beta-NLL (Seitzer et al. 2022, "On the pitfalls of heteroscedastic uncertainty estimation"):
+    # every dimension's NLL weighted by stop_gradient(sigma^(2 beta)) during training, so the
+    # fit cannot buy a loose mean in rarely seen states with a large variance there. 0 is the
+    # plain NLL (the paper); 1 gives the means the gradient of the squared error. Validation,
+    # model selection and the reported NLL stay the plain NLL.
+    nll_beta: float = 0.0
 
     def __post_init__(self):
         object.__setattr__(self, "dyn_hidden", tuple(int(u) for u in self.dyn_hidden))
@@ -89,6 +95,8 @@ class WorldModelConfig:
         if self.standardize_input and self.predict_delta:
             raise ValueError("standardize_input: needs predict_delta=False (a delta head would add the "
                              "standardised state to a prediction in latent units)")
+        if not 0.0 <= self.nll_beta <= 1.0:
+            raise ValueError(f"nll_beta: must be in [0, 1] (0: the NLL), got {self.nll_beta}")
         if not self.min_log_std < self.max_log_std:
             raise ValueError(f"min_log_std < max_log_std required, got {self.min_log_std}, {self.max_log_std}")
         return self
@@ -183,6 +191,18 @@ def nll_terms(wm: WorldModel, s, a, s_next, r):
     dyn = -gaussian_log_prob(s_next, mean, log_std, event_ndim=1)
     rm, rls = wm.reward(s, a)
     rew = -gaussian_log_prob(r, rm, rls, event_ndim=0)
+    return dyn, rew
+
+
+def beta_nll_terms(wm: WorldModel, s, a, s_next, r, beta: float):
+    """The training loss of ``WorldModelConfig.nll_beta``: per-sample ``(dyn [N], rew [N])``,
+    each dimension's NLL weighted by ``stop_gradient(sigma^(2 beta))`` (beta-NLL, Seitzer et
+    al. 2022). ``beta = 0`` is :func:`nll_terms` exactly; the weight moves no gradient itself."""
+    mean, log_std = wm.dynamics(s, a)
+    w_d = jax.lax.stop_gradient(jnp.exp(2.0 * beta * log_std))
+    dyn = jnp.sum(w_d * -gaussian_log_prob(s_next, mean, log_std, event_ndim=0), axis=-1)
+    rm, rls = wm.reward(s, a)
+    rew = jax.lax.stop_gradient(jnp.exp(2.0 * beta * rls)) * -gaussian_log_prob(r, rm, rls, event_ndim=0)
     return dyn, rew
 
 

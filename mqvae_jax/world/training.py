@@ -28,7 +28,7 @@ import numpy as np
 import optax
 
 from mqvae_jax.world.model import (WorldModel, WorldModelConfig, fold_input_standardization, init_world_model,
-                                   input_standardization, nll_terms)
+                                   beta_nll_terms, input_standardization, nll_terms)
 
 # --------------------------------------------------------------------------- data
 
@@ -177,14 +177,18 @@ class _Fitter(NamedTuple):
 
 
 @functools.lru_cache(maxsize=32)
-def _fitter_cached(template: WorldModel, dyn_lr: float, rew_lr: float, batch_size: int, n: int, has_val: bool):
+def _fitter_cached(template: WorldModel, dyn_lr: float, rew_lr: float, batch_size: int, n: int, has_val: bool,
+                   nll_beta: float = 0.0):
     tx_dyn, tx_rew = optax.adam(dyn_lr), optax.adam(rew_lr)
     bs = min(batch_size, n)
     n_batches = n // bs  # drop the ragged tail; the permutation changes every epoch
 
     def loss_fn(dyn_p, rew_p, batch):
         m = template.replace(dyn_params=dyn_p, rew_params=rew_p)
-        dyn, rew = nll_terms(m, batch["s"], batch["a"], batch["s_next"], batch["r"])
+        if nll_beta:
+            dyn, rew = beta_nll_terms(m, batch["s"], batch["a"], batch["s_next"], batch["r"], nll_beta)
+        else:
+            dyn, rew = nll_terms(m, batch["s"], batch["a"], batch["s_next"], batch["r"])
         return jnp.mean(dyn) + jnp.mean(rew), (jnp.mean(dyn), jnp.mean(rew))
 
     def init(params):
@@ -236,7 +240,7 @@ def _fitter_cached(template: WorldModel, dyn_lr: float, rew_lr: float, batch_siz
 def _fitter(template: WorldModel, cfg: WorldModelConfig, n: int, has_val: bool) -> _Fitter:
     # the template's parameters are replaced inside; only its static structure matters for the cache
     return _fitter_cached(template.replace(dyn_params=None, rew_params=None), float(cfg.dyn_lr), float(cfg.rew_lr),
-                          int(cfg.batch_size), int(n), bool(has_val))
+                          int(cfg.batch_size), int(n), bool(has_val), float(cfg.nll_beta))
 
 
 def _all_finite(tree) -> jax.Array:
