@@ -252,7 +252,9 @@ def _silent_flip(ref, tmp_path, item):
     files = sorted(p.relative_to(ref) for p in (ref / "checkpoints" / "3" / "state").rglob("d/*") if p.is_file())
     for rel in files:
         size = (ref / rel).stat().st_size
-        for frac in (0.5, 0.3, 0.7, 0.9):
+        # tensorstore may lay the arrays out in another order from one write to the next, so a
+        # few fixed offsets can all miss ``item``: a 1/32 grid after the usual hits
+        for frac in (0.5, 0.3, 0.7, 0.9) + tuple(i / 32 for i in range(1, 32) if i / 32 not in (0.5,)):
             shutil.rmtree(probe, ignore_errors=True)
             shutil.copytree(ref, probe)
             off = int(size * frac)
