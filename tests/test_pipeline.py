@@ -346,6 +346,27 @@ def test_reward_landscape_reports_the_true_reward_at_rest_and_the_world_models_p
         assert np.all(np.isfinite(t["pred"]))
 
 
+def test_latent_grid_probe_pairs_every_arm_height_with_every_object_height(tiny_run):
+    """scripts/latent_grid_probe.py: row i * H + j of the grid is arm height i with object height j,
+    and on a finished run every probe score and both variances are finite."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "latent_grid_probe.py"
+    spec = importlib.util.spec_from_file_location("latent_grid_probe", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    zs, hs = (0.05, 0.25, 0.45), (0.2, 0.4)
+    g = mod.grid_states(0.935, zs, hs)
+    assert g.shape == (6, 3) and np.all(g[:, 0] == 0.935)
+    assert [tuple(r) for r in g[:, 1:]] == [(z, h) for z in zs for h in hs]
+    res = mod.grid_probe(tiny_run, "qvae", arm_z=zs, heights=hs, mlp_steps=20)
+    assert res["object_heights"] == list(hs) and res["arm_z"] == list(zs)
+    for v in res["probe"].values():
+        assert set(v["grid"]) == {"z", "target_z"} and all(np.isfinite(x) for x in v["grid"].values())
+    assert res["variance"]["object"] >= 0 and res["variance"]["arm"] > 0
+
+
 def test_an_ensemble_run_trains_members_per_seed_and_plans_over_them(tiny_run, tmp_path):
     """world.ensemble_size=2 on a finished run: train-world reruns (its config changed), each
     world-model file holds 2 members, and evaluate records the ensemble options it planned with."""
