@@ -166,8 +166,7 @@ def make_config(task: str, preset: str = "quick") -> RunConfig:
     t, w, e = cfg.train, cfg.world, cfg.evaluate
     if preset == "quick":
         cfg.label = "quick: CPU-sized settings (few seeds, epochs and trials), NOT the paper's scale"
-        # ~1,100 t-Adam steps per seed on stretch-reach: a 10x learning rate makes them count
-        # (labelled in the report).
+        # Few t-Adam steps per seed: a 10x learning rate makes them count (labelled in the report).
         t.num_seeds, t.epochs, t.batch_size, t.learning_rate, t.checkpoint_every = 2, 12, 32, 1e-3, 4
         e.trials, e.episodes = 2, 3
         w.num_seeds = 1
@@ -176,6 +175,12 @@ def make_config(task: str, preset: str = "quick") -> RunConfig:
             # The paper's 2,983 tuples (6 s to collect on the CPU) and world-model training: with
             # 600 tuples no quick policy reached a target, with these they do (docs/pipeline.md).
             cfg.collect.preset = "paper"
+            # One VAE seed per method for 48 epochs (~4,500 t-Adam steps) instead of two for 12:
+            # the same CPU time, and the object's height enters the q-VAE's latent between 24 and
+            # 48 epochs (scored where arm and object move independently, scripts/latent_grid_probe.py;
+            # docs/stretch_reach.md). Three world-model seeds make 18 trials per policy.
+            t.num_seeds, t.epochs = 1, 48
+            w.num_seeds = 3
             e.combos = ("beta_vae:unmasked", "qvae:masked")
         else:
             cfg.collect.preset = "quick"
