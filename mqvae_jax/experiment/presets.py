@@ -176,7 +176,7 @@ def make_config(task: str, preset: str = "quick") -> RunConfig:
             # 600 tuples no quick policy reached a target, with these they do (docs/pipeline.md).
             cfg.collect.preset = "paper"
             # One VAE seed per method for 48 epochs (~4,500 t-Adam steps) instead of two for 12:
-            # the same CPU time, and the object's height enters the q-VAE's latent between 24 and
+            # about the same CPU time, and the object's height enters the q-VAE's latent between 24 and
             # 48 epochs (scored where arm and object move independently, scripts/latent_grid_probe.py;
             # docs/stretch_reach.md). Three world-model seeds make 18 trials per policy.
             t.num_seeds, t.epochs = 1, 48
