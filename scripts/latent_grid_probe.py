@@ -45,10 +45,11 @@ def grid_probe(root: Path, method: str, arm_z=None, heights=None, mlp_steps: int
     from mqvae_jax.core.networks import image_to_unit
     from mqvae_jax.experiment.config import load_config
     from mqvae_jax.experiment.layout import dataset_dir
-    from mqvae_jax.vae.io import encode_dataset, load_vae
+    from mqvae_jax.experiment.stages import load_analysis
+    from mqvae_jax.vae.io import load_vae
 
     cfg = load_config(root / "config.json")
-    analysis = json.loads((root / "analyze" / method / "analysis.json").read_text())
+    analysis, lat = load_analysis(root, method)  # the mask and the splits' encoder means analyze wrote
     mask = np.asarray(analysis["mask"], bool)
     model, params = load_vae(root / "train-vae" / method)
     env = StretchReach(**cfg.collect.env_options())  # the camera the run was trained with
@@ -69,9 +70,8 @@ def grid_probe(root: Path, method: str, arm_z=None, heights=None, mlp_steps: int
                      for z in zs])  # [arm z, object h, |Z|]
     g_state = grid_states(y, zs, hs)
     g_z = grid.reshape(-1, grid.shape[-1])
-    tr, te = splits["train"], splits["test"]
-    z_tr, z_te = (np.asarray(encode_dataset(model, params, s["img"], s["vec"])[0]) for s in (tr, te))
-    s_tr, s_te = tr["state"][:, cols], te["state"][:, cols]
+    z_tr, z_te = lat["train_z_mean"], lat["test_z_mean"]
+    s_tr, s_te = splits["train"]["state"][:, cols], splits["test"]["state"][:, cols]
     probe = {}
     for dims_name, dims in (("all", None), ("active", mask)):
         for kind in ("linear", "mlp"):
