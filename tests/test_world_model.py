@@ -9,7 +9,6 @@ from mqvae_jax.plan import cem as planning
 from mqvae_jax import world as W
 from mqvae_jax.experiment.presets import world_config
 from mqvae_jax.world import layers as L
-from mqvae_jax.core.distributions import gaussian_log_prob
 
 
 def _linear_system(n, s_dim=4, a_dim=2, seed=0, noise=0.05):
@@ -309,8 +308,7 @@ def test_beta_nll_is_the_nll_at_beta_0_and_gives_the_means_the_squared_error_gra
     x, mean = rng.normal(size=(5, 3)), rng.normal(size=(5, 3))
     for log_std in (-2.0, 0.0, 1.5):
         def loss(m, beta):
-            w = jax.lax.stop_gradient(jnp.exp(2.0 * beta * log_std))
-            return jnp.sum(w * -gaussian_log_prob(jnp.asarray(x), m, jnp.full_like(m, log_std), event_ndim=0))
+            return jnp.sum(W.beta_nll(jnp.asarray(x), m, jnp.full_like(m, log_std), beta))
         g1 = jax.grad(loss)(jnp.asarray(mean), 1.0)
         np.testing.assert_allclose(np.asarray(g1), mean - x, rtol=1e-5, atol=1e-6)
         g0 = jax.grad(loss)(jnp.asarray(mean), 0.0)

@@ -7,7 +7,7 @@ public names of ``model``, ``training``, ``rollout`` and ``ensemble`` are re-exp
 
 from mqvae_jax.world.layers import check_pallas_options, mlp_layers, rational_tanh  # noqa: F401
 from mqvae_jax.world.model import (  # noqa: F401
-    ENSEMBLE_FORMAT_VERSION, FORMAT_VERSION, WorldModel, WorldModelConfig, WorldModelError, beta_nll_terms,
+    ENSEMBLE_FORMAT_VERSION, FORMAT_VERSION, WorldModel, WorldModelConfig, WorldModelError, beta_nll, beta_nll_terms,
     decode_states, divergence_bound, fold_input_standardization, init_world_model, input_standardization, layer_sizes,
     load_world_model, nll, nll_terms, param_count, save_world_model, unmask_latent,
 )

@@ -194,16 +194,20 @@ def nll_terms(wm: WorldModel, s, a, s_next, r):
     return dyn, rew
 
 
+def beta_nll(x, mean, log_std, beta: float):
+    """Elementwise beta-NLL (Seitzer et al. 2022): the Gaussian NLL of ``x`` weighted by
+    ``stop_gradient(sigma^(2 beta))``. The weight moves no gradient itself, so at ``beta = 1``
+    the gradient reaching ``mean`` is that of ``0.5 (x - mean)^2``; ``beta = 0`` is the NLL."""
+    return jax.lax.stop_gradient(jnp.exp(2.0 * beta * log_std)) * -gaussian_log_prob(x, mean, log_std, event_ndim=0)
+
+
 def beta_nll_terms(wm: WorldModel, s, a, s_next, r, beta: float):
-    """The training loss of ``WorldModelConfig.nll_beta``: per-sample ``(dyn [N], rew [N])``,
-    each dimension's NLL weighted by ``stop_gradient(sigma^(2 beta))`` (beta-NLL, Seitzer et
-    al. 2022). ``beta = 0`` is :func:`nll_terms` exactly; the weight moves no gradient itself."""
+    """The training loss of ``WorldModelConfig.nll_beta``: per-sample ``(dyn [N], rew [N])`` of
+    :func:`beta_nll`, summed over the state dims as :func:`nll_terms` sums its NLL (which it
+    equals at ``beta = 0``)."""
     mean, log_std = wm.dynamics(s, a)
-    w_d = jax.lax.stop_gradient(jnp.exp(2.0 * beta * log_std))
-    dyn = jnp.sum(w_d * -gaussian_log_prob(s_next, mean, log_std, event_ndim=0), axis=-1)
     rm, rls = wm.reward(s, a)
-    rew = jax.lax.stop_gradient(jnp.exp(2.0 * beta * rls)) * -gaussian_log_prob(r, rm, rls, event_ndim=0)
-    return dyn, rew
+    return jnp.sum(beta_nll(s_next, mean, log_std, beta), axis=-1), beta_nll(r, rm, rls, beta)
 
 
 @jax.jit
