@@ -386,3 +386,32 @@ def test_an_ensemble_run_trains_members_per_seed_and_plans_over_them(tiny_run, t
         assert isinstance(wm, WorldEnsemble) and wm.size == 2, f
     summary = json.loads((out / "evaluate" / "summary.json").read_text())
     assert summary["ensemble"] == {"ensemble_size": 2, "propagation": "ts_inf", "disagreement_penalty": 0.5}
+
+
+def test_vaes_and_world_models_trained_in_worker_processes_equal_those_trained_here(tiny_run, tmp_path):
+    """train.workers / world.workers = 2 on the tiny run's dataset: the methods and the
+    combinations train in spawned processes, and every VAE parameter and world-model file equals
+    the one the tiny run (one process) wrote; the stages' config hashes do not change."""
+    import shutil
+
+    import jax
+
+    from mqvae_jax import vae
+
+    out = tmp_path / "run"
+    out.mkdir()
+    for s in ("collect", "config.json"):
+        (shutil.copytree if (tiny_run / s).is_dir() else shutil.copy)(tiny_run / s, out / s)
+    rc = P.run_main(["stretch-reach", "--preset", "tiny", "--out", str(out), "--no-progress", "--stages",
+                     "collect,train-vae,analyze,train-world", "--set", "train.workers=2", "--set", "world.workers=2"])
+    assert rc == 0
+    for s in ("train-vae", "train-world"):
+        assert (json.loads((out / s / "stage.json").read_text())["config_hash"]
+                == json.loads((tiny_run / s / "stage.json").read_text())["config_hash"])
+    for m in ("beta_vae", "qvae"):
+        (_, a), (_, b) = vae.load_vae(tiny_run / "train-vae" / m), vae.load_vae(out / "train-vae" / m)
+        assert all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b))), m
+    files = sorted(p.relative_to(tiny_run) for p in (tiny_run / "train-world").rglob("world_model.npz"))
+    assert len(files) == 4 * 2  # 4 combinations x 2 world-model seeds
+    for f in files:
+        assert (tiny_run / f).read_bytes() == (out / f).read_bytes(), f

@@ -251,7 +251,7 @@ def validate(cfg: RunConfig) -> RunConfig:
 # --------------------------------------------------------------------------- hashing
 
 _LATER_FIELDS = {
-    "train": {"compute_dtype": "float32", "vec_standardize": False},
+    "train": {"compute_dtype": "float32", "vec_standardize": False, "workers": 0},
     "analyze": {"probe": True, "probe_mlp_steps": 1500, "probe_seeds": 0, "minimal_max_loss": 0.005,
                 "minimal_steps": 3000},
     "collect": {"camera_exposure": 1.0, "camera_light_jitter": 0.0, "camera_sensor_noise": 0.0,
@@ -259,11 +259,12 @@ _LATER_FIELDS = {
     "evaluate": {"budget_scale": 1.0, "iterations_mode": "budget", "fixed_iterations": 0, "replay_from": "",
                  "propagation": "expectation", "disagreement_penalty": 0.0, "parallel_episodes": 1, "env_workers": 0,
                  "calibration_episodes": 0},
-    "world": {"ensemble_size": 1, "standardize_input": False, "nll_beta": 0.0},
+    "world": {"ensemble_size": 1, "standardize_input": False, "nll_beta": 0.0, "workers": 0},
 }
 #: Of those, the ones added after the report's hash came to cover the whole config (``all``):
 #: at their default they stay out of ``all`` too (the earlier ones are in it, as they were).
-_LATER_REPORT_FIELDS = {"world": ("ensemble_size", "standardize_input", "nll_beta"),
+_LATER_REPORT_FIELDS = {"world": ("ensemble_size", "standardize_input", "nll_beta", "workers"),
+                        "train": ("workers",),
                         "evaluate": ("propagation", "disagreement_penalty", "parallel_episodes", "env_workers",
                                      "calibration_episodes"),
                         "collect": ("random_goal_prob",)}
@@ -293,6 +294,10 @@ def stage_config(cfg: RunConfig, stage: str) -> dict:
     if isinstance(out.get("evaluate"), dict):
         # nor how many processes step the evaluation's simulators
         out["evaluate"] = {k: v for k, v in out["evaluate"].items() if k != "env_workers"}
+    for sec in ("train", "world"):
+        # nor how many processes train the methods / combinations (mqvae_jax.experiment.parallel)
+        if isinstance(out.get(sec), dict):
+            out[sec] = {k: v for k, v in out[sec].items() if k != "workers"}
     if stage == "train-vae":
         # Only the trained methods' hyperparameters matter.
         out["methods"] = {m: d["methods"][m] for m in cfg.train.methods}

@@ -22,13 +22,15 @@ class StageContext:
     ``dir`` is where the stage writes: ``workdir`` when given (the pipeline passes the
     stage's temporary folder ``ROOT/.<stage>.partial``, swapped in for ``ROOT/<stage>`` once the
     outputs are valid), else ``ROOT/<stage>``. Other stages' outputs are read through
-    :meth:`path`."""
+    :meth:`path`. ``progress`` turns on log lines and bars, ``bars`` can turn the bars off
+    alone (in worker processes, whose bars would overwrite each other)."""
 
     cfg: RunConfig
     root: Path
     stage: str
     progress: bool = True
     workdir: Path | None = None
+    bars: bool = True
 
     @property
     def dir(self) -> Path:
@@ -50,3 +52,11 @@ def task_module(task: str):
     return importlib.import_module(name)
 
 
+def progress_items(items, progress: bool, desc: str):
+    """``items`` as a list, behind a transient tqdm bar when ``progress``."""
+    items = list(items)
+    if not progress:
+        return items
+    from tqdm.auto import tqdm
+
+    return tqdm(items, desc=desc, unit="item", leave=False)

@@ -86,7 +86,10 @@ class TrainStageConfig:
     ``compute_dtype``: ``"float32"`` (the paper) or ``"bfloat16"`` activations during
     training (mixed precision, faster on a GPU; see :class:`mqvae_jax.vae.train.TrainConfig`).
     ``vec_standardize``: standardise the vector observation with the training split's statistics
-    (:class:`mqvae_jax.vae.config.TrainConfig`)."""
+    (:class:`mqvae_jax.vae.config.TrainConfig`).
+    ``workers``: processes training the methods side by side (0: one per method up to the core
+    count on a CPU backend, 1 on an accelerator; :mod:`mqvae_jax.experiment.parallel`); the
+    numbers do not depend on it."""
 
     methods: tuple[str, ...] = ("beta_vae", "qvae")
     num_seeds: int = 25
@@ -100,6 +103,7 @@ class TrainStageConfig:
     max_train: int = 0
     compute_dtype: str = "float32"
     vec_standardize: bool = False
+    workers: int = 0
 
 
 @dataclasses.dataclass
@@ -147,7 +151,11 @@ class WorldStageConfig:
 
     ``nll_beta`` (ours; default 0, the paper's NLL): train with beta-NLL (Seitzer et al. 2022),
     each dimension's NLL weighted by ``stop_gradient(sigma^(2 beta))``, so that a large predicted
-    variance no longer discounts the mean's error in rarely visited states."""
+    variance no longer discounts the mean's error in rarely visited states.
+
+    ``workers``: processes training the method x masking combinations side by side (0: one per
+    combination up to the core count on a CPU backend, 1 on an accelerator); the numbers do not
+    depend on it."""
 
     maskings: tuple[str, ...] = ("masked", "unmasked")
     dyn_hidden: tuple[int, ...] = (10, 10)
@@ -163,6 +171,7 @@ class WorldStageConfig:
     ensemble_size: int = 1
     standardize_input: bool = False
     nll_beta: float = 0.0
+    workers: int = 0
 
 
 @dataclasses.dataclass

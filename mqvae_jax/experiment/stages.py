@@ -17,11 +17,11 @@ import numpy as np
 
 from mqvae_jax.experiment.config import ConfigError, RunConfig, run_seed
 from mqvae_jax.experiment.layout import (
-    dataset_dir, method_dirs, read_json, world_name, world_seed_dir, write_json,
+    dataset_dir, method_dirs, read_json, world_name, write_json,
 )
 
 
-from mqvae_jax.experiment.context import StageContext, StageError, task_module  # noqa: E402,F401
+from mqvae_jax.experiment.context import StageContext, StageError, progress_items, task_module  # noqa: E402,F401
 
 
 # --------------------------------------------------------------------------- stage 1: collect
@@ -85,19 +85,76 @@ def train_config_for(cfg: RunConfig, method_index: int = 0):
 
 
 def stage_train_vae(ctx: StageContext) -> dict:
-    from mqvae_jax import vae as train_mod
+    """Every method's seeds trained (resumed from their checkpoints), the methods in
+    ``train.workers`` processes side by side (:mod:`mqvae_jax.experiment.parallel`)."""
+    from mqvae_jax.experiment.parallel import job_workers, run_jobs
 
     data = _train_dataset(ctx)
-    out = {}
-    for i, m in enumerate(ctx.cfg.train.methods):
-        ctx.log(f"method {m} ({i + 1}/{len(ctx.cfg.train.methods)}): {ctx.cfg.train.num_seeds} seeds x "
-                f"{ctx.cfg.train.epochs} epochs in one program; its first epoch includes compiling it "
-                "(about a minute on a 2-core CPU, less when the compilation cache has it)")
-        summary = train_mod.train_vae(data, ctx.dir / m, ctx.cfg.qvae_config(m), train_config_for(ctx.cfg, i),
-                                      resume=True, progress=ctx.progress)
-        out[m] = {k: summary.get(k) for k in ("median_seed", "diverged", "seeds")
-                  if k in summary}
-    return out
+    t = ctx.cfg.train
+    jobs = [(data, ctx.dir / m, ctx.cfg.qvae_config(m), train_config_for(ctx.cfg, i)) for i, m in enumerate(t.methods)]
+    workers = job_workers(t.workers, len(jobs))
+    if workers <= 1:
+        for i, m in enumerate(t.methods):
+            ctx.log(f"method {m} ({i + 1}/{len(t.methods)}): {t.num_seeds} seeds x {t.epochs} epochs in one program; "
+                    "its first epoch includes compiling it (about a minute on a 2-core CPU, less when the "
+                    "compilation cache has it)")
+        summaries = [train_vae_job(*job, progress=ctx.progress) for job in jobs]
+    else:
+        ctx.log(f"methods {', '.join(t.methods)}: {t.num_seeds} seeds x {t.epochs} epochs each, {workers} processes "
+                "side by side (train.workers); the first epochs include compiling")
+        with _epoch_bar(ctx, [ctx.dir / m for m in t.methods], t.epochs) as poll:
+            summaries = run_jobs(train_vae_job, jobs, workers, poll=poll)
+    return dict(zip(t.methods, summaries))
+
+
+def train_vae_job(dataset, out_dir, qvae_config, train_config, progress: bool = False) -> dict:
+    """One method's :func:`mqvae_jax.vae.train_vae` (resumed), its entry of the stage summary
+    (module level: a worker process runs it)."""
+    from mqvae_jax import vae as train_mod
+
+    summary = train_mod.train_vae(dataset, out_dir, qvae_config, train_config, resume=True, progress=progress)
+    return {k: summary.get(k) for k in ("median_seed", "diverged", "seeds") if k in summary}
+
+
+class _epoch_bar:
+    """A bar over the epochs of every method training in workers, read from their
+    ``metrics.jsonl`` (each row names its epoch) when polled."""
+
+    def __init__(self, ctx: StageContext, dirs, epochs: int):
+        self.ctx, self.dirs, self.epochs, self.bar = ctx, list(dirs), epochs, None
+
+    def __enter__(self):
+        if self.ctx.progress:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=self.epochs * len(self.dirs), desc=f"train-vae ({len(self.dirs)} methods)",
+                            unit="epoch", dynamic_ncols=True)
+        return self.poll
+
+    def poll(self) -> None:
+        if self.bar is not None:
+            self.bar.n = sum(_last_epoch(d / "metrics.jsonl") for d in self.dirs)
+            self.bar.refresh()
+
+    def __exit__(self, *exc):
+        if self.bar is not None:
+            self.poll()
+            self.bar.close()
+
+
+def _last_epoch(path: Path) -> int:
+    import json
+
+    try:
+        lines = path.read_text().splitlines()
+    except OSError:
+        return 0
+    for line in reversed(lines):
+        try:
+            return int(json.loads(line)["epoch"])
+        except (ValueError, KeyError, TypeError):
+            continue  # a line being written
+    return 0
 
 
 # --------------------------------------------------------------------------- stage 3: analyze
@@ -131,7 +188,7 @@ def stage_analyze(ctx: StageContext) -> dict:
         minimal = probes.minimal_realization(ctx, splits, names)
         write_json(ctx.dir / "minimal.json", minimal)
         out["minimal"] = {k: minimal[k] for k in ("minimal", "dimension", "max_loss")}
-    for m, mdir in _iter(method_dirs(ctx.root, ctx.cfg).items(), ctx.progress, "analyze"):
+    for m, mdir in progress_items(method_dirs(ctx.root, ctx.cfg).items(), ctx.progress, "analyze"):
         model, params = train_mod.load_vae(mdir)
         lat = {}
         for s in SPLITS:
@@ -175,156 +232,9 @@ def load_analysis(root, method: str) -> tuple[dict, dict]:
 
 # --------------------------------------------------------------------------- stage 4: train-world
 
-
-def world_model_config(cfg: RunConfig, index: int = 0, seed_index: int = 0):
-    """World-model config of combination ``index``, world-model seed ``seed_index``."""
-    from mqvae_jax.world import WorldModelConfig
-
-    w = cfg.world
-    return WorldModelConfig(dyn_hidden=tuple(w.dyn_hidden), rew_hidden=tuple(w.rew_hidden), dyn_lr=w.dyn_lr,
-                            rew_lr=w.rew_lr, batch_size=w.batch_size, epochs=w.epochs,
-                            seed=run_seed(cfg, "world", combo_index=index, world_seed=seed_index), predict_delta=w.predict_delta,
-                            standardize_input=w.standardize_input, nll_beta=w.nll_beta)
-
-
-def window_starts(split: Mapping, horizon: int) -> np.ndarray:
-    """Indices ``i`` whose tuples ``i .. i+H-1`` are consecutive steps of one episode."""
-    ep, st = split["episode"], split["step"]
-    n = ep.shape[0]
-    if n < horizon:
-        return np.zeros((0,), np.int64)
-    ok = np.ones(n - horizon + 1, bool)
-    for h in range(1, horizon):
-        ok &= (ep[h:n - horizon + 1 + h] == ep[: n - horizon + 1]) & (st[h:n - horizon + 1 + h] == st[: n - horizon + 1] + h)
-    return np.flatnonzero(ok)
-
-
-def stage_train_world(ctx: StageContext) -> dict:
-    """World models of every method x masking: every seed trained and saved, seed 0 evaluated."""
-    from mqvae_jax.core.data import load_dataset
-
-    splits, _ = load_dataset(dataset_dir(ctx.root))
-    pred_starts = _prediction_starts(ctx.cfg, splits["test"])
-    out = {}
-    jobs = [(m, k) for m in ctx.cfg.train.methods for k in ctx.cfg.world.maskings]
-    for j, (m, k) in enumerate(_iter(jobs, ctx.progress, "world models")):
-        out[world_name(m, k)] = _train_world_combo(ctx, j, m, k, splits, pred_starts)
-    return out
-
-
-def _prediction_starts(cfg: RunConfig, test: Mapping) -> np.ndarray:
-    """The test windows of the open-loop predictions (Fig. exp_pred), the same for every combination."""
-    w = cfg.world
-    starts = window_starts(test, w.horizon)
-    rng = np.random.default_rng(run_seed(cfg, "windows"))
-    return np.sort(rng.choice(starts, size=min(w.num_pred, len(starts)), replace=False)) if len(starts) else starts
-
-
-def _train_world_combo(ctx: StageContext, j: int, m: str, k: str, splits: Mapping, pred_starts) -> dict:
-    """Combination ``j`` (method ``m``, masking ``k``): its world models trained, saved and
-    evaluated; returns its entry of the stage's summary."""
-    from mqvae_jax import world as wmod
-
-    info, lat = load_analysis(ctx.root, m)
-    mask = np.asarray(info["mask"], bool) if k == "masked" else None
-    if mask is not None and not mask.any():
-        # A fully collapsed latent space leaves no state; record it instead of failing the run.
-        ctx.log(f"{m}/{k}: no active dimension (all std <= {info['threshold']}); world model skipped")
-        return {"skipped": "no active latent dimension"}
-    data = {s: wmod.latent_transitions(lat[f"{s}_z_mean"], lat[f"{s}_next_z_mean"], splits[s]["action"],
-                                       splits[s]["reward"], mask) for s in ("train", "val", "test")}
-    folder = ctx.dir / world_name(m, k)
-    seeds, trained = _train_world_seeds(ctx, j, f"{m}/{k}", data, mask, lat, folder)
-    # The figures' data and the summary describe seed 0 (its member 0 for an ensemble).
-    wcfg, wm, nll = trained[0]
-    _save_test_eval(ctx, m, wm, nll, data["test"], splits["test"], lat, mask, pred_starts, folder)
-    sizes = {"params": wmod.param_count(wm), "io": wmod.layer_sizes(wm), "state_dim": wm.state_dim}
-    rec = {"method": m, "masking": k, "state_dim": int(wm.state_dim), **sizes,
-           "test_nll_dyn_mean": float(np.mean(nll["dyn"])), "test_nll_dyn_max": float(np.max(nll["dyn"])),
-           "test_nll_rew_mean": float(np.mean(nll["rew"])), "test_nll_rew_max": float(np.max(nll["rew"])),
-           "config": wcfg.to_dict(), "world_seeds": seeds}
-    if ctx.cfg.world.ensemble_size > 1:
-        rec["ensemble_size"] = ctx.cfg.world.ensemble_size  # params / io / the figures are one member's
-    write_json(folder / "summary.json", rec)
-    ctx.log(f"{m}/{k}: S={wm.state_dim}, params {rec['params']['total']}, test NLL dyn "
-            f"{rec['test_nll_dyn_mean']:.3f} rew {rec['test_nll_rew_mean']:.3f}")
-    return {key: rec[key] for key in ("state_dim", "params", "test_nll_dyn_mean", "test_nll_rew_mean")}
-
-
-def _train_world_seeds(ctx: StageContext, j: int, name: str, data: Mapping, mask, lat: Mapping, folder: Path):
-    """Every world-model seed of combination ``j`` trained and saved: ``(seed records,
-    [(config, model, test NLL)] of each seed's first member)``."""
-    import jax
-
-    from mqvae_jax import world as wmod
-
-    cfg, w = ctx.cfg, ctx.cfg.world
-    seeds, trained = [], []
-    # Every world-model seed of the combination (and, with world.ensemble_size > 1, every
-    # member of its ensemble) in one vmapped program; with one model per seed each equals a
-    # model trained alone with its seed (world.training.train_world_models).
-    E = w.ensemble_size
-    wcfgs = [world_model_config(cfg, j, si) for si in range(w.num_seeds)]
-    wms, hists = wmod.train_world_ensembles(data["train"], data["val"], wcfgs[0],
-                                            [jax.random.PRNGKey(c.seed) for c in wcfgs], E,
-                                            progress=ctx.progress, mask=mask,
-                                            latent_dim=lat["train_z_mean"].shape[1])
-    for si, (wcfg_i, wm_i, hist) in enumerate(zip(wcfgs, wms, hists)):
-        rec_i, member0 = _save_world_seed(ctx, folder, si, wcfg_i, wm_i, hist, data["test"], name)
-        seeds.append(rec_i)
-        trained.append(member0)
-    return seeds, trained
-
-
-def _save_world_seed(ctx: StageContext, folder: Path, si: int, wcfg_i, wm_i, hist, test: Mapping, name: str):
-    """Seed ``si``'s model file, history, NLL curves and test NLL: ``(its record, (config,
-    first member, its test NLL))``; a diverged member is logged."""
-    from mqvae_jax import world as wmod
-    from mqvae_jax.core.events import write_curves
-
-    E = ctx.cfg.world.ensemble_size
-    sdir = world_seed_dir(folder, si)
-    sdir.mkdir(parents=True, exist_ok=True)
-    wmod.save_world_model(sdir / "world_model.npz", wm_i)  # an ensemble: one file of E members
-    members = wm_i.members() if E > 1 else [wm_i]
-    member_hists = hist if E > 1 else [hist]
-    write_json(sdir / "history.json", {"members": hist} if E > 1 else hist)
-    write_curves(sdir / "tensorboard", {(f"member{e}/" if E > 1 else "") + f"{part}/nll_{net}": h[f"{part}_{net}"]
-                                        for e, h in enumerate(member_hists)
-                                        for part in ("train", "val") for net in ("dyn", "rew")})
-    nlls = [{key: np.asarray(v) for key, v in wmod.nll(mem, test).items()} for mem in members]
-    dead = [(e, h["diverged_epoch"]) for e, h in enumerate(member_hists) if h["diverged_epoch"] is not None]
-    rec_i = {"seed_index": si, "seed": wcfg_i.seed, "dir": str(sdir.relative_to(folder)),
-             # an ensemble's: the mean over its members of each member's mean test NLL
-             "test_nll_dyn_mean": float(np.mean([np.mean(n["dyn"]) for n in nlls])),
-             "test_nll_rew_mean": float(np.mean([np.mean(n["rew"]) for n in nlls])),
-             "diverged_epoch": min(d for _, d in dead) if dead else None,
-             "nll_bound": wmod.divergence_bound(members[0])}
-    if E > 1:
-        rec_i["ensemble_size"] = E
-        rec_i["members"] = [{"member": e, "test_nll_dyn_mean": float(np.mean(n["dyn"])),
-                             "test_nll_rew_mean": float(np.mean(n["rew"])),
-                             "diverged_epoch": h["diverged_epoch"]}
-                            for e, (n, h) in enumerate(zip(nlls, member_hists))]
-    for e, d in dead:
-        ctx.log(f"{name} seed {si}{f' member {e}' if E > 1 else ''}: diverged at epoch {d} (non-finite "
-                f"loss, gradient or update); it keeps its parameters from before")
-    return rec_i, (wcfg_i, members[0], nlls[0])
-
-
-def _save_test_eval(ctx: StageContext, m: str, wm, nll: Mapping, test_data: Mapping, test: Mapping, lat: Mapping,
-                    mask, pred_starts, folder: Path) -> None:
-    """``test_eval.npz``: the test NLL, one-step reward predictions and decoded open-loop predictions."""
-    from mqvae_jax import vae as train_mod
-    from mqvae_jax import world as wmod
-
-    # One-step reward prediction on the test split (Fig. exp_reward).
-    r_mean, _ = wm.reward(test_data["s"], test_data["a"])
-    # H-step open-loop predictions from test windows, decoded by the VAE (Fig. exp_pred).
-    model, params = train_mod.load_vae(Path(ctx.root) / "train-vae" / m)
-    pred = _open_loop_predictions(wmod, wm, model, params, test, lat, mask, pred_starts, ctx.cfg.world.horizon)
-    np.savez(folder / "test_eval.npz", nll_dyn=nll["dyn"], nll_rew=nll["rew"],
-             reward_pred=np.asarray(r_mean, np.float32), reward_true=test_data["r"], **pred)
+from mqvae_jax.experiment.world_stage import (  # noqa: E402,F401  (the train-world stage and its helpers)
+    stage_train_world, train_world_job, window_starts, world_model_config,
+)
 
 
 # --------------------------------------------------------------------------- output checks
@@ -406,30 +316,6 @@ def preflight(cfg: RunConfig, root, stage: str) -> None:
                                                       f"({dataset_dir(root) / 'meta.json'}); at most {n}")
 
 
-def _open_loop_predictions(wmod, wm, model, params, test, lat, mask, starts, horizon) -> dict:
-    """For each start ``i``: true observations ``x_i .. x_{i+H}``, decoded predictions from
-    ``s_i`` under the recorded actions, and predicted vs true rewards."""
-    if len(starts) == 0:
-        return {"pred_start": np.zeros((0,), np.int64)}
-    z = lat["test_z_mean"]
-    fill = lat["z_fill"]
-    true_img, true_vec, pred_img, pred_vec, pred_rew, true_rew = [], [], [], [], [], []
-    for i in starts:
-        idx = np.arange(i, i + horizon)
-        s0 = z[i][mask] if mask is not None else z[i]
-        states, rewards = wmod.open_loop(wm, s0, test["action"][idx])
-        dec = wmod.decode_states(model, params, wm, states, fill=fill)
-        true_img.append(np.concatenate([test["img"][i:i + 1], test["next_img"][idx]]))
-        true_vec.append(np.concatenate([test["vec"][i:i + 1], test["next_vec"][idx]]))
-        pred_img.append((np.clip(np.asarray(dec["img"]), 0, 1) * 255).round().astype(np.uint8))
-        pred_vec.append(np.asarray(dec["vec"], np.float32))
-        pred_rew.append(np.asarray(rewards, np.float32))
-        true_rew.append(test["reward"][idx])
-    return {"pred_start": np.asarray(starts), "pred_true_img": np.stack(true_img), "pred_true_vec": np.stack(true_vec),
-            "pred_img": np.stack(pred_img), "pred_vec": np.stack(pred_vec), "pred_reward": np.stack(pred_rew),
-            "pred_true_reward": np.stack(true_rew)}
-
-
 # --------------------------------------------------------------------------- stage 6: report
 
 
@@ -452,14 +338,3 @@ STAGE_FUNCS: dict[str, Callable[[StageContext], dict]] = {
     "evaluate": stage_evaluate,
     "report": stage_report,
 }
-
-
-def _iter(items, progress: bool, desc: str):
-    items = list(items)
-    if not progress:
-        return items
-    from tqdm.auto import tqdm
-
-    return tqdm(items, desc=desc, unit="item", leave=False)
-
-

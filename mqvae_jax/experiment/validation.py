@@ -72,6 +72,8 @@ def _validate_train(cfg: RunConfig) -> None:
     _require(t.max_train >= 0, "train.max_train", f"must be >= 0 (0 = whole split), got {t.max_train}")
     _finite_pos(t.learning_rate, "train.learning_rate")
     _require(t.k_dof > 0, "train.k_dof", f"must be > 0, got {t.k_dof}")
+    _require(t.workers >= 0, "train.workers",
+             f"must be >= 0 (0: one process per method on a CPU backend), got {t.workers}")
     _require(t.compute_dtype in ("float32", "bfloat16"), "train.compute_dtype",
              f"must be 'float32' or 'bfloat16', got {t.compute_dtype!r}")
 
@@ -119,6 +121,8 @@ def _validate_world(cfg: RunConfig) -> None:
         _require(v >= 1, f"world.{name}", f"must be >= 1, got {v}")
     _require(not (w.standardize_input and w.predict_delta), "world.standardize_input",
              "needs world.predict_delta=false (a delta head would add the standardised state)")
+    _require(w.workers >= 0, "world.workers",
+             f"must be >= 0 (0: one process per combination on a CPU backend), got {w.workers}")
     _require(math.isfinite(w.nll_beta) and 0.0 <= w.nll_beta <= 1.0, "world.nll_beta",
              f"must be in [0, 1] (0: the paper's NLL, 1: the means' squared-error gradient), got {w.nll_beta}")
     _require(w.ensemble_size >= 1, "world.ensemble_size",

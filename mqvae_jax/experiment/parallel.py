@@ -1,0 +1,124 @@
+"""A stage's independent jobs (one VAE method, one world-model combination) in worker processes.
+
+On a CPU-only host one XLA program leaves cores idle: a VAE epoch on the 2-core development
+machine keeps about 1.4 cores busy, and its small world-model steps fewer. Two programs in one
+process do not help (measured: two methods on two threads took as long as one after the other),
+two processes do: two VAE methods trained side by side took 26 % less wall time than one after
+the other (docs/pipeline.md). So ``train-vae`` (``train.workers``) and ``train-world``
+(``world.workers``) can run their jobs in ``spawn``-ed processes; 0, the default, means one
+process per job up to the core count on a CPU backend and one process on an accelerator, whose
+memory one program takes.
+
+A job's numbers do not depend on where it runs: each worker compiles the same program and
+feeds it the same inputs (the tests compare the files a stage writes both ways), so these
+settings stay out of the stages' config hashes. A worker writes only its job's folder; what a
+job raises is raised again in the parent (its traceback chained under ``--debug``).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import pickle
+import sys
+from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from contextlib import contextmanager
+from typing import Callable, Sequence
+
+
+def cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def job_workers(requested: int, n_jobs: int) -> int:
+    """How many processes run ``n_jobs`` jobs: ``requested`` (at most one per job), or with
+    ``requested == 0`` one per job up to :func:`cores` when JAX runs on the CPU, else 1."""
+    if n_jobs <= 1:
+        return 1
+    if requested > 0:
+        return min(requested, n_jobs)
+    import jax
+
+    return min(n_jobs, cores()) if jax.default_backend() == "cpu" else 1
+
+
+def _worker_env() -> dict:
+    """Workers run on the CPU (this module is only used there by default) and share the
+    parent's persistent compilation cache, so a rerun compiles nothing."""
+    env = {"JAX_PLATFORMS": "cpu"}
+    jax = sys.modules.get("jax")
+    if jax is not None and jax.config.jax_compilation_cache_dir:
+        env["JAX_COMPILATION_CACHE_DIR"] = str(jax.config.jax_compilation_cache_dir)
+        env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(jax.config.jax_persistent_cache_min_compile_time_secs)
+    return env
+
+
+@contextmanager
+def _environ(values: dict):
+    old = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+class JobError(RuntimeError):
+    """A worker's exception that cannot cross the process boundary as itself."""
+
+
+def _call(fn: Callable, args: tuple):
+    try:
+        return fn(*args)
+    except Exception as e:
+        try:  # the parent re-raises the job's own exception when it survives pickling
+            pickle.loads(pickle.dumps(e))
+        except Exception:
+            raise JobError(f"{type(e).__name__}: {e}") from None
+        raise
+
+
+def run_jobs(fn: Callable, jobs: Sequence[tuple], workers: int, *, poll: Callable[[], None] | None = None,
+             poll_s: float = 1.0, on_done: Callable[[int, object], None] | None = None) -> list:
+    """``[fn(*job) for job in jobs]``, in ``workers`` spawned processes when ``workers > 1``.
+
+    ``fn`` must be importable (a module-level function) and its arguments and result
+    picklable. ``poll()`` is called about every ``poll_s`` seconds while jobs run (progress);
+    ``on_done(i, result)`` as job ``i`` finishes. The first job that fails cancels those not
+    started and its exception is raised once the running ones have stopped.
+    """
+    if workers <= 1 or len(jobs) <= 1:
+        out = []
+        for i, job in enumerate(jobs):
+            out.append(fn(*job))
+            if on_done is not None:
+                on_done(i, out[-1])
+        return out
+    results: dict = {}
+    with _environ(_worker_env()):
+        # the pool starts its processes at the first submit, inside the worker environment
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(_call, fn, tuple(job)): i for i, job in enumerate(jobs)}
+            pending = set(futures)
+            try:
+                while pending:
+                    done, pending = wait(pending, timeout=poll_s, return_when=FIRST_EXCEPTION)
+                    for f in done:
+                        results[futures[f]] = f.result()  # raises the job's exception
+                        if on_done is not None:
+                            on_done(futures[f], results[futures[f]])
+                    if poll is not None:
+                        poll()
+            except BaseException:
+                for f in pending:
+                    f.cancel()
+                raise
+    return [results[i] for i in range(len(jobs))]

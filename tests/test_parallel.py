@@ -1,0 +1,50 @@
+"""mqvae_jax.experiment.parallel: jobs in spawned worker processes return what they return in
+this process, in job order, and a failing job's error reaches the caller naming it."""
+
+import os
+
+import pytest
+
+from mqvae_jax.experiment import parallel as PL
+from mqvae_jax.experiment.config import ConfigError
+
+
+def _square_and_pid(x):  # module level: a spawned worker imports this module to run it
+    return x * x, os.getpid()
+
+
+def _fail(kind):
+    if kind == "value":
+        raise ValueError("bad value 7")
+    if kind == "config":  # its __init__ takes two arguments: it does not survive pickling as itself
+        raise ConfigError("train.workers", "must be >= 0")
+    return kind
+
+
+def test_jobs_in_two_workers_return_in_job_order_from_other_processes():
+    out = PL.run_jobs(_square_and_pid, [(i,) for i in range(5)], 2)
+    assert [r for r, _ in out] == [0, 1, 4, 9, 16]
+    pids = {p for _, p in out}
+    assert os.getpid() not in pids and 1 <= len(pids) <= 2
+
+
+def test_one_worker_runs_the_jobs_here_and_reports_each_as_done():
+    done = []
+    out = PL.run_jobs(_square_and_pid, [(2,), (3,)], 1, on_done=lambda i, r: done.append(i))
+    assert out == [(4, os.getpid()), (9, os.getpid())] and done == [0, 1]
+
+
+def test_a_failing_job_raises_its_own_error_or_one_naming_it():
+    with pytest.raises(ValueError, match="bad value 7"):
+        PL.run_jobs(_fail, [("ok",), ("value",)], 2)
+    with pytest.raises(PL.JobError, match=r"ConfigError: train.workers: must be >= 0"):
+        PL.run_jobs(_fail, [("config",), ("ok",)], 2)
+
+
+def test_job_workers_follows_the_request_and_the_job_count():
+    assert PL.job_workers(0, 1) == 1 and PL.job_workers(5, 1) == 1
+    assert PL.job_workers(3, 2) == 2 and PL.job_workers(1, 4) == 1
+    import jax
+
+    if jax.default_backend() == "cpu":  # 0: one per job up to the cores on a CPU backend
+        assert PL.job_workers(0, 4) == min(4, PL.cores())
