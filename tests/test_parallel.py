@@ -48,3 +48,52 @@ def test_job_workers_follows_the_request_and_the_job_count():
 
     if jax.default_backend() == "cpu":  # 0: one per job up to the cores on a CPU backend
         assert PL.job_workers(0, 4) == min(4, PL.cores())
+
+
+def _sleep_and_report(path):
+    from pathlib import Path
+    import time
+
+    Path(path).write_text(str(os.getpid()))
+    time.sleep(120)
+
+
+def _running(pid: int) -> bool:
+    """Alive and not a zombie (an exited process nobody has reaped yet)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads /proc")
+def test_workers_end_when_the_parent_is_killed(tmp_path):
+    """A killed parent (SIGKILL: no cleanup runs) leaves no worker writing on."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    pid_file = tmp_path / "worker.pid"
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); import test_parallel as T; "
+            "from mqvae_jax.experiment import parallel as PL; "
+            "PL.run_jobs(T._sleep_and_report, [(sys.argv[2],), (sys.argv[2] + '.2',)], 2)")
+    parent = subprocess.Popen([sys.executable, "-c", code, os.path.dirname(__file__), str(pid_file)])
+    try:
+        deadline = time.time() + 60
+        while not pid_file.exists() and time.time() < deadline:
+            time.sleep(0.2)
+        time.sleep(0.3)  # the pid written in full
+        worker = int(pid_file.read_text())
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+        deadline = time.time() + 10
+        while time.time() < deadline and _running(worker):
+            time.sleep(0.2)
+        if _running(worker):
+            os.kill(worker, signal.SIGKILL)
+            raise AssertionError("the worker outlived its parent by 10 s")
+    finally:
+        if parent.poll() is None:
+            parent.kill()

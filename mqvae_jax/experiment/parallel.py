@@ -3,8 +3,9 @@
 On a CPU-only host one XLA program leaves cores idle: a VAE epoch on the 2-core development
 machine keeps about 1.4 cores busy, and its small world-model steps fewer. Two programs in one
 process do not help (measured: two methods on two threads took as long as one after the other),
-two processes do: two VAE methods trained side by side took 26 % less wall time than one after
-the other (docs/pipeline.md). So ``train-vae`` (``train.workers``) and ``train-world``
+two processes do: on the 2-core machine the quick preset's two VAE methods trained side by side
+in 19 % less wall time than one after the other, its four world-model combinations in 32 % less
+(docs/pipeline.md, 2026-12-18). So ``train-vae`` (``train.workers``) and ``train-world``
 (``world.workers``) can run their jobs in ``spawn``-ed processes; 0, the default, means one
 process per job up to the core count on a CPU backend and one process on an accelerator, whose
 memory one program takes.
@@ -71,6 +72,20 @@ def _environ(values: dict):
                 os.environ[k] = v
 
 
+def _exit_with_parent(parent_pid: int) -> None:
+    """Worker initializer: end this process when the parent is gone (killed, not only
+    interrupted), so no orphan goes on writing a run folder whose lock has been released."""
+    import threading
+    import time
+
+    def watch():
+        while os.getppid() == parent_pid:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
 class JobError(RuntimeError):
     """A worker's exception that cannot cross the process boundary as itself."""
 
@@ -105,7 +120,8 @@ def run_jobs(fn: Callable, jobs: Sequence[tuple], workers: int, *, poll: Callabl
     results: dict = {}
     with _environ(_worker_env()):
         # the pool starts its processes at the first submit, inside the worker environment
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                 initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
             futures = {pool.submit(_call, fn, tuple(job)): i for i, job in enumerate(jobs)}
             pending = set(futures)
             try:
