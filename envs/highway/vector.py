@@ -23,12 +23,11 @@ killed parent leaves no process behind.
 from __future__ import annotations
 
 import multiprocessing as mp
-import os
-import sys
 import time
 import traceback
-from contextlib import contextmanager
 from multiprocessing.connection import wait
+
+from mqvae_jax.core.processes import compile_cache_env, cores, environ
 
 #: Environment of the worker processes (set around ``Process.start``; ``spawn`` copies it).
 #: XLA's flags are left as the parent's, so a worker compiles the parent's program (and
@@ -39,34 +38,12 @@ WORKER_ENV = {"JAX_PLATFORMS": "cpu", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THRE
 def _worker_env() -> dict:
     """:data:`WORKER_ENV` plus the parent's persistent compilation cache, if it uses one
     (workers compile the expert's plan; with the cache only the first process does)."""
-    env = dict(WORKER_ENV)
-    jax = sys.modules.get("jax")
-    if jax is not None and jax.config.jax_compilation_cache_dir:
-        env["JAX_COMPILATION_CACHE_DIR"] = str(jax.config.jax_compilation_cache_dir)
-        env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(jax.config.jax_persistent_cache_min_compile_time_secs)
-    return env
+    return {**WORKER_ENV, **compile_cache_env()}
 
 
 def default_workers() -> int:
     """The machine's core count (those this process may run on)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
-
-
-@contextmanager
-def _environ(values: dict):
-    old = {k: os.environ.get(k) for k in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    return cores()
 
 
 def _worker(conn, env_kwargs: dict, expert_kwargs: dict | None, num_vehicles: int, num_envs: int = 1) -> None:
@@ -149,7 +126,7 @@ class EnvWorkers:
         ctx = mp.get_context("spawn")
         self.conns, self.procs = [], []
         self.cpu_s = 0.0  # CPU time the workers spent on jobs (start-up excluded)
-        with _environ(_worker_env()):
+        with environ(_worker_env()):
             for _ in range(n):
                 parent, child = ctx.Pipe()
                 p = ctx.Process(target=_worker, args=(child, env_kwargs, expert_kwargs, num_vehicles, envs_per_worker),

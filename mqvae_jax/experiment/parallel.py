@@ -21,18 +21,10 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import pickle
-import sys
 from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
-from contextlib import contextmanager
 from typing import Callable, Sequence
 
-
-def cores() -> int:
-    """The cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
+from mqvae_jax.core.processes import compile_cache_env, cores, environ
 
 
 def job_workers(requested: int, n_jobs: int) -> int:
@@ -50,26 +42,7 @@ def job_workers(requested: int, n_jobs: int) -> int:
 def _worker_env() -> dict:
     """Workers run on the CPU (this module is only used there by default) and share the
     parent's persistent compilation cache, so a rerun compiles nothing."""
-    env = {"JAX_PLATFORMS": "cpu"}
-    jax = sys.modules.get("jax")
-    if jax is not None and jax.config.jax_compilation_cache_dir:
-        env["JAX_COMPILATION_CACHE_DIR"] = str(jax.config.jax_compilation_cache_dir)
-        env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(jax.config.jax_persistent_cache_min_compile_time_secs)
-    return env
-
-
-@contextmanager
-def _environ(values: dict):
-    old = {k: os.environ.get(k) for k in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    return {"JAX_PLATFORMS": "cpu", **compile_cache_env()}
 
 
 def _exit_with_parent(parent_pid: int) -> None:
@@ -118,7 +91,7 @@ def run_jobs(fn: Callable, jobs: Sequence[tuple], workers: int, *, poll: Callabl
                 on_done(i, out[-1])
         return out
     results: dict = {}
-    with _environ(_worker_env()):
+    with environ(_worker_env()):
         # the pool starts its processes at the first submit, inside the worker environment
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                  initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
