@@ -39,34 +39,24 @@ def grid_probe(root: Path, method: str, arm_z=None, heights=None, mlp_steps: int
     import jax
     import jax.numpy as jnp
 
-    from envs.stretch_reach.env import TARGET_Z_RANGE, Z_RANGE, StretchReach
+    from envs.stretch_reach.env import TARGET_Z_RANGE
     from mqvae_jax.core.data import load_dataset, state_names
     from mqvae_jax.core.latent import probe_r2
-    from mqvae_jax.core.networks import image_to_unit
-    from mqvae_jax.experiment.config import load_config
     from mqvae_jax.experiment.layout import dataset_dir
+    from mqvae_jax.experiment.probes import posed_encoder, rest_arm_heights
     from mqvae_jax.experiment.stages import load_analysis
-    from mqvae_jax.vae.io import load_vae
 
-    cfg = load_config(root / "config.json")
     analysis, lat = load_analysis(root, method)  # the mask and the splits' encoder means analyze wrote
     mask = np.asarray(analysis["mask"], bool)
-    model, params = load_vae(root / "train-vae" / method)
-    env = StretchReach(**cfg.collect.env_options())  # the camera the run was trained with
+    env, at_rest = posed_encoder(root, method)  # the camera the run was trained with
     splits, meta = load_dataset(dataset_dir(root))
     names = state_names(meta)
     cols = [names.index(f) for f in FACTORS]
 
-    @jax.jit
-    def encode_at(yz, target_z):
-        st = env._reset_at(yz, target_z, jnp.float32(env._object_x))
-        mean, _ = model.apply(params, image_to_unit(st.obs["img"])[None], st.obs["vec"][None], method=model.encode)
-        return mean[0]
-
-    zs = np.linspace(Z_RANGE[0] + 0.02, Z_RANGE[1] - 0.03, 10) if arm_z is None else np.asarray(arm_z, float)
+    zs = rest_arm_heights() if arm_z is None else np.asarray(arm_z, float)
     hs = np.linspace(*TARGET_Z_RANGE, 7) if heights is None else np.asarray(heights, float)
     y = float(env.options["target_y"])
-    grid = np.array([[jax.device_get(encode_at(jnp.asarray([y, z], jnp.float32), jnp.float32(h))) for h in hs]
+    grid = np.array([[jax.device_get(at_rest(jnp.asarray([y, z], jnp.float32), jnp.float32(h))[0]) for h in hs]
                      for z in zs])  # [arm z, object h, |Z|]
     g_state = grid_states(y, zs, hs)
     g_z = grid.reshape(-1, grid.shape[-1])

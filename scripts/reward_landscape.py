@@ -29,34 +29,28 @@ def landscape(root: Path, method: str, masking: str, world_seed: int = 0, height
     import jax
     import jax.numpy as jnp
 
-    from envs.stretch_reach.env import StretchReach, Z_RANGE
     from mqvae_jax.core.latent import mask_indices
-    from mqvae_jax.core.networks import image_to_unit
-    from mqvae_jax.experiment.config import load_config
     from mqvae_jax.experiment.evaluation import world_seeds
     from mqvae_jax.experiment.layout import world_name
-    from mqvae_jax.vae.io import load_vae
+    from mqvae_jax.experiment.probes import posed_encoder, rest_arm_heights
     from mqvae_jax.world import load_world_model, model_fn
 
-    cfg = load_config(root / "config.json")
-    model, params = load_vae(root / "train-vae" / method)
     seeds = {int(s["seed_index"]): s["dir"] for s in world_seeds(root, method, masking)}
     if world_seed not in seeds:
         raise SystemExit(f"--world-seed: {world_seed} not among the run's world-model seeds {sorted(seeds)}")
     wm = load_world_model(root / "train-world" / world_name(method, masking) / seeds[world_seed] / "world_model.npz")
     idx = None if wm.mask is None else jnp.asarray(mask_indices(np.asarray(wm.mask, bool).reshape(-1)))
-    env = StretchReach(**cfg.collect.env_options())  # the camera the run was trained and evaluated with
+    env, at_rest = posed_encoder(root, method)  # the camera the run was trained and evaluated with
     step = model_fn(wm)
 
     @jax.jit
     def predicted(yz, target_z):
-        st = env._reset_at(yz, target_z, jnp.float32(env._object_x))
-        mean, _ = model.apply(params, image_to_unit(st.obs["img"])[None], st.obs["vec"][None], method=model.encode)
-        s = mean[0] if idx is None else jnp.take(mean[0], idx)
+        mean, st = at_rest(yz, target_z)
+        s = mean if idx is None else jnp.take(mean, idx)
         _, r = step(s, jnp.zeros((wm.action_dim,), jnp.float32))
         return -st.metrics["distance"] - 0.3 * st.metrics["speed"], r
 
-    zs = np.linspace(Z_RANGE[0] + 0.02, Z_RANGE[1] - 0.03, 10) if arm_z is None else np.asarray(arm_z)
+    zs = rest_arm_heights() if arm_z is None else np.asarray(arm_z)
     out = {"method": method, "masking": masking, "world_seed": world_seed, "arm_z": [float(z) for z in zs],
            "targets": {}}
     for h in heights:
@@ -82,7 +76,7 @@ def main(argv=None) -> int:
     print("arm z [m]      " + " ".join(f"{z:6.2f}" for z in res["arm_z"]))
     for h, t in res["targets"].items():
         print(f"object {h} true " + " ".join(f"{v:6.3f}" for v in t["true"]) + f"   best z {t['best_true_z']:.2f}")
-        print(f"            pred " + " ".join(f"{v:6.3f}" for v in t["pred"]) + f"   best z {t['best_pred_z']:.2f}")
+        print("            pred " + " ".join(f"{v:6.3f}" for v in t["pred"]) + f"   best z {t['best_pred_z']:.2f}")
     if args.out:
         args.out.write_text(json.dumps(res, indent=2))
     return 0
