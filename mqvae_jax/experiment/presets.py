@@ -194,7 +194,7 @@ def make_config(task: str, preset: str = "quick") -> RunConfig:
     cfg.label = "tiny: test-sized settings, numbers are meaningless"
     cfg.collect.preset, cfg.collect.sizes = "quick", (64, 16, 24)
     t.num_seeds, t.epochs, t.batch_size, t.max_train, t.checkpoint_every = 2, 1, 32, 0, 1
-    # one process: at this size starting workers costs more than they save (the tests run both)
+    # one process, so that the tests' tiny runs are the reference the worker-process test compares with
     t.workers = w.workers = 1
     t.methods = ("beta_vae", "qvae")
     t.latent_dim = 8

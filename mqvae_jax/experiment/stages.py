@@ -133,28 +133,15 @@ class _epoch_bar:
 
     def poll(self) -> None:
         if self.bar is not None:
-            self.bar.n = sum(_last_epoch(d / "metrics.jsonl") for d in self.dirs)
+            from mqvae_jax.vae import read_metrics  # a line still being written is dropped
+
+            self.bar.n = sum(max((r["epoch"] for r in read_metrics(d)), default=0) for d in self.dirs)
             self.bar.refresh()
 
     def __exit__(self, *exc):
         if self.bar is not None:
             self.poll()
             self.bar.close()
-
-
-def _last_epoch(path: Path) -> int:
-    import json
-
-    try:
-        lines = path.read_text().splitlines()
-    except OSError:
-        return 0
-    for line in reversed(lines):
-        try:
-            return int(json.loads(line)["epoch"])
-        except (ValueError, KeyError, TypeError):
-            continue  # a line being written
-    return 0
 
 
 # --------------------------------------------------------------------------- stage 3: analyze
