@@ -1,10 +1,10 @@
 """A stage's independent jobs (one VAE method, one world-model combination) in worker processes.
 
 On a CPU-only host one XLA program leaves cores idle: a VAE epoch on the 2-core development
-machine keeps about 1.4 cores busy, and its small world-model steps fewer. Two programs in one
+machine keeps about 1.4 cores busy. Two programs in one
 process do not help (measured: two methods on two threads took as long as one after the other),
 two processes do: on the 2-core machine the quick preset's two VAE methods trained side by side
-in 19 % less wall time than one after the other, its four world-model combinations in 32 % less
+in 19 % less wall time than one after the other, its four world-model combinations in 31 % less
 (docs/pipeline.md, 2026-12-18). So ``train-vae`` (``train.workers``) and ``train-world``
 (``world.workers``) can run their jobs in ``spawn``-ed processes; 0, the default, means one
 process per job up to the core count on a CPU backend and one process on an accelerator, whose
