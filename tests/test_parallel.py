@@ -50,6 +50,17 @@ def test_job_workers_follows_the_request_and_the_job_count():
         assert PL.job_workers(0, 4) == min(4, PL.cores())
 
 
+def test_job_workers_keep_an_accelerators_jobs_in_one_process_and_say_so(monkeypatch):
+    # workers run on the CPU: more than one on a GPU host would move the jobs off the GPU
+    import jax
+
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    said = []
+    assert PL.job_workers(0, 4, log=said.append) == 1 and said == []
+    assert PL.job_workers(3, 4, log=said.append) == 1
+    assert len(said) == 1 and "3 worker processes requested, 1 used" in said[0] and "gpu" in said[0]
+
+
 def _sleep_and_report(path):
     from pathlib import Path
     import time

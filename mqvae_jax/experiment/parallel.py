@@ -7,8 +7,8 @@ two processes do: on the 2-core machine the quick preset's two VAE methods train
 in 19 % less wall time than one after the other, its four world-model combinations in 31 % less
 (docs/pipeline.md, 2026-12-18). So ``train-vae`` (``train.workers``) and ``train-world``
 (``world.workers``) can run their jobs in ``spawn``-ed processes; 0, the default, means one
-process per job up to the core count on a CPU backend and one process on an accelerator, whose
-memory one program takes.
+process per job up to the core count on a CPU backend. On an accelerator a stage always uses one
+process: one program takes its memory, and workers would run on the CPU.
 
 A job's numbers do not depend on where it runs: each worker compiles the same program and
 feeds it the same inputs (the tests compare the files a stage writes both ways), so these
@@ -27,16 +27,23 @@ from typing import Callable, Sequence
 from mqvae_jax.core.processes import compile_cache_env, cores, environ
 
 
-def job_workers(requested: int, n_jobs: int) -> int:
-    """How many processes run ``n_jobs`` jobs: ``requested`` (at most one per job), or with
-    ``requested == 0`` one per job up to :func:`cores` when JAX runs on the CPU, else 1."""
+def job_workers(requested: int, n_jobs: int, log: Callable[[str], None] | None = None) -> int:
+    """How many processes run ``n_jobs`` jobs when JAX runs on the CPU: ``requested`` (at most
+    one per job), or with ``requested == 0`` one per job up to :func:`cores`.
+
+    On an accelerator it is always 1: workers run on the CPU (:func:`_worker_env`), so more of
+    them would move the jobs off the accelerator, and one program there takes its memory;
+    ``log`` is told when a request for more is overridden."""
     if n_jobs <= 1:
         return 1
-    if requested > 0:
-        return min(requested, n_jobs)
     import jax
 
-    return min(n_jobs, cores()) if jax.default_backend() == "cpu" else 1
+    if jax.default_backend() != "cpu":
+        if requested > 1 and log is not None:
+            log(f"{requested} worker processes requested, 1 used: workers run on the CPU, the jobs stay on "
+                f"the {jax.default_backend()} backend")
+        return 1
+    return min(requested, n_jobs) if requested > 0 else min(n_jobs, cores())
 
 
 def _worker_env() -> dict:

@@ -88,7 +88,7 @@ class TrainStageConfig:
     ``vec_standardize``: standardise the vector observation with the training split's statistics
     (:class:`mqvae_jax.vae.config.TrainConfig`).
     ``workers``: processes training the methods side by side (0: one per method up to the core
-    count on a CPU backend, 1 on an accelerator; :mod:`mqvae_jax.experiment.parallel`); the
+    count on a CPU backend; always 1 on an accelerator; :mod:`mqvae_jax.experiment.parallel`); the
     numbers do not depend on it."""
 
     methods: tuple[str, ...] = ("beta_vae", "qvae")
@@ -154,7 +154,7 @@ class WorldStageConfig:
     variance no longer discounts the mean's error in rarely visited states.
 
     ``workers``: processes training the method x masking combinations side by side (0: one per
-    combination up to the core count on a CPU backend, 1 on an accelerator); the numbers do not
+    combination up to the core count on a CPU backend; always 1 on an accelerator); the numbers do not
     depend on it."""
 
     maskings: tuple[str, ...] = ("masked", "unmasked")

@@ -92,7 +92,7 @@ def stage_train_vae(ctx: StageContext) -> dict:
     data = _train_dataset(ctx)
     t = ctx.cfg.train
     jobs = [(data, ctx.dir / m, ctx.cfg.qvae_config(m), train_config_for(ctx.cfg, i)) for i, m in enumerate(t.methods)]
-    workers = job_workers(t.workers, len(jobs))
+    workers = job_workers(t.workers, len(jobs), log=ctx.log)
     if workers <= 1:
         for i, m in enumerate(t.methods):
             ctx.log(f"method {m} ({i + 1}/{len(t.methods)}): {t.num_seeds} seeds x {t.epochs} epochs in one program; "

@@ -49,7 +49,7 @@ def stage_train_world(ctx: StageContext) -> dict:
     from mqvae_jax.experiment.parallel import job_workers, run_jobs
 
     jobs = [(m, k) for m in ctx.cfg.train.methods for k in ctx.cfg.world.maskings]
-    workers = job_workers(ctx.cfg.world.workers, len(jobs))
+    workers = job_workers(ctx.cfg.world.workers, len(jobs), log=ctx.log)
     if workers <= 1:
         splits, pred_starts = _world_inputs(ctx)
         return {world_name(m, k): _train_world_combo(ctx, j, m, k, splits, pred_starts)
