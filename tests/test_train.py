@@ -244,44 +244,43 @@ def _raw_state(run_dir, step):
         mngr.close()
 
 
-def _silent_flip(ref, tmp_path, item):
-    """``(file, offset)``: a byte of checkpoint 3's data files whose flip orbax restores without
-    an error while changing the values of ``item`` only (the corruption nothing else notices)."""
-    truth = _raw_state(ref, 3)
-    probe = tmp_path / "probe"
-    files = sorted(p.relative_to(ref) for p in (ref / "checkpoints" / "3" / "state").rglob("d/*") if p.is_file())
-    for rel in files:
-        size = (ref / rel).stat().st_size
-        # tensorstore may lay the arrays out in another order from one write to the next, so a
-        # few fixed offsets can all miss ``item``: a 1/32 grid after the usual hits
-        for frac in (0.5, 0.3, 0.7, 0.9) + tuple(i / 32 for i in range(1, 32) if i / 32 not in (0.5,)):
-            shutil.rmtree(probe, ignore_errors=True)
-            shutil.copytree(ref, probe)
-            off = int(size * frac)
-            raw = bytearray((probe / rel).read_bytes())
-            raw[off] ^= 0x10
-            (probe / rel).write_bytes(bytes(raw))
-            try:
-                got = _raw_state(probe, 3)
-            except Exception:  # noqa: BLE001 -- a flip orbax does notice: not the case looked for
-                continue
-            changed = {k for k in truth if not all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in
-                                                   zip(jax.tree.leaves(truth[k]), jax.tree.leaves(got[k])))}
-            if changed == {item}:
-                return rel, off
-    pytest.fail(f"no byte of checkpoint 3 silently changes {item} alone")
+def _alter_silently(run_dir, item, scratch):
+    """Checkpoint 3 of ``run_dir`` with one value of ``item`` changed and everything else as saved:
+    its ``state`` item rewritten by orbax itself (so it reads back without an error), its ``meta``
+    item, with the checksums, untouched. That is what a flipped byte in a compressed chunk does
+    (decodes to a wrong value without an error), made deterministic: a search for such a byte
+    depends on tensorstore's chunk layout and took minutes on some hosts."""
+    import orbax.checkpoint as ocp
+
+    raw = _raw_state(run_dir, 3)
+    leaves, treedef = jax.tree_util.tree_flatten(raw[item])
+    i = next(j for j, x in enumerate(leaves) if np.issubdtype(np.asarray(x).dtype, np.floating) and np.size(x))
+    leaf = np.array(leaves[i])
+    leaf.flat[0] += 1.0
+    leaves[i] = leaf
+    raw[item] = jax.tree_util.tree_unflatten(treedef, leaves)
+    mngr = ocp.CheckpointManager(scratch.absolute(), item_names=("state",),
+                                 options=ocp.CheckpointManagerOptions(create=True, enable_async_checkpointing=False))
+    mngr.save(3, args=ocp.args.Composite(state=ocp.args.StandardSave(raw)))
+    mngr.wait_until_finished()
+    mngr.close()
+    target = run_dir / "checkpoints" / "3" / "state"
+    shutil.rmtree(target)
+    shutil.copytree(scratch / "3" / "state", target)
 
 
 @pytest.mark.parametrize("item", ["params", "opt_state"])
-def test_a_flipped_byte_in_a_checkpoint_is_detected_and_the_older_checkpoint_used(reference, dataset_dir, tmp_path,
-                                                                                   capfd, item):
+def test_silently_altered_checkpoint_content_is_detected_and_the_older_checkpoint_used(reference, dataset_dir,
+                                                                                       tmp_path, capfd, item):
     ref, ref_summary = reference
-    rel, off = _silent_flip(ref, tmp_path, item)
     out = tmp_path / "run"
     shutil.copytree(ref, out)
-    raw = bytearray((out / rel).read_bytes())
-    raw[off] ^= 0x10
-    (out / rel).write_bytes(bytes(raw))
+    _alter_silently(out, item, tmp_path / "scratch")
+    # the corruption nothing but the checksum notices: orbax reads it, and only ``item`` differs
+    truth, got = _raw_state(ref, 3), _raw_state(out, 3)
+    changed = {k for k in truth if not all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in
+                                           zip(jax.tree.leaves(truth[k]), jax.tree.leaves(got[k])))}
+    assert changed == {item}
     capfd.readouterr()
     summary = train.train_vae(dataset_dir, out, QC, TC, progress=False)
     err = capfd.readouterr().err
