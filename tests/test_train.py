@@ -171,7 +171,7 @@ def test_resume_after_interruption_reproduces_the_uninterrupted_run_bit_for_bit(
     for k in ("median_seed", "diverged", "final_val_loss", "final_val"):
         assert summary[k] == ref_summary[k], k
     a, b = train.load_vae(out)[1], train.load_vae(ref)[1]
-    assert all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    assert _same_values(a, b)
 
     # resuming a finished run trains nothing and reports the same
     again = train.train_vae(dataset_dir, out, QC, TC, progress=False)
@@ -244,6 +244,11 @@ def _raw_state(run_dir, step):
         mngr.close()
 
 
+def _same_values(a, b) -> bool:
+    """Every leaf of trees ``a`` and ``b`` equal, bit for bit."""
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
 def _alter_silently(run_dir, item, scratch):
     """Checkpoint 3 of ``run_dir`` with one value of ``item`` changed and everything else as saved:
     its ``state`` item rewritten by orbax itself (so it reads back without an error), its ``meta``
@@ -278,9 +283,7 @@ def test_silently_altered_checkpoint_content_is_detected_and_the_older_checkpoin
     _alter_silently(out, item, tmp_path / "scratch")
     # the corruption nothing but the checksum notices: orbax reads it, and only ``item`` differs
     truth, got = _raw_state(ref, 3), _raw_state(out, 3)
-    changed = {k for k in truth if not all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in
-                                           zip(jax.tree.leaves(truth[k]), jax.tree.leaves(got[k])))}
-    assert changed == {item}
+    assert {k for k in truth if not _same_values(truth[k], got[k])} == {item}
     capfd.readouterr()
     summary = train.train_vae(dataset_dir, out, QC, TC, progress=False)
     err = capfd.readouterr().err
@@ -289,8 +292,7 @@ def test_silently_altered_checkpoint_content_is_detected_and_the_older_checkpoin
     # epoch 3 trained again from the intact epoch 2: the run ends as the uncorrupted one
     assert summary["resumed_from_epoch"] == 2 and summary["final_val_loss"] == ref_summary["final_val_loss"]
     assert (out / "metrics.jsonl").read_text() == (ref / "metrics.jsonl").read_text()
-    a, b = _raw_state(out, 3), _raw_state(ref, 3)
-    assert all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    assert _same_values(_raw_state(out, 3), _raw_state(ref, 3))
 
 
 def test_cli_reports_unusable_checkpoints_in_one_line_without_orbax_noise(reference, dataset_dir, tmp_path):
@@ -409,8 +411,7 @@ def test_per_seed_loader_returns_the_median_model_for_the_median_seed(reference)
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     other = next(s for s in summary["seeds"] if s not in (summary["median_seed"], NAN_SEED))
     _, p_other = train.load_vae(out, seed=other)
-    assert any(not np.array_equal(np.asarray(a), np.asarray(b))
-               for a, b in zip(jax.tree.leaves(median), jax.tree.leaves(p_other)))
+    assert not _same_values(median, p_other)
     with pytest.raises(train.CheckpointError, match="diverged"):
         train.load_vae(out, seed=NAN_SEED)
     with pytest.raises(train.CheckpointError, match="not a seed"):
