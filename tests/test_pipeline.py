@@ -415,3 +415,11 @@ def test_vaes_and_world_models_trained_in_worker_processes_equal_those_trained_h
     assert len(files) == 4 * 2  # 4 combinations x 2 world-model seeds
     for f in files:
         assert (tiny_run / f).read_bytes() == (out / f).read_bytes(), f
+
+
+def test_recorded_command_names_the_program_not_a_local_path():
+    # stage records and the reports made from them are committed: no checkout path in them
+    assert P.command_line(["/home/u/src/mqvae_jax/__main__.py", "run", "x"]) == "mqvae run x"
+    assert P.command_line(["/home/u/.venv/bin/mqvae", "train-vae", "--out", "r"]) == "mqvae train-vae --out r"
+    assert P.command_line(["/home/u/src/scripts/bench_cem.py", "--quick"]) == "bench_cem.py --quick"
+    assert P.command_line(["/usr/lib/python3/pytest/__main__.py"]) == "__main__.py"

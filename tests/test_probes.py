@@ -134,3 +134,19 @@ def test_minimal_factors_finds_the_known_minimum_of_a_synthetic_system():
     assert res["drop_one"]["v"][-1] > res["full"][-1] - 0.01
     assert np.isnan(res["drop_one"]["v"][1])  # a dropped factor's own target is not scored
     assert [s["dropped"] for s in res["steps"]] and all(s["worst_margin"] >= 0 for s in res["steps"])
+
+
+def test_sweep_table_scores_the_measured_minimum_not_a_factor_outside_it():
+    # object_dx is recorded but outside the minimum and encoded by no model: the table's
+    # smallest R^2 must come from the minimum's factors (0.4 here), not from it (-0.2)
+    from mqvae_jax.experiment.report_realization import sweep_table
+
+    names = ["y", "z", "object_dx"]
+    probed = {"qvae": {"sweep": [{"threshold": 0.1, "n_active": 7, "r2_mlp": [0.95, 0.4, -0.2]},
+                                 {"threshold": 0.15, "n_active": 3, "r2_mlp": [0.9, 0.1, -0.3]}]}}
+    md = sweep_table(probed, names, {"minimal": ["y", "z"], "dimension": 2})
+    rows = [ln for ln in md.splitlines() if ln.startswith("| q-VAE")]
+    assert rows == ["| q-VAE | 0.1 | 7 | 0.95 | 0.40 | 0.40 |", "| q-VAE | 0.15 | 3 | 0.90 | 0.10 | 0.10 |"]
+    assert "object_dx" not in md.splitlines()[2]  # header names the minimum's factors only
+    # without a measured minimum every recorded factor is scored
+    assert "| q-VAE | 0.1 | 7 | 0.95 | 0.40 | -0.20 | -0.20 |" in sweep_table(probed, names, None)

@@ -192,3 +192,25 @@ def test_with_calibrate_the_iteration_table_and_figure_show_the_calibration_step
     p = F.plot_ctrl(run.episodes, tmp_path / "ctrl.png", dpi=40, max_steps=50, max_iterations=10,
                     calibration_only=True)
     assert p.stat().st_size > 0
+
+
+def test_report_names_each_machine_of_a_run_split_over_two_and_the_scaled_budget():
+    # a run whose training ran on a GPU host and whose evaluation ran on a CPU one must say so,
+    # and a budget scaled by evaluate.budget_scale is the one the iterations were counted in
+    from types import SimpleNamespace
+
+    def rec(node, backend, cmd):
+        return {"environment": {"node": node, "machine": "x86_64", "cpus": 16 if backend == "gpu" else 2,
+                                "jax": "0.0", "backend": backend, "devices": [backend], "python": "3.12"},
+                "command": cmd, "wall_s": 1.0, "config_hash": "h"}
+
+    gpu = rec("g", "gpu", "/home/u/mqvae_jax/__main__.py run stretch-reach --out r")
+    cpu = rec("c", "cpu", "mqvae run stretch-reach --out r --stages evaluate")
+    md = R.stages_section(SimpleNamespace(stages={"collect": gpu, "train-vae": gpu, "evaluate": cpu}))
+    assert "- collect, train-vae: g (x86_64, 16 CPUs)" in md and "- evaluate: c (x86_64, 2 CPUs)" in md
+    assert "`mqvae run stretch-reach --out r`" in md and "/home/u" not in md
+    one = R.stages_section(SimpleNamespace(stages={"collect": gpu, "train-vae": gpu}))
+    assert "Machine: g (x86_64, 16 CPUs)" in one
+    ev = {"budget_s": 0.56, "budget_scale": 0.1, "planner_budget_s": 0.056}
+    assert R._mode_words(ev).startswith("as many as fit the 0.056 s budget (0.56 s x budget_scale 0.1)")
+    assert R._mode_words({"budget_s": 0.56, "budget_scale": 1.0}).startswith("as many as fit the 0.56 s budget (")

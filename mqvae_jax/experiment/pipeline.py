@@ -41,8 +41,8 @@ from mqvae_jax.experiment.presets import make_config
 from mqvae_jax.experiment.errors import CLIExit, cli_errors
 from mqvae_jax.experiment.lock import run_folder_lock
 from mqvae_jax.experiment.records import (  # noqa: F401  (P.content_manifest etc.)
-    ATTEMPT_FILE, BOOKKEEPING, TENSORBOARD_PREFIX, VOLATILE_KEYS, _orbax_dirs, _sha256_file, content_manifest,
-    output_manifest,
+    ATTEMPT_FILE, BOOKKEEPING, TENSORBOARD_PREFIX, VOLATILE_KEYS, _orbax_dirs, _sha256_file, command_line,
+    content_manifest, output_manifest,
 )
 from mqvae_jax.experiment.stages import (  # noqa: F401
     STAGE_CHECKS, STAGE_FUNCS, StageContext, StageError, preflight, task_module,
@@ -289,7 +289,7 @@ def _run_stage_locked(name: str, cfg: RunConfig, root: Path, force: bool, progre
         "wall_s": wall,
         "summary": summary,
         "environment": _environment(),
-        "command": " ".join(sys.argv),
+        "command": command_line(),
     }
     attempt.unlink(missing_ok=True)
     write_json(folder / STAGE_FILE, rec)

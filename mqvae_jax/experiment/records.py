@@ -7,12 +7,25 @@ from __future__ import annotations
 
 import hashlib
 import json
+import sys
 from pathlib import Path
 
 from mqvae_jax.experiment.layout import STAGE_FILE
 
 ATTEMPT_FILE = "attempt.json"
 BOOKKEEPING = (STAGE_FILE, ATTEMPT_FILE)
+
+
+def command_line(argv=None) -> str:
+    """The command that ran, as a user types it: ``mqvae ...`` for the console script and for
+    ``python -m mqvae_jax``, else the program's file name; never a local path (records and
+    reports are committed)."""
+    argv = list(sys.argv if argv is None else argv)
+    if not argv:
+        return ""
+    head = Path(argv[0])
+    name = "mqvae" if head.name == "mqvae" or (head.name == "__main__.py" and head.parent.name == "mqvae_jax") else head.name
+    return " ".join([name, *argv[1:]])
 
 
 def _sha256_file(path: Path) -> str:

@@ -20,6 +20,7 @@ import numpy as np
 from mqvae_jax.experiment import claims as CL
 from mqvae_jax.experiment.report_claims import claims  # noqa: F401  (the Claims table rows)
 from mqvae_jax.experiment.report_data import Run, _fmt, _read, _table, load_run  # noqa: F401
+from mqvae_jax.experiment.records import command_line
 from mqvae_jax.experiment.report_realization import realization_section
 from mqvae_jax.experiment.figures import (
     METHOD_LABEL, combo_label, plot_ctrl, plot_latent_std, plot_learning, plot_predictions_images,
@@ -94,31 +95,46 @@ def header(run: Run) -> str:
     return "\n".join(md)
 
 
+def _budget_words(ev: dict) -> str:
+    """The planner's budget per step as the evaluation ran it: ``budget_s`` times ``budget_scale``."""
+    scale = ev.get("budget_scale", 1.0)
+    if scale == 1.0:
+        return f"{ev['budget_s']} s budget"
+    return f"{ev.get('planner_budget_s', ev['budget_s'] * scale):.4g} s budget ({ev['budget_s']} s x budget_scale {scale})"
+
+
 def _mode_words(ev: dict) -> str:
     mode = ev.get("iterations_mode", "budget")
     if mode == "fixed":
         return f"fixed at {ev.get('fixed_iterations')} (`evaluate.iterations_mode=fixed`; reproducible, not the paper's)"
     if mode == "calibrate":
-        return (f"as many as fit the {ev['budget_s']} s budget in the first {ev.get('calibration_episodes')} "
+        return (f"as many as fit the {_budget_words(ev)} in the first {ev.get('calibration_episodes')} "
                 "episodes of each policy and world model (`evaluate.iterations_mode=calibrate`; only they measure "
                 "the iterations per step), then fixed at their median per-step count for the others")
     if mode == "replay":
         return (f"replayed from the run `{ev.get('replay_from')}` (`evaluate.iterations_mode=replay`: that run's "
                 "budgeted counts, step by step, so its episodes are reproduced without its clock)")
-    return (f"as many as fit the {ev['budget_s']} s budget (`evaluate.iterations_mode=budget`, the paper's; the count "
+    return (f"as many as fit the {_budget_words(ev)} (`evaluate.iterations_mode=budget`, the paper's; the count "
             "depends on the machine and its load, `evaluate.iterations_mode=fixed` or `replay` makes it reproducible)")
 
 
 def stages_section(run: Run) -> str:
     md = []
-    env = next((s["environment"] for s in run.stages.values() if s), None)
-    if env:
-        md.append(f"Machine: {env['node']} ({env['machine']}, {env['cpus']} CPUs), JAX {env['jax']} backend "
-                  f"`{env['backend']}` ({', '.join(env['devices'])}), Python {env['python']}.\n")
+    machines: dict[str, list[str]] = {}  # machine -> the stages that ran on it (a run may span several)
+    for name, rec in run.stages.items():
+        if rec and rec.get("environment"):
+            env = rec["environment"]
+            machines.setdefault(f"{env['node']} ({env['machine']}, {env['cpus']} CPUs), JAX {env['jax']} backend "
+                                f"`{env['backend']}` ({', '.join(env['devices'])}), Python {env['python']}", []).append(name)
+    if len(machines) == 1:
+        md.append(f"Machine: {next(iter(machines))}.\n")
+    elif machines:
+        md.append("Machines:\n\n" + "\n".join(f"- {', '.join(st)}: {m}" for m, st in machines.items()) + "\n")
     cmds: dict[str, list[str]] = {}  # command -> the stages it ran (a stage rerun alone has its own)
     for name, rec in run.stages.items():
         if rec and rec.get("command"):
-            cmds.setdefault(rec["command"], []).append(name)
+            # records written before command_line() existed hold the program's path
+            cmds.setdefault(command_line(rec["command"].split(" ")), []).append(name)
     if len(cmds) == 1:
         md.append(f"Command: `{next(iter(cmds))}`\n")
     elif cmds:
@@ -404,8 +420,8 @@ def _iteration_table(run: Run) -> str:
     e = run.cfg.evaluate
     capped = (run.ev.get("iterations_mode", "budget") == "budget"
               and all(r[2] >= e.max_iterations for r in rows))  # every step's min is the cap
-    note = (f"\nEvery step of every policy ran all {e.max_iterations} CEM iterations within the {run.ev['budget_s']} s "
-            "budget on this machine, so the budget did not bind and the counts cannot show what masking saves; the "
+    note = (f"\nEvery step of every policy ran all {e.max_iterations} CEM iterations within the {_budget_words(run.ev)} "
+            "on this machine, so the budget did not bind and the counts cannot show what masking saves; the "
             "paper's controller was slower (`--set evaluate.budget_scale=...` below 1 emulates a slower one).\n"
             if capped else "")
     over = "the budgeted calibration episodes' steps" if calibrated else "every step"

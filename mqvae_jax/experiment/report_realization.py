@@ -48,6 +48,26 @@ def _r2_row(label, names, rec) -> list:
                                      for i in range(len(names))]]
 
 
+def sweep_table(probed: dict, names, minimal: dict | None) -> str:
+    """The threshold sweep of each method's median model: dims above each threshold and the
+    MLP-probe R^2 of each factor of the measured minimum from them, with the smallest of those.
+
+    The minimum is scored alone because a recorded factor outside it (stretch-reach's
+    ``object_dx``, which nothing depends on) is encoded by no method, and a minimum taken
+    over every factor would be that one's R^2 at every threshold."""
+    need = list(minimal["minimal"]) if minimal else list(names)
+    idx = [list(names).index(f) for f in need]
+    rows = []
+    for m, p in probed.items():
+        for s in p["sweep"]:
+            r2 = np.asarray(s["r2_mlp"], np.float64)[idx]
+            rows.append([METHOD_LABEL.get(m, m), s["threshold"], s["n_active"], *[f"{v:.2f}" for v in r2],
+                         f"{np.nanmin(r2):.2f}" if np.isfinite(r2).any() else None])
+    which = "the measured minimum" if minimal else "the recorded factors"
+    return (f"Threshold sweep (median model): dims above each threshold and the MLP-probe R^2 of each factor of "
+            f"{which} from them:\n\n" + _table(["method", "threshold", "active dims", *need, "min R^2"], rows) + "\n")
+
+
 def realization_section(run, fig) -> str:
     minimal = read_minimal(run.root)
     probed = {m: a["probe"] for m, a in run.analyses.items() if a.get("probe")}
@@ -84,9 +104,5 @@ def realization_section(run, fig) -> str:
     std = {m: run.analyses[m]["std"] for m in probed}
     if (q := fig("factor_corr", plot_factor_corr, {m: p["corr"] for m, p in probed.items()}, names, std, thr)):
         md.append(f"|corr| of each latent dim of the median model with each true factor:\n\n![corr]({q})\n")
-    sweep_rows = [[METHOD_LABEL.get(m, m), s["threshold"], s["n_active"],
-                   float(np.nanmin(s["r2_mlp"])) if np.isfinite(s["r2_mlp"]).any() else None]
-                  for m, p in probed.items() for s in p["sweep"]]
-    md.append("Threshold sweep (median model): dims above each threshold and the smallest MLP-probe R^2 over the "
-              "factors:\n\n" + _table(["method", "threshold", "active dims", "min R^2"], sweep_rows) + "\n")
+    md.append(sweep_table(probed, names, minimal))
     return "\n".join(md)
