@@ -186,3 +186,29 @@ def test_unknown_task_and_preset_are_named():
     with pytest.raises(C.ConfigError) as e:
         PR.make_config("stretch-reach", "huge")
     assert e.value.key == "preset"
+
+
+def test_paper_exact_preset_undoes_exactly_the_paper_presets_changes_to_paper_settings():
+    # the paper's own settings run under their own name: on stretch-reach the raw arm state and the
+    # paper's collector, nothing else; highway has no such change
+    s, p = PR.make_config("stretch-reach", "paper-exact"), PR.make_config("stretch-reach", "paper")
+    keys = {k: (a, b) for k, a, b in C.diff_from(s, p) if k not in ("preset", "label")}
+    assert keys == {"train.vec_standardize": (False, True), "collect.explore_prob": (0.0, 0.3)}
+    assert s.qvae_config("qvae") == PRESETS["stretch-reach"]["qvae"]
+    h, hp = PR.make_config("highway", "paper-exact"), PR.make_config("highway", "paper")
+    assert [k for k, _, _ in C.diff_from(h, hp) if k not in ("preset", "label")] == []
+    assert "paper-exact" in s.label and "train.vec_standardize=False" in s.label
+
+
+def test_report_of_a_paper_exact_run_compares_with_its_own_preset():
+    from pathlib import Path
+
+    from mqvae_jax.experiment import report as R
+
+    cfg = PR.make_config("stretch-reach", "paper-exact")
+    text = R.settings_section(R.Run(Path("."), cfg, {}, {}, {}, {}, {}, None, {}))
+    assert "All settings are the paper-exact preset's" in text
+    assert "`train.vec_standardize` = false (paper preset: true)" in text
+    assert "`collect.explore_prob` = 0.0 (paper preset: 0.3)" in text
+    cfg.train.epochs = 5
+    assert "| train.epochs | 5 | 300 |" in R.settings_section(R.Run(Path("."), cfg, {}, {}, {}, {}, {}, None, {}))

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 TASKS = ("stretch-reach", "highway")
-PRESET_NAMES = ("tiny", "quick", "paper")
+PRESET_NAMES = ("tiny", "quick", "paper", "paper-exact")
 METHODS = ("vae", "beta_vae", "qvae")
 MASKINGS = ("masked", "unmasked")
 STAGES = ("collect", "train-vae", "analyze", "train-world", "evaluate", "report")

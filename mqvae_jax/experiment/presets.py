@@ -145,6 +145,34 @@ def paper_config(task: str) -> RunConfig:
     )
 
 
+#: The paper preset's changes to settings the paper specifies, per task: key -> the paper's value.
+#: Where the paper is silent (epochs, world-model seeds, trials) the presets' choices are not
+#: deviations and stay (docs/pipeline.md lists them).
+PAPER_DEVIATIONS = {
+    "stretch-reach": {
+        # the paper's encoder reads the arm state as measured (ours: standardised; without it the
+        # q-VAE kept no dim above 0.15 at the paper's schedule, docs/stretch_reach.md)
+        "train.vec_standardize": False,
+        # the paper's collector: feedback controller + N(0, 0.025^2) only (ours: a uniform random
+        # action in 30 % of the steps; without it no learned model reached a target)
+        "collect.explore_prob": 0.0,
+    },
+    "highway": {},
+}
+
+
+def paper_exact_config(paper: RunConfig) -> RunConfig:
+    """The ``paper-exact`` preset: ``paper`` with every :data:`PAPER_DEVIATIONS` entry set back
+    to the paper's value."""
+    dev = PAPER_DEVIATIONS[paper.task]
+    cfg = apply_overrides(paper, [f"{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in dev.items()])
+    cfg.preset = "paper-exact"
+    cfg.label = ("paper-exact: the paper's settings without our changes to them ("
+                 + (", ".join(f"{k}={v}" for k, v in dev.items()) or "none on this task")
+                 + "); where the paper is silent, the paper preset's choices")
+    return cfg
+
+
 def make_config(task: str, preset: str = "quick") -> RunConfig:
     """The ``preset`` config for ``task``.
 
@@ -155,6 +183,8 @@ def make_config(task: str, preset: str = "quick") -> RunConfig:
       (stretch-reach): few seeds, few epochs, a subsampled training set, one trial per
       target height, the paper's CEM and real-time budget. The report labels every
       deviation from the paper.
+    * ``paper-exact``: ``paper`` without the changes of ours that alter what the paper specifies
+      (:data:`PAPER_DEVIATIONS`), so that the paper's own settings run under their own name.
     * ``tiny``: seconds-scale settings for tests and the walkthrough notebook.
     """
     if preset not in PRESET_NAMES:
@@ -162,6 +192,8 @@ def make_config(task: str, preset: str = "quick") -> RunConfig:
     cfg = paper_config(task)
     if preset == "paper":
         return cfg
+    if preset == "paper-exact":
+        return paper_exact_config(cfg)
     cfg.preset = preset
     t, w, e = cfg.train, cfg.world, cfg.evaluate
     if preset == "quick":

@@ -170,21 +170,38 @@ def unused_keys(cfg) -> set[str]:
 
 
 def settings_section(run: Run) -> str:
-    from mqvae_jax.experiment.config import diff_from
+    from mqvae_jax.experiment.config import diff_from, to_dict
     from mqvae_jax.experiment.presets import make_config
+
+    from mqvae_jax.experiment.presets import PAPER_DEVIATIONS
 
     cfg = run.cfg
     skip = unused_keys(cfg)
-    diffs = [d for d in diff_from(cfg, make_config(cfg.task, "paper")) if d[0] not in ("preset", "label")
+    # paper-exact runs are compared with their own preset; the paper preset's changes are named
+    base = "paper-exact" if cfg.preset == "paper-exact" else "paper"
+    head = ""
+    if base == "paper-exact":
+        paper = to_dict(make_config(cfg.task, "paper"))
+        dev = [f"`{k}` = {json.dumps(v)} (paper preset: {json.dumps(_at(paper, k))})"
+               for k, v in PAPER_DEVIATIONS[cfg.task].items()]
+        head = ("The paper's own settings (`--preset paper-exact`): the paper preset's changes to what the paper "
+                "specifies are undone" + (": " + "; ".join(dev) if dev else " (none on this task)") + ".\n\n")
+    diffs = [d for d in diff_from(cfg, make_config(cfg.task, base)) if d[0] not in ("preset", "label")
              and not any(d[0] == k or d[0].startswith(k + ".") for k in skip)]
     if not diffs:
-        return ("All settings are the paper preset's (docs/pipeline.md lists where the paper is silent and "
-                "what the preset chose).\n")
-    return ("## Settings that differ from the paper preset\n\n"
+        return head + (f"All settings are the {base} preset's (docs/pipeline.md lists where the paper is silent and "
+                       "what the preset chose).\n")
+    return (head + f"## Settings that differ from the {base} preset\n\n"
             "This run is **not** at the paper's scale or settings in these values (keys the task does not "
             "read are left out):\n\n"
-            + _table(["key", "this run", "paper preset"], [[k, json.dumps(a), json.dumps(b)] for k, a, b in diffs])
+            + _table(["key", "this run", f"{base} preset"], [[k, json.dumps(a), json.dumps(b)] for k, a, b in diffs])
             + "\n")
+
+
+def _at(tree: dict, key: str):
+    for part in key.split("."):
+        tree = tree[part]
+    return tree
 
 
 def dataset_section(run: Run, summary: dict) -> str:
