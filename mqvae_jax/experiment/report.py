@@ -100,7 +100,7 @@ def _budget_words(ev: dict) -> str:
     scale = ev.get("budget_scale", 1.0)
     if scale == 1.0:
         return f"{ev['budget_s']} s budget"
-    return f"{ev.get('planner_budget_s', ev['budget_s'] * scale):.4g} s budget ({ev['budget_s']} s x budget_scale {scale})"
+    return f"{ev['planner_budget_s']:.4g} s budget ({ev['budget_s']} s x budget_scale {scale})"
 
 
 def _mode_words(ev: dict) -> str:
@@ -170,10 +170,8 @@ def unused_keys(cfg) -> set[str]:
 
 
 def settings_section(run: Run) -> str:
-    from mqvae_jax.experiment.config import diff_from, to_dict
+    from mqvae_jax.experiment.config import diff_from
     from mqvae_jax.experiment.presets import make_config
-
-    from mqvae_jax.experiment.presets import PAPER_DEVIATIONS
 
     cfg = run.cfg
     skip = unused_keys(cfg)
@@ -181,9 +179,9 @@ def settings_section(run: Run) -> str:
     base = "paper-exact" if cfg.preset == "paper-exact" else "paper"
     head = ""
     if base == "paper-exact":
-        paper = to_dict(make_config(cfg.task, "paper"))
-        dev = [f"`{k}` = {json.dumps(v)} (paper preset: {json.dumps(_at(paper, k))})"
-               for k, v in PAPER_DEVIATIONS[cfg.task].items()]
+        dev = [f"`{k}` = {json.dumps(a)} (paper preset: {json.dumps(b)})"
+               for k, a, b in diff_from(make_config(cfg.task, base), make_config(cfg.task, "paper"))
+               if k not in ("preset", "label")]
         head = ("The paper's own settings (`--preset paper-exact`): the paper preset's changes to what the paper "
                 "specifies are undone" + (": " + "; ".join(dev) if dev else " (none on this task)") + ".\n\n")
     diffs = [d for d in diff_from(cfg, make_config(cfg.task, base)) if d[0] not in ("preset", "label")
@@ -196,12 +194,6 @@ def settings_section(run: Run) -> str:
             "read are left out):\n\n"
             + _table(["key", "this run", f"{base} preset"], [[k, json.dumps(a), json.dumps(b)] for k, a, b in diffs])
             + "\n")
-
-
-def _at(tree: dict, key: str):
-    for part in key.split("."):
-        tree = tree[part]
-    return tree
 
 
 def dataset_section(run: Run, summary: dict) -> str:

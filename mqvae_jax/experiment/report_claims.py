@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from mqvae_jax.experiment import claims as CL
+from mqvae_jax.experiment.evaluation import planner_budget_s
 from mqvae_jax.experiment.figures import METHOD_LABEL, combo_label
 from mqvae_jax.experiment.report_data import Run
 from mqvae_jax.experiment.report_realization import read_minimal, realization_claim
@@ -69,7 +70,7 @@ def _iteration_claim(run: Run, a: str, b: str, bound: float, paper_note: str) ->
     flat = [n for e in ia + ib for n in e]
     if min(flat) >= cfg.evaluate.max_iterations:
         return CL.unmeasured(name, paper_note, f"every step ran all {cfg.evaluate.max_iterations} iterations: the "
-                             f"{cfg.evaluate.budget_s * cfg.evaluate.budget_scale:.4g} s budget never bound on this machine", "ratio 1 (capped)")
+                             f"{planner_budget_s(cfg):.4g} s budget never bound on this machine", "ratio 1 (capped)")
     note = f"episodes resampled, n = {len(ia)} / {len(ib)} episodes" + {
         "replay": " (counts replayed from a budgeted run)", "calibrate": " (the budgeted calibration episodes)"}.get(mode, "")
     return CL.ratio_claim(name, paper_note, CL.bootstrap_ratio(ia, ib), bound, "above", "iterations ratio",
