@@ -346,6 +346,42 @@ def test_reward_landscape_reports_the_true_reward_at_rest_and_the_world_models_p
         assert np.all(np.isfinite(t["pred"]))
 
 
+def test_planning_gap_replays_the_evaluations_episodes_and_splits_steps_by_outcome(tiny_run):
+    """scripts/planning_gap.py: its episodes are the evaluation's (same keys, same fixed
+    iteration counts: the same rewards step for step, its extra encodes and model calls leave
+    the planner untouched); the summary's gap is predicted - true, and its success / failure
+    parts partition the steps."""
+    import importlib.util
+    from pathlib import Path
+
+    from envs.stretch_reach import evaluate as stretch_evaluate
+    from envs.stretch_reach.env import StretchReach
+    from mqvae_jax.experiment.config import load_config, run_seed
+    from mqvae_jax.experiment.evaluation import StepIterations, make_policy
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "planning_gap.py"
+    spec = importlib.util.spec_from_file_location("planning_gap", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rows = mod.episode_gaps(tiny_run, "qvae", "unmasked", 0, trials=1, iterations=2, heights=(0.3,))
+    cfg = load_config(tiny_run / "config.json")
+    policy = StepIterations(make_policy(cfg, tiny_run, "qvae", "unmasked"), lambda ep, t: 2)
+    rec = stretch_evaluate(policy, target_heights=(0.3,), trials=1, seed=run_seed(cfg, "evaluate"), progress=False,
+                           env=StretchReach(max_steps=cfg.evaluate.max_steps, **cfg.collect.env_options()))[0]
+    assert [r["reward"] for r in rows] == pytest.approx(rec["rewards"], abs=1e-6)
+    assert all(r["success"] == rec["success"] for r in rows) and all(r["latent_err2"] >= 0 for r in rows)
+    summ = mod.summarize(rows)
+    assert summ["all"]["gap"] == pytest.approx(np.mean([r["predicted"] - r["true"] for r in rows]), abs=1e-9)
+    assert summ["episodes"] == 1 and summ["successes"] == int(rec["success"])
+    # a made-up second episode that failed: the parts split the steps by their episode's outcome
+    other = [{**r, "trial": 1, "success": not r["success"], "predicted": r["predicted"] + 1.0} for r in rows]
+    both = mod.summarize(rows + other)
+    assert both["success"]["steps"] + both["failure"]["steps"] == both["all"]["steps"] == 2 * len(rows)
+    assert both["episodes"] == 2 and both["successes"] == 1
+    ref = mod.test_split_errors(tiny_run, "qvae", mod.load_world(tiny_run, "qvae", "unmasked", 0))
+    assert ref["reward_rmse"] >= abs(ref["reward_bias"]) and ref["latent_err"] >= 0
+
+
 def test_latent_grid_probe_pairs_every_arm_height_with_every_object_height(tiny_run):
     """scripts/latent_grid_probe.py: row i * H + j of the grid is arm height i with object height j,
     and on a finished run every probe score and both variances are finite."""
