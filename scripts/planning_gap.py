@@ -15,10 +15,11 @@ does not depend on the machine's speed) and records at every step:
   variance (``RUN/analyze/METHOD/latents.npz``, the same dims) so that latents of different
   scales compare: 0 is exact, 1 is no better than the data's mean.
 
-The gap ``predicted - true`` > 0 is model exploitation: CEM picked a plan the model overrates.
-A world model can have a good test-split NLL and still be exploited in closed loop, where the
-planner drives it into actions the data rarely hold; these numbers say which of the two a
-policy's failures come from (docs/stretch_reach.md, "Where the q-VAE's world models lose").
+A gap ``predicted - true`` > 0 says the model overrates the plan CEM chose. A world model can
+have a good test-split error and still fail in closed loop, where the planner drives it into
+actions the data rarely hold or the policy dwells in states the data rarely hold; comparing the
+closed-loop errors with the test split's says which of the two a policy's failures come from
+(docs/stretch_reach.md, "Where the q-VAE's world models lose").
 
     python scripts/planning_gap.py runs/paper --method qvae --masking unmasked --trials 3
 """
@@ -36,7 +37,7 @@ import numpy as np
 def episode_gaps(root: Path, method: str, masking: str, world_seed: int, trials: int, iterations: int,
                  heights=(0.2, 0.3, 0.4), seed: int | None = None) -> list[dict]:
     """One record per step of ``trials`` episodes per height: ``target_z, trial, t, predicted,
-    true, reward, reward_pred, latent_err2`` (squared error of the predicted next latent over the
+    true, action, reward, reward_pred, latent_err2`` (squared error of the predicted next latent over the
     training split's latent variance) plus the episode's ``success``."""
     import jax
     import jax.numpy as jnp
@@ -86,7 +87,7 @@ def episode_gaps(root: Path, method: str, masking: str, world_seed: int, trials:
                 img2, vec2 = env.observation(state)
                 s_next = policy.encode(np.asarray(img2), np.asarray(vec2))
                 ep.append({"target_z": float(h), "trial": trial, "t": len(ep), "predicted": info["best_score"],
-                           "true": true, "reward": float(state.reward), "reward_pred": float(r_hat),
+                           "true": true, "action": np.asarray(action, float).tolist(), "reward": float(state.reward), "reward_pred": float(r_hat),
                            "latent_err2": float(np.sum((np.asarray(s_hat) - np.asarray(s_next)) ** 2) / data_var)})
                 if float(state.done) > 0:
                     break
