@@ -26,7 +26,6 @@ closed-loop errors with the test split's says which of the two a policy's failur
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -50,9 +49,9 @@ def episode_gaps(root: Path, method: str, masking: str, world_seed: int, trials:
 
     cfg = load_config(root / "config.json")
     if cfg.task != "stretch-reach":
-        raise SystemExit(f"run: {root} is a {cfg.task} run; this measurement is for stretch-reach")
+        raise SystemExit(f"planning_gap: error: run: {root} is a {cfg.task} run; this measurement is for stretch-reach")
     if not 1 <= iterations <= cfg.evaluate.max_iterations:
-        raise SystemExit(f"--iterations: must be in [1, {cfg.evaluate.max_iterations}] (evaluate.max_iterations)")
+        raise SystemExit(f"planning_gap: error: --iterations: must be in [1, {cfg.evaluate.max_iterations}] (evaluate.max_iterations)")
     policy = make_policy(cfg, root, method, masking, world_seed=world_seed)
     mfn = model_fn(policy.wm)
     data_var = data_latent_variance(root, method, policy.wm.mask)
@@ -150,22 +149,18 @@ def summarize(rows: list[dict]) -> dict:
 
 
 def load_world(root: Path, method: str, masking: str, world_seed: int):
-    from mqvae_jax.experiment.evaluation import world_seeds
-    from mqvae_jax.experiment.layout import world_name
-    from mqvae_jax.world import load_world_model
+    from mqvae_jax.experiment.evaluation import load_run_world_model
 
-    seeds = {int(s["seed_index"]): s["dir"] for s in world_seeds(root, method, masking)}
-    if world_seed not in seeds:
-        raise SystemExit(f"--world-seed: {world_seed} not among the run's world-model seeds {sorted(seeds)}")
-    return load_world_model(root / "train-world" / world_name(method, masking) / seeds[world_seed] / "world_model.npz")
+    try:
+        return load_run_world_model(root, method, masking, world_seed)
+    except ValueError as e:
+        raise SystemExit(f"planning_gap: error: {e}")
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("run", type=Path, help="pipeline run folder (after train-world)")
-    p.add_argument("--method", default="beta_vae")
-    p.add_argument("--masking", default="unmasked", choices=("masked", "unmasked"))
-    p.add_argument("--world-seed", type=int, default=0)
+    from _policy_args import policy_parser  # scripts/ is on sys.path when this runs as a script
+
+    p = policy_parser(__doc__.splitlines()[0])
     p.add_argument("--trials", type=int, default=3, help="episodes per object height")
     p.add_argument("--iterations", type=int, default=20, help="CEM iterations per step (fixed)")
     p.add_argument("--out", type=Path, default=None, help="JSON: the summary and every step")
@@ -176,10 +171,10 @@ def main(argv=None) -> int:
     if args.trials < 1:
         print("planning_gap: error: --trials: must be >= 1", file=sys.stderr)
         return 2
+    wm = load_world(args.run, args.method, args.masking, args.world_seed)  # a seed it lacks: one line, first
     rows = episode_gaps(args.run, args.method, args.masking, args.world_seed, args.trials, args.iterations)
     summ = summarize(rows)
-    summ["test_split"] = test_split_errors(args.run, args.method, load_world(args.run, args.method, args.masking,
-                                                                              args.world_seed))
+    summ["test_split"] = test_split_errors(args.run, args.method, wm)
     print(f"{args.method} {args.masking} world seed {args.world_seed}: {summ['successes']} / {summ['episodes']} "
           f"episodes reached the target")
     for part in ("all", "success", "failure"):

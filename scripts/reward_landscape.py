@@ -15,7 +15,6 @@ object height, whatever the probes say on average. This is how the quick preset'
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -30,15 +29,14 @@ def landscape(root: Path, method: str, masking: str, world_seed: int = 0, height
     import jax.numpy as jnp
 
     from mqvae_jax.core.latent import mask_indices
-    from mqvae_jax.experiment.evaluation import world_seeds
-    from mqvae_jax.experiment.layout import world_name
+    from mqvae_jax.experiment.evaluation import load_run_world_model
     from mqvae_jax.experiment.probes import posed_encoder, rest_arm_heights
-    from mqvae_jax.world import load_world_model, model_fn
+    from mqvae_jax.world import model_fn
 
-    seeds = {int(s["seed_index"]): s["dir"] for s in world_seeds(root, method, masking)}
-    if world_seed not in seeds:
-        raise SystemExit(f"--world-seed: {world_seed} not among the run's world-model seeds {sorted(seeds)}")
-    wm = load_world_model(root / "train-world" / world_name(method, masking) / seeds[world_seed] / "world_model.npz")
+    try:
+        wm = load_run_world_model(root, method, masking, world_seed)
+    except ValueError as e:
+        raise SystemExit(f"reward_landscape: error: {e}")
     idx = None if wm.mask is None else jnp.asarray(mask_indices(np.asarray(wm.mask, bool).reshape(-1)))
     env, at_rest = posed_encoder(root, method)  # the camera the run was trained and evaluated with
     step = model_fn(wm)
@@ -62,11 +60,9 @@ def landscape(root: Path, method: str, masking: str, world_seed: int = 0, height
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("run", type=Path, help="pipeline run folder (after train-world)")
-    p.add_argument("--method", default="beta_vae")
-    p.add_argument("--masking", default="unmasked", choices=("masked", "unmasked"))
-    p.add_argument("--world-seed", type=int, default=0)
+    from _policy_args import policy_parser  # scripts/ is on sys.path when this runs as a script
+
+    p = policy_parser(__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=None, help="JSON results")
     args = p.parse_args(argv)
     if not (args.run / "train-world").is_dir():

@@ -37,16 +37,25 @@ def planner_budget_s(cfg: RunConfig) -> float:
     return cfg.evaluate.budget_s * cfg.evaluate.budget_scale
 
 
+def load_run_world_model(root, method: str, masking: str, world_seed: int = 0):
+    """World-model seed ``world_seed`` of ``method`` / ``masking`` in a run folder (it carries
+    the mask it was trained with); a seed ``train-world`` did not write is one clear error."""
+    from mqvae_jax.world import load_world_model
+
+    seeds = sorted(int(s["seed_index"]) for s in world_seeds(root, method, masking))
+    if world_seed not in seeds:
+        raise ValueError(f"world_seed: {world_seed} is not among the run's world-model seeds {seeds}")
+    folder = world_seed_dir(Path(root) / "train-world" / world_name(method, masking), world_seed)
+    return load_world_model(folder / "world_model.npz")
+
+
 def _policy_parts(root, method: str, masking: str, world_seed: int):
     """``(vae_model, vae_params, world_model)`` of a policy: the method's VAE and the world model
     of ``world_seed`` (which carries the mask it was trained with)."""
     from mqvae_jax import vae as train_mod
-    from mqvae_jax.world import load_world_model
 
-    root = Path(root)
-    model, params = train_mod.load_vae(root / "train-vae" / method)
-    folder = world_seed_dir(root / "train-world" / world_name(method, masking), world_seed)
-    return model, params, load_world_model(folder / "world_model.npz")
+    model, params = train_mod.load_vae(Path(root) / "train-vae" / method)
+    return model, params, load_run_world_model(root, method, masking, world_seed)
 
 
 def make_policy(cfg: RunConfig, root, method: str, masking: str, world_seed: int = 0):
