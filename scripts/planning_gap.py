@@ -34,14 +34,16 @@ import numpy as np
 
 
 def episode_gaps(root: Path, method: str, masking: str, world_seed: int, trials: int, iterations: int,
-                 heights=(0.2, 0.3, 0.4), seed: int | None = None) -> list[dict]:
-    """One record per step of ``trials`` episodes per height: ``target_z, trial, t, predicted,
-    true, action, reward, reward_pred, latent_err2`` (squared error of the predicted next latent over the
-    training split's latent variance) plus the episode's ``success``."""
+                 heights=None, seed: int | None = None) -> list[dict]:
+    """One record per step of ``trials`` episodes per height (default: the run's
+    ``evaluate.target_heights``): ``target_z, trial, t, predicted, true, action, reward,
+    reward_pred, latent_err2`` (squared error of the predicted next latent over the training
+    split's latent variance) plus the episode's ``success``."""
     import jax
     import jax.numpy as jnp
 
     from envs.stretch_reach.env import StretchReach
+    from envs.stretch_reach.evaluate import episode_key
     from mqvae_jax.experiment.config import load_config, run_seed
     from mqvae_jax.experiment.evaluation import make_policy
     from mqvae_jax.plan.cem import solution
@@ -67,27 +69,33 @@ def episode_gaps(root: Path, method: str, masking: str, world_seed: int, trials:
         _, rewards = jax.lax.scan(body, state, plan)
         return jnp.sum(rewards)
 
-    base = jax.random.PRNGKey(run_seed(cfg, "evaluate") if seed is None else seed)
+    seed = run_seed(cfg, "evaluate") if seed is None else seed
+    heights = tuple(cfg.evaluate.target_heights) if heights is None else tuple(heights)
+
+    def encoded(state):  # the policy's state: the encoder mean on the world model's dims
+        img, vec = env.observation(state)
+        return policy.encode(np.asarray(img), np.asarray(vec))
+
     rows = []
     for hi_idx, h in enumerate(heights):
         for trial in range(trials):
             # the evaluation's own episode keys: the same starts and targets as evaluate/
-            state = reset(jax.random.fold_in(jax.random.fold_in(base, hi_idx), trial), float(h))
+            state = reset(episode_key(seed, hi_idx, trial), float(h))
             policy.reset()
-            ep = []
+            s, ep = encoded(state), []
             while True:
-                img, vec = env.observation(state)
-                s = policy.encode(np.asarray(img), np.asarray(vec))
-                action, info = policy(np.asarray(img), np.asarray(vec), iterations=iterations)
+                # the policy's step (encode, then plan) with the encoding shared with the errors
+                action, info = policy.planner.act(s, iterations=iterations)
                 plan = solution(policy.planner.config, policy.planner.state)
                 true = float(open_loop_return(state, plan))
                 s_hat, r_hat = step_model(mfn, s, jnp.asarray(action, jnp.float32))
                 state = step(state, np.asarray(action, np.float32))
-                img2, vec2 = env.observation(state)
-                s_next = policy.encode(np.asarray(img2), np.asarray(vec2))
+                s_next = encoded(state)
                 ep.append({"target_z": float(h), "trial": trial, "t": len(ep), "predicted": info["best_score"],
-                           "true": true, "action": np.asarray(action, float).tolist(), "reward": float(state.reward), "reward_pred": float(r_hat),
+                           "true": true, "action": np.asarray(action, float).tolist(),
+                           "reward": float(state.reward), "reward_pred": float(r_hat),
                            "latent_err2": float(np.sum((np.asarray(s_hat) - np.asarray(s_next)) ** 2) / data_var)})
+                s = s_next
                 if float(state.done) > 0:
                     break
             success = bool(float(state.info["success"]) > 0)

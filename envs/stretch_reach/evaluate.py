@@ -14,6 +14,12 @@ import numpy as np
 from .env import STEP_KEY, StretchReach
 
 
+def episode_key(seed: int, height_index: int, trial: int) -> jax.Array:
+    """The reset key of trial ``trial`` at the ``height_index``-th object height of an
+    :func:`evaluate` call with ``seed`` (so other tools can replay exactly its episodes)."""
+    return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), height_index), trial)
+
+
 def evaluate(policy, target_heights=(0.2, 0.3, 0.4), trials: int = 5, seed: int = 0, progress: bool = True,
              env: StretchReach | None = None, env_options: dict | None = None) -> list[dict]:
     """Run ``trials`` episodes per object height from the home pose; one record per episode.
@@ -46,11 +52,9 @@ def evaluate(policy, target_heights=(0.2, 0.3, 0.4), trials: int = 5, seed: int 
         from tqdm.auto import tqdm
 
         it = tqdm(jobs, desc="evaluate stretch-reach", unit="episode")
-    base = jax.random.PRNGKey(seed)
     records = []
     for hi_idx, h, trial in it:
-        key = jax.random.fold_in(jax.random.fold_in(base, hi_idx), trial)
-        state = reset(key, h)
+        state = reset(episode_key(seed, hi_idx, trial), h)
         policy.reset()
         rewards, iters = [], []
         t0 = time.time()
