@@ -214,3 +214,16 @@ def test_report_names_each_machine_of_a_run_split_over_two_and_the_scaled_budget
     ev = {"budget_s": 0.56, "budget_scale": 0.1, "planner_budget_s": 0.056}
     assert R._mode_words(ev).startswith("as many as fit the 0.056 s budget (0.56 s x budget_scale 0.1)")
     assert R._mode_words({"budget_s": 0.56, "budget_scale": 1.0}).startswith("as many as fit the 0.56 s budget (")
+
+
+def test_the_papers_minimal_realization_count_is_quoted_only_for_the_task_it_was_given_for():
+    """Sec. exp gives 5 factors in theory for stretch-reach and no count for highway: the report
+    must not put the stretch-reach count beside a highway run's measured minimum."""
+    from types import SimpleNamespace
+
+    from mqvae_jax.experiment.report_realization import paper_minimal
+
+    stretch = paper_minimal(SimpleNamespace(cfg=PR.make_config("stretch-reach", "tiny")))
+    highway = paper_minimal(SimpleNamespace(cfg=PR.make_config("highway", "tiny")))
+    assert stretch.startswith("5 in theory")
+    assert "5" not in highway and highway == "none given for this task"

@@ -169,7 +169,10 @@ def sparsity_claim(per_seed_active: Mapping[str, Sequence[int]], latent_dim: int
     # a count lies in [0, latent_dim]: the t interval is clipped to it
     iv = {m: None if (i := t_interval(v)) is None else (i[0], max(0.0, i[1]), min(float(latent_dim), i[2]))
           for m, v in per_seed_active.items()}
-    ours = "; ".join(f"{labels[m]} {np.mean(v):.3g} of {latent_dim}" for m, v in per_seed_active.items())
+    # the validation split at the end of training, every seed (the latent table is the median
+    # model's on the train split, so the two can differ by a dim)
+    ours = "; ".join(f"{labels[m]} {np.mean(v):.3g} of {latent_dim}" for m, v in per_seed_active.items()) \
+        + " (validation split, mean over seeds)"
     if any(i is None for i in iv.values()):
         return unmeasured(name, paper, "needs >= 2 seeds per method for an interval", ours)
     q = iv["qvae"]

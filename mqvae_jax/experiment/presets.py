@@ -79,6 +79,8 @@ PAPER = {
         "size": {"dynamics": (5810, 1526), "reward": (3752, 1232), "total": (9562, 2758)},
         "io": {"dynamics": (302, 92), "reward": (155, 71), "total": (457, 163)},
         "iterations": "≈4 CEM iterations per step, stable, with masking (10 Hz, 0.1 s)",
+        # the paper gives no theoretical minimal realization for highway (only the 8 dims kept)
+        "minimal_realization": None,
         "success": "masked q-VAE: most steps survived (of 200); masked β-VAE: worse than unmasked",
         "episodes": 300,
         "budget_s": 0.1,
@@ -86,6 +88,9 @@ PAPER = {
     "stretch-reach": {
         "latent_dim": 30,
         "active_dims": {"qvae": 6, "beta_vae": "no clear cut"},
+        # Sec. exp: "in theory ... five dimensions (the 2D arm position and velocity and the
+        # z-axis target position)"
+        "minimal_realization": "5 in theory (the arm's y, z, vy, vz and the target's z)",
         "iterations": "q-VAE (masked) more than double β-VAE's (unmasked) at every height",
         "success": "β-VAE failed all trials at 0.4 m; q-VAE succeeded in most; q-VAE reached ≈20% sooner",
         "trials": 5,

@@ -68,6 +68,13 @@ def sweep_table(probed: dict, names, minimal: dict | None) -> str:
             f"{which} from them:\n\n" + _table(["method", "threshold", "active dims", *need, "min R^2"], rows) + "\n")
 
 
+def paper_minimal(run) -> str:
+    """The paper's own count of the task's minimal realization, or that it gives none."""
+    from mqvae_jax.experiment.presets import PAPER
+
+    return PAPER[run.cfg.task].get("minimal_realization") or "none given for this task"
+
+
 def realization_section(run, fig) -> str:
     minimal = read_minimal(run.root)
     probed = {m: a["probe"] for m, a in run.analyses.items() if a.get("probe")}
@@ -81,7 +88,7 @@ def realization_section(run, fig) -> str:
                   f"({', '.join(minimal['minimal'])}) of the {len(names)} recorded ({', '.join(names)}): a factor is "
                   f"dropped while every target (next state, reward) keeps its held-out R^2 within "
                   f"{minimal['max_loss']} of the fit with all factors (`core.latent.minimal_factors`). Worst target "
-                  f"R^2 with one factor dropped: {drops}. The paper's count: 5 in theory.\n")
+                  f"R^2 with one factor dropped: {drops}. The paper's count: {paper_minimal(run)}.\n")
     rows = []
     for m, p in probed.items():
         rows.append(_r2_row(f"{METHOD_LABEL.get(m, m)} median", names, p["median"]))
