@@ -136,6 +136,30 @@ def test_minimal_factors_finds_the_known_minimum_of_a_synthetic_system():
     assert [s["dropped"] for s in res["steps"]] and all(s["worst_margin"] >= 0 for s in res["steps"])
 
 
+def test_minimal_factors_ignores_targets_the_full_fit_cannot_predict(monkeypatch):
+    """Two recorded factors whose next values no fit predicts (R^2 below 0 with every factor,
+    and worse by 0.1 with each one dropped, as a near-constant scored target behaves) must not
+    keep the factors the rest of the system does not need; with them in the test (the old
+    rule, ``min_full_r2=-inf``) nothing can be dropped."""
+    names = ["p", "c", "w", "x"]
+
+    def fake_probe(x_tr, y_tr, x_te, y_te, *, in_mask, out_mask, **kw):
+        kept = set(np.flatnonzero(in_mask[:4]))
+        noisy = -1.0 - 0.1 * (4 - len(kept))
+        r2 = np.array([1.0 if 0 in kept else 0.0, 1.0 if 1 in kept else 0.0, noisy, noisy,
+                       1.0 if {0, 1} <= kept else 0.0])
+        return np.where(out_mask, r2, np.nan)
+
+    monkeypatch.setattr(latent, "mlp_probe", fake_probe)
+    data = {"state": np.zeros((8, 4)), "next_state": np.zeros((8, 4)), "action": np.zeros((8, 1)),
+            "reward": np.zeros(8)}
+    res = latent.minimal_factors(data, data, names)
+    assert res["minimal"] == ["p", "c"] and res["uninformative"] == ["w'", "x'"]
+    assert all(s["worst_margin"] >= 0 for s in res["steps"])
+    old = latent.minimal_factors(data, data, names, min_full_r2=-np.inf)
+    assert old["minimal"] == names and old["steps"] == [] and old["uninformative"] == []
+
+
 def test_sweep_table_scores_the_measured_minimum_not_a_factor_outside_it():
     # object_dx is recorded but outside the minimum and encoded by no model: the table's
     # smallest R^2 must come from the minimum's factors (0.4 here), not from it (-0.2)

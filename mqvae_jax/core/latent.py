@@ -277,7 +277,7 @@ def threshold_sweep(z_train, state_train, z_test, state_test, z_for_std=None, th
 # --------------------------------------------------------------------------- the sim's own minimum
 
 
-def minimal_factors(train, test, names, *, max_loss: float = 0.01, mlp_kwargs=None) -> dict:
+def minimal_factors(train, test, names, *, max_loss=0.01, min_full_r2=0.0, mlp_kwargs=None) -> dict:
     """The simulator's measured minimal realization: which true factors are needed to
     predict ``(s', r)`` from ``(s, a)``.
 
@@ -289,17 +289,24 @@ def minimal_factors(train, test, names, *, max_loss: float = 0.01, mlp_kwargs=No
     from all factors, the factor whose removal leaves the largest worst-case margin is
     dropped while the rest stays sufficient (greedy backward elimination).
 
+    A target that even the full fit predicts no better than ``min_full_r2`` (0: its mean)
+    says nothing about which factors it needs and takes no part in the test: where it is
+    stochastic or hardly varies in the scored rows (highway-env's cars behind), its R^2
+    moves by more than ``max_loss`` with any refit and would keep every factor.
+
     Args:
       train, test: mappings with ``state`` [N, F], ``action`` [N, A], ``next_state`` [N, F],
         ``reward`` [N] (dataset splits, :mod:`mqvae_jax.core.data`).
       names: F factor names (``meta["state_names"]``).
       max_loss: allowed R^2 loss per target relative to the full fit.
+      min_full_r2: targets whose full-fit R^2 is at or below it are left out of the test.
       mlp_kwargs: passed to :func:`mlp_probe`.
     Returns:
       dict with ``names``, ``targets`` (names of the F + 1 targets), ``full`` (R^2 per target
       with every factor), ``drop_one`` ({factor: R^2 per target with it dropped; NaN for its
       own target}), ``steps`` (the elimination: dropped factor, remaining set, worst margin),
-      ``minimal`` (the factors kept), ``dimension`` (their count), ``max_loss`` and
+      ``minimal`` (the factors kept), ``dimension`` (their count), ``max_loss``, ``min_full_r2``,
+      ``uninformative`` (the targets left out of the test) and
       ``target_std`` (test std per target: RMSE = sqrt(1 - R^2) * std, in the target's units,
       e.g. metres to compare with a success radius).
     """
@@ -326,10 +333,12 @@ def minimal_factors(train, test, names, *, max_loss: float = 0.01, mlp_kwargs=No
 
     everything = frozenset(range(f))
     full = fit(everything)
+    informative = full > min_full_r2
 
     def margin(r2: np.ndarray) -> float:
-        ok = ~np.isnan(r2)
-        return float(np.min(r2[ok] - (full[ok] - max_loss)))
+        ok = ~np.isnan(r2) & informative
+        # nothing left that the factors could predict: no evidence against the drop
+        return float(np.min(r2[ok] - (full[ok] - max_loss))) if ok.any() else 0.0
 
     drop_one = {names[i]: fit(everything - {i}).tolist() for i in range(f)}
     kept, steps = everything, []
@@ -345,4 +354,6 @@ def minimal_factors(train, test, names, *, max_loss: float = 0.01, mlp_kwargs=No
     minimal = [names[j] for j in sorted(kept)]
     return {"names": names, "targets": [f"{n}'" for n in names] + ["r"], "full": full.tolist(),
             "drop_one": drop_one, "steps": steps, "minimal": minimal, "dimension": len(minimal),
-            "max_loss": float(max_loss), "target_std": y_te.std(axis=0).tolist()}
+            "max_loss": float(max_loss), "min_full_r2": float(min_full_r2),
+            "uninformative": [t for t, ok in zip([f"{n}'" for n in names] + ["r"], informative) if not ok],
+            "target_std": y_te.std(axis=0).tolist()}

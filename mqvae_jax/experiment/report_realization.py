@@ -68,6 +68,16 @@ def sweep_table(probed: dict, names, minimal: dict | None) -> str:
             f"{which} from them:\n\n" + _table(["method", "threshold", "active dims", *need, "min R^2"], rows) + "\n")
 
 
+def _uninformative(minimal: dict) -> str:
+    """The targets the elimination left out (``minimal.json`` written before the rule has none)."""
+    out = minimal.get("uninformative") or []
+    if not out:
+        return ""
+    full = dict(zip(minimal["targets"], minimal["full"]))
+    return (" Left out of the test because even the fit with every factor predicts them no better than "
+            f"R^2 {minimal.get('min_full_r2', 0.0):g}: " + ", ".join(f"{t} ({full[t]:.2f})" for t in out) + ".")
+
+
 def paper_minimal(run) -> str:
     """The paper's own count of the task's minimal realization, or that it gives none."""
     from mqvae_jax.experiment.presets import PAPER
@@ -88,7 +98,8 @@ def realization_section(run, fig) -> str:
                   f"({', '.join(minimal['minimal'])}) of the {len(names)} recorded ({', '.join(names)}): a factor is "
                   f"dropped while every target (next state, reward) keeps its held-out R^2 within "
                   f"{minimal['max_loss']} of the fit with all factors (`core.latent.minimal_factors`). Worst target "
-                  f"R^2 with one factor dropped: {drops}. The paper's count: {paper_minimal(run)}.\n")
+                  f"R^2 with one factor dropped: {drops}.{_uninformative(minimal)} The paper's count: "
+                  f"{paper_minimal(run)}.\n")
     rows = []
     for m, p in probed.items():
         rows.append(_r2_row(f"{METHOD_LABEL.get(m, m)} median", names, p["median"]))
