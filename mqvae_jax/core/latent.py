@@ -351,9 +351,9 @@ def minimal_factors(train, test, names, *, max_loss=0.01, min_full_r2=0.0, mlp_k
         kept = kept - {i}
         steps.append({"dropped": names[i], "remaining": [names[j] for j in sorted(kept)], "worst_margin": m,
                       "r2": fit(kept).tolist()})
-    minimal = [names[j] for j in sorted(kept)]
-    return {"names": names, "targets": [f"{n}'" for n in names] + ["r"], "full": full.tolist(),
+    minimal, targets = [names[j] for j in sorted(kept)], [f"{n}'" for n in names] + ["r"]
+    return {"names": names, "targets": targets, "full": full.tolist(),
             "drop_one": drop_one, "steps": steps, "minimal": minimal, "dimension": len(minimal),
             "max_loss": float(max_loss), "min_full_r2": float(min_full_r2),
-            "uninformative": [t for t, ok in zip([f"{n}'" for n in names] + ["r"], informative) if not ok],
+            "uninformative": [t for t, ok in zip(targets, informative) if not ok],
             "target_std": y_te.std(axis=0).tolist()}
