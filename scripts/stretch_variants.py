@@ -1,15 +1,20 @@
 """Which change gives the q-VAE a minimal realization on stretch-reach? Train each variant at the
 paper's settings (300 epochs, t-Adam lr 1e-4, batch 256, the paper's 2,983 tuples) with fewer
-seeds, then probe what the median model's latent dims hold.
+seeds, then probe what the median model's latent dims hold. ``--preset quick`` trains the
+variants at the quick preset's CPU-sized schedule instead (48 epochs, t-Adam lr 1e-3, batch 32).
 
 Variants (docs/stretch_reach.md, "Minimal realization: measurements"): ``paper`` (nothing
 changed), ``vecstd`` (standardised vector observation, ``train.vec_standardize``), ``camera`` (a
 real camera's exposure, lighting jitter and sensor noise, ``collect.camera_*``) and
-``camera_vecstd`` (both). Per variant and method: the std spectrum, active dims, Hoyer, probe
+``camera_vecstd`` (both), and the camera's three options one at a time: ``exposure`` (the gain
+alone), ``sensor_noise`` (the per-pixel noise alone), ``light_jitter`` (the per-episode lighting
+alone). Every variant is the ``paper`` preset plus its overrides, so with today's preset (arm
+state standardised) ``vecstd`` equals ``paper`` and ``camera`` equals ``camera_vecstd``. Per variant and method: the std spectrum, active dims, Hoyer, probe
 R^2 of every true factor from the active dims and from all dims (scored on held-out training
 episodes), the terms of eq. ``mqvae`` and their gradient norms (scripts/probe_latents.py).
 
     python scripts/stretch_variants.py --out variants.json [--seeds 5] [--variants paper,vecstd]
+    python scripts/stretch_variants.py --out variants_quick.json --preset quick --seeds 1 --root runs/variants-quick
 """
 
 from __future__ import annotations
@@ -28,6 +33,10 @@ VARIANTS = {
     "vecstd": ("train.vec_standardize=true",),
     "camera": CAMERA,
     "camera_vecstd": CAMERA + ("train.vec_standardize=true",),
+    # One camera option at a time: which of the three sets the likelihood scale (and the spectrum).
+    "exposure": CAMERA[:1],
+    "sensor_noise": CAMERA[1:2],
+    "light_jitter": CAMERA[2:],
 }
 
 
@@ -37,8 +46,10 @@ def main(argv=None) -> int:
     p.add_argument("--root", default="runs/variants", help="folder of the variants' run folders")
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--methods", default="qvae", help="comma-separated train.methods")
+    p.add_argument("--preset", default="paper", choices=("paper", "quick"),
+                   help="the preset the variants modify (quick: the CPU-sized schedule, lr 1e-3, batch 32)")
     p.add_argument("--seeds", type=int, default=5, help="train.num_seeds (the paper: 25)")
-    p.add_argument("--epochs", type=int, default=300)
+    p.add_argument("--epochs", type=int, default=None, help="train.epochs (default: the preset's, paper 300)")
     p.add_argument("--mlp-steps", type=int, default=1500)
     a = p.parse_args(argv)
 
@@ -51,14 +62,15 @@ def main(argv=None) -> int:
         if name not in VARIANTS:
             p.error(f"--variants: unknown {name!r}; known {sorted(VARIANTS)}")
         combos = ",".join(f"{m}:{k}" for m in a.methods.split(",") for k in ("masked", "unmasked"))
-        sets = [*VARIANTS[name], f"train.methods={a.methods}", f"train.num_seeds={a.seeds}", f"train.epochs={a.epochs}",
+        sets = [*VARIANTS[name], f"train.methods={a.methods}", f"train.num_seeds={a.seeds}",
+                *([f"train.epochs={a.epochs}"] if a.epochs is not None else []),
                 f"evaluate.combos={combos}"]  # (evaluate does not run here; the combos must name trained methods)
-        cfg = presets.config_from_args("stretch-reach", "paper", sets)
+        cfg = presets.config_from_args("stretch-reach", a.preset, sets)
         root = Path(a.root) / name
         t0 = time.perf_counter()
         pipeline.run_pipeline(cfg, root, stages=["collect", "train-vae", "analyze"], progress=False)
         train_s = time.perf_counter() - t0
-        results[name] = {"overrides": sets, "pipeline_s": train_s, "methods": {}}
+        results[name] = {"preset": a.preset, "overrides": sets, "pipeline_s": train_s, "methods": {}}
         for m in cfg.train.methods:
             r = probe_run(root / "train-vae" / m, root / "collect" / "dataset", mlp_steps=a.mlp_steps,
                           score="holdout")
