@@ -159,6 +159,10 @@ def run_mbrl(st, res: dict, best: str, args, script: Path) -> None:
     for v in ("base", "default"):
         if "median_s" in res["jax"].get(v, {}):
             res[f"ratio_mbrl_over_jax_{v}"] = med / res["jax"][v]["median_s"]
+    split = ""
+    if res.get("best_split_variant"):  # --devices: ours over all the split's devices (cores, on a CPU)
+        res["ratio_mbrl_over_jax_best_split"] = med / res["jax"][res["best_split_variant"]]["median_s"]
+        split = f", mbrl/jax-best-split {res['ratio_mbrl_over_jax_best_split']:.2f}x"
     print(f"  {name:6s} mbrl-lib ({tr['impl']}, {tr['device']}) plan {med * 1e3:8.2f} ms  "
           f"{flops / med / 1e9:7.1f} GFLOP/s  score err vs JAX {err:.1e}  "
-          f"ratio mbrl/jax-best {med / jbest:.2f}x", flush=True)
+          f"ratio mbrl/jax-best {med / jbest:.2f}x{split}", flush=True)

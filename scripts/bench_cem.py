@@ -45,7 +45,7 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
-from _bench import best_time_s, wall_times  # noqa: F401  (scripts/ is on sys.path when this runs as a script)
+from _bench import best_time_s, host_devices, wall_times  # noqa: F401  (scripts/ is on sys.path when this runs as a script)
 from _bench_cem_summary import PAIRS, print_summary, summary  # noqa: F401 - PAIRS: importable from here as before
 
 SETTINGS = {
@@ -217,7 +217,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--roofline-n", type=int, default=0, help="matmul size (0: 2048 on CPU, 8192 otherwise)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--devices", type=int, default=1,
-                    help="also plan with the K candidates split over this many devices (issue: multi-GPU)")
+                    help="also plan with the K candidates split over this many devices: GPUs, or on a CPU that many "
+                         "host devices, one core each (sets XLA_FLAGS=--xla_force_host_platform_device_count=N "
+                         "unless XLA_FLAGS names a count)")
     ap.add_argument("--selection", default="top_k", choices=["top_k", "pallas"],
                     help="CEM elite selection (CEMConfig.selection) of the JAX planner")
     ap.add_argument("--budget-scale", type=float, default=1.0,
@@ -250,6 +252,7 @@ def run_ensembles(args, ap) -> int:
         ap.error(f"--ensemble: needs 1 (the baseline) and sizes >= 1, got {args.ensemble!r}")
     dev = jax.devices()[0]
     results = {"device": f"{dev.platform}:{dev.device_kind}", "jax": jax.__version__, "cpu_count": os.cpu_count(),
+               "devices": len(jax.devices()), "xla_flags": os.environ.get("XLA_FLAGS", ""),
                "K": args.K, "repeats": args.repeats, "ensemble_sizes": sizes}
     print(f"device {results['device']}  jax {jax.__version__}  ensemble sizes {sizes}", flush=True)
     results["ensemble"] = ensemble_bench(args, sizes, jax, jnp, np, P, W)
@@ -280,6 +283,7 @@ def device_results(args) -> dict:
     n_roof = args.roofline_n or (2048 if jax.default_backend() == "cpu" else 8192)
     roof = roofline(jax, jnp, n_roof)
     results = {"device": f"{dev.platform}:{dev.device_kind}", "jax": jax.__version__, "cpu_count": os.cpu_count(),
+               "devices": len(jax.devices()), "xla_flags": os.environ.get("XLA_FLAGS", ""),
                "roofline_gflops": roof, "roofline_n": n_roof, "K": args.K, "repeats": args.repeats, "settings": {}}
     print(f"device {results['device']}  jax {jax.__version__}  matmul roofline {roof} GFLOP/s (n={n_roof})", flush=True)
     return results
@@ -309,7 +313,7 @@ def prepare_setting(name: str, args) -> SimpleNamespace:
     ref_scores = np.asarray(score(base_model, check))
     devs = jax.devices()[: args.devices] if args.devices > 1 else None
     if devs is not None and len(devs) < args.devices:
-        raise SystemExit(f"--devices {args.devices}: only {len(devs)} devices present")
+        raise SystemExit(f"--devices {args.devices}: only {len(devs)} devices present (XLA_FLAGS sets another count?)")
     # Elite-set agreement: one population of K candidates from the initial proposal,
     # scored by the float32 reference; a variant must rank the same elites and score them
     # alike (bfloat16 operands are the case this guards).
@@ -321,6 +325,17 @@ def prepare_setting(name: str, args) -> SimpleNamespace:
     return SimpleNamespace(name=name, st_cfg=st_cfg, S=S, H=H, A=A_DIM, iters=iters, cfg=cfg, wm=wm, s0=s0,
                            check=check, flops=flops, base_model=base_model, score=score, ref_scores=ref_scores,
                            devs=devs, pop=pop, score_pop=score_pop, ref_pop=ref_pop, n_el=n_el, ref_elites=ref_elites)
+
+
+def split_default_model(st: SimpleNamespace, n: int):
+    """The default rollout of a plan split over ``n`` devices (``default_rollout_layout(...,
+    split=n)``, the layout ``LatentCEMPolicy(plan_devices=n)`` takes)."""
+    import jax
+
+    from mqvae_jax import world as W
+
+    layout, chunk = W.default_rollout_layout(st.wm, jax.default_backend(), split=n)
+    return W.model_fn(st.wm, layout=layout, chunk=chunk)
 
 
 def checked_runs(st: SimpleNamespace, variants, res: dict) -> list:
@@ -335,6 +350,8 @@ def checked_runs(st: SimpleNamespace, variants, res: dict) -> list:
     runs = []  # (label, variant, placement, model)
     for v, placement in [(v, p) for v in variants for p in ([None] + ([st.devs] if st.devs else []))]:
         model = st.base_model if VARIANTS[v] is None else W.model_fn(st.wm, **VARIANTS[v])
+        if v == "default" and placement is not None:  # what a split plan runs (evaluate.plan_devices)
+            model = split_default_model(st, len(placement))
         state = P.init_state(st.cfg, 0)
         label = v if placement is None else f"{v}@{len(placement)}dev"
         try:  # a variant that does not compile on this backend is reported, not fatal
@@ -382,26 +399,29 @@ def time_rounds(st: SimpleNamespace, runs, res: dict, repeats: int) -> None:
               f"elites {r['elite_overlap']:.2f} (err {r['max_abs_elite_score_err']:.1e}){extra}", flush=True)
 
 
-def realtime_iterations(st: SimpleNamespace, res: dict, best: str, args) -> dict:
+def realtime_iterations(st: SimpleNamespace, res: dict, best: str, args, devices=None) -> dict:
     """Iterations in the paper's budgets with the planner a user gets (the default rollout,
-    when measured), else the fastest variant; five control steps per budget."""
+    when measured), else the fastest variant; five control steps per budget. ``devices``: each
+    iteration's candidates split over them (``RealtimeCEM(devices=...)``)."""
     from mqvae_jax.plan import cem as P
     from mqvae_jax.plan.realtime import RealtimeCEM
     from mqvae_jax import world as W
 
     rt_v = "default" if "median_s" in res["jax"].get("default", {}) else best
     model = st.base_model if VARIANTS[rt_v] is None else W.model_fn(st.wm, **VARIANTS[rt_v])
-    out = {"variant": rt_v, "budget_scale": args.budget_scale}
+    if devices is not None and rt_v == "default":
+        model = split_default_model(st, len(devices))
+    out = {"variant": rt_v if devices is None else f"{rt_v}@{len(devices)}dev", "budget_scale": args.budget_scale}
     for budget in BUDGETS:
         rt = RealtimeCEM(model, P.CEMConfig(horizon=st.H, max_iterations=10_000, num_candidates=args.K,
-                                            selection=args.selection), budget * args.budget_scale)
+                                            selection=args.selection), budget * args.budget_scale, devices=devices)
         counts, elapsed = [], []
         for _ in range(5):
             _, info = rt.act(st.s0)
             counts.append(info["iterations"])
             elapsed.append(info["elapsed_s"])
         out[str(budget)] = {"iterations": counts, "elapsed_s": elapsed}
-    print(f"  {st.name:6s} {rt_v}: iterations in 0.1 s {out['0.1']['iterations']}, "
+    print(f"  {st.name:6s} {out['variant']}: iterations in 0.1 s {out['0.1']['iterations']}, "
           f"in 0.56 s {out['0.56']['iterations']}", flush=True)
     return out
 
@@ -420,17 +440,24 @@ def bench_setting(name: str, args, variants) -> dict:
                                            fused) / 1e9
     res["default_layout"] = dict(zip(("layout", "chunk"), W.default_rollout_layout(st.wm, jax.default_backend())),
                                  fused=fused)
+    if st.devs:
+        res["default_layout_split"] = dict(zip(("layout", "chunk"), W.default_rollout_layout(
+            st.wm, jax.default_backend(), split=len(st.devs))), devices=len(st.devs))
     runs = checked_runs(st, variants, res)
     time_rounds(st, runs, res, args.repeats)
     best = min((v for v in res["jax"] if "median_s" in res["jax"][v] and "@" not in v),
                key=lambda v: res["jax"][v]["median_s"])
     res["best_variant"] = best
+    split = [v for v in res["jax"] if "median_s" in res["jax"][v] and "@" in v]
+    res["best_split_variant"] = min(split, key=lambda v: res["jax"][v]["median_s"]) if split else None
     res["default_check"] = default_check(res, args.default_tolerance)
     if res["default_check"] is not None:
         dc = res["default_check"]
         print(f"  {name:6s} default / base {dc['default_over_base']:.3f} -> {'ok' if dc['ok'] else 'SLOWER'}"
               f" (fastest measured: {best})", flush=True)
     res["realtime_iterations"] = realtime_iterations(st, res, best, args)
+    if st.devs:  # the same driver with each iteration split over the devices (evaluate.plan_devices)
+        res["realtime_iterations_split"] = realtime_iterations(st, res, best, args, devices=st.devs)
     if not args.device_only:
         from _bench_mbrl import run_mbrl
 
@@ -449,6 +476,8 @@ def main(argv=None):
         return torch_worker(*args.torch_worker)
     if args.ensemble:
         return run_ensembles(args, ap)
+    if args.devices > 1:
+        host_devices(args.devices)
     variants = variant_list(args)
     results = device_results(args)
     for name in [s for s in args.settings.split(",") if s]:

@@ -158,6 +158,10 @@ def test_parallel_evaluation_runs_the_serial_episodes_record_for_record(workers)
      "evaluate.iterations_mode"),
     ("highway", ["evaluate.parallel_episodes=4", "evaluate.iterations_mode=fixed", "evaluate.fixed_iterations=2",
                  "evaluate.env_workers=-1"], "evaluate.env_workers"),
+    ("highway", ["evaluate.plan_devices=0"], "evaluate.plan_devices"),
+    ("highway", ["evaluate.plan_devices=3"], "evaluate.plan_devices"),  # 3 does not divide K = 10,000
+    ("highway", ["evaluate.plan_devices=2", "evaluate.parallel_episodes=4", "evaluate.iterations_mode=fixed",
+                 "evaluate.fixed_iterations=2"], "evaluate.plan_devices"),  # no episode planned alone
 ])
 def test_parallel_episode_settings_are_checked_naming_the_key(task, sets, key):
     from mqvae_jax.experiment import config as C
@@ -179,6 +183,10 @@ def test_parallel_episodes_enter_the_evaluate_hash_and_the_simulator_processes_d
     assert "parallel_episodes" not in C.stage_config(base, "evaluate")["evaluate"]
     assert C.stage_hash(par, "evaluate") != C.stage_hash(fixed, "evaluate")
     assert C.stage_hash(par_w, "evaluate") == C.stage_hash(par, "evaluate")
+    # the plan split: out of the hash at its default (old runs keep theirs), in it otherwise
+    split = C.validate(C.apply_overrides(base, ["evaluate.plan_devices=2"]))
+    assert "plan_devices" not in C.stage_config(base, "evaluate")["evaluate"]
+    assert C.stage_hash(split, "evaluate") != C.stage_hash(base, "evaluate")
 
 
 def _evaluate_with(root, monkeypatch, cfg, task, batched):

@@ -233,6 +233,10 @@ gathers = [l.split("=")[1].split()[0] for l in hlo.splitlines() if " all-gather(
 mp = W.model_fn(wm, impl="pallas")  # the Pallas rollout per device (interpreted on CPU)
 cfg_p = P.CEMConfig(horizon=5, max_iterations=2, num_candidates=512)
 pa, pb = P.plan(cfg_p, mp, s0, key=2), P.plan(cfg_p, mp, s0, key=2, devices=jax.devices())
+from mqvae_jax.plan.realtime import RealtimeCEM
+one, split = RealtimeCEM(m, cfg, 10.0, key=2), RealtimeCEM(m, cfg, 10.0, key=2, devices=jax.devices())
+rt = [(one.act(s0, iterations=n)[0], split.act(s0, iterations=n)[0]) for n in (3, 2)]  # fresh, then warm
+rt_local = "f32[5,2,1000]" in split._compiled.as_text()
 errs = {}
 for name, kw in (("odd", dict(num_candidates=4001)), ("pallas", dict(selection="pallas"))):
     try:
@@ -244,14 +248,16 @@ print(json.dumps({"n": jax.device_count(), "diff": {f: float(jnp.max(jnp.abs(get
                   "pallas_diff": max(float(jnp.max(jnp.abs(getattr(pa, f) - getattr(pb, f))))
                                      for f in ("mean", "std", "best_seq", "best_score")),
                   "act": np.asarray(act).tolist(), "sol": np.asarray(P.solution(cfg, a)[0]).tolist(),
-                  "local": "f32[5,2,1000]" in hlo, "gathers": gathers, "errs": errs}))
+                  "local": "f32[5,2,1000]" in hlo, "gathers": gathers, "errs": errs,
+                  "rt_diff": max(float(np.max(np.abs(x - y))) for x, y in rt), "rt_local": rt_local}))
 """
 
 
 def test_population_split_over_four_devices_matches_one_device_and_gathers_only_scores():
     """Issue 8's code path on CPU: the K candidates sharded over 4 (virtual) devices give the
     one-device plan (XLA and Pallas rollouts); each device holds K/4 candidates and only the
-    K scores are gathered."""
+    K scores are gathered. The real-time driver's split (``RealtimeCEM(devices=...)``, what
+    ``evaluate.plan_devices`` uses) acts as the one-device driver, fresh and warm-started."""
     import json
     import os
     import subprocess
@@ -268,3 +274,18 @@ def test_population_split_over_four_devices_matches_one_device_and_gathers_only_
     # scores [4000] and per-device scalars, never the [5, 2, 4000] candidates
     assert r["gathers"] and all("5,2" not in g for g in r["gathers"]), r["gathers"]
     assert "multiple of the 4 devices" in r["errs"]["odd"] and "selection" in r["errs"]["pallas"]
+    assert r["rt_diff"] < 1e-5 and r["rt_local"], (r["rt_diff"], r["rt_local"])
+
+
+def test_plan_devices_beyond_the_backend_fail_naming_the_flag():
+    """One CPU device (this process): asking the policy for a 2-device split fails at once,
+    naming plan_devices and the XLA flag that gives a CPU more devices; 1 means no split."""
+    import jax
+    from mqvae_jax.plan.policy import plan_devices_of
+
+    assert plan_devices_of(1) is None
+    n = len(jax.devices("cpu"))
+    with pytest.raises(ValueError, match=r"plan_devices: .*xla_force_host_platform_device_count"):
+        plan_devices_of(n + 1, cpu_constrained=True)
+    with pytest.raises(ValueError, match="plan_devices: must be >= 1"):
+        plan_devices_of(0)

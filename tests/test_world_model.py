@@ -337,3 +337,19 @@ def test_nll_beta_config_is_validated_in_one_line_and_stays_out_of_old_hashes():
     on = C.validate(C.apply_overrides(base, ["world.nll_beta=0.5"]))
     assert {s for s in C.STAGES if C.stage_hash(on, s) != C.stage_hash(base, s)} == {"train-world", "report"}
     assert world_model_config(on).nll_beta == 0.5 and world_model_config(base).nll_beta == 0.0
+
+
+def test_default_rollout_layout_follows_the_measured_rule_and_a_split_plan_takes_blocks():
+    """docs/performance.md's rule: on the CPU the highway nets' folding |Z| = 50 model in kf
+    blocks of 2500, the non-folding |Z| = 8 one generic on one device but kf blocks when the
+    plan is split over devices (evaluate.plan_devices), the stretch-reach nets fk; one kf block
+    on accelerators."""
+    hw, sr = world_config("highway"), world_config("stretch-reach")
+    wide50 = W.init_world_model(50, 2, hw, jax.random.PRNGKey(0))
+    wide8 = W.init_world_model(8, 2, hw, jax.random.PRNGKey(0))
+    narrow = W.init_world_model(30, 2, sr, jax.random.PRNGKey(0))
+    assert W.default_rollout_layout(wide50, "cpu") == ("kf", 2500)
+    assert W.default_rollout_layout(wide8, "cpu") == ("generic", 0)
+    assert W.default_rollout_layout(wide8, "cpu", split=2) == ("kf", 2500)
+    assert W.default_rollout_layout(narrow, "cpu", split=2) == ("fk", 0)
+    assert W.default_rollout_layout(wide8, "gpu", split=2) == ("kf", 0)

@@ -258,7 +258,7 @@ _LATER_FIELDS = {
                 "random_goal_prob": 0.0},
     "evaluate": {"budget_scale": 1.0, "iterations_mode": "budget", "fixed_iterations": 0, "replay_from": "",
                  "propagation": "expectation", "disagreement_penalty": 0.0, "parallel_episodes": 1, "env_workers": 0,
-                 "calibration_episodes": 0},
+                 "calibration_episodes": 0, "plan_devices": 1},
     "world": {"ensemble_size": 1, "standardize_input": False, "nll_beta": 0.0, "workers": 0},
 }
 #: Of those, the ones added after the report's hash came to cover the whole config (``all``):
@@ -266,7 +266,7 @@ _LATER_FIELDS = {
 _LATER_REPORT_FIELDS = {"world": ("ensemble_size", "standardize_input", "nll_beta", "workers"),
                         "train": ("workers",),
                         "evaluate": ("propagation", "disagreement_penalty", "parallel_episodes", "env_workers",
-                                     "calibration_episodes"),
+                                     "calibration_episodes", "plan_devices"),
                         "collect": ("random_goal_prob",)}
 
 

@@ -10,7 +10,7 @@ import json
 
 import numpy as np
 
-from mqvae_jax.experiment.config import RunConfig, run_seed
+from mqvae_jax.experiment.config import ConfigError, RunConfig, run_seed
 from mqvae_jax.experiment.layout import json_default, read_json, world_name, world_seed_dir, write_json
 from mqvae_jax.experiment.context import StageContext, StageError, task_module
 
@@ -68,7 +68,8 @@ def make_policy(cfg: RunConfig, root, method: str, masking: str, world_seed: int
     e = cfg.evaluate
     return LatentCEMPolicy(*_policy_parts(root, method, masking, world_seed), cem_config_for(cfg),
                            budget_s=planner_budget_s(cfg), cpu_constrained=e.cpu_constrained,
-                           propagation=e.propagation, disagreement_penalty=e.disagreement_penalty)
+                           propagation=e.propagation, disagreement_penalty=e.disagreement_penalty,
+                           plan_devices=e.plan_devices)
 
 
 def make_batched_policy(cfg: RunConfig, root, method: str, masking: str, world_seed: int = 0,
@@ -217,7 +218,13 @@ COMBO_DONE = "combo_summary.json"
 def stage_evaluate(ctx: StageContext) -> dict:
     import jax
 
+    from mqvae_jax.plan.policy import plan_devices_of
+
     cfg, e = ctx.cfg, ctx.cfg.evaluate
+    try:  # before any episode: a split the backend cannot give fails at once, in one line
+        plan_devices_of(e.plan_devices, e.cpu_constrained)
+    except ValueError as err:
+        raise ConfigError("evaluate.plan_devices", str(err).split(": ", 1)[-1]) from None
     env = task_module(cfg.task)
     done_worlds = {p.name for p in (ctx.path("train-world")).iterdir() if (p / "world_model.npz").exists()}
     # One env for every combo (its jitted step compiles once).
@@ -228,7 +235,7 @@ def stage_evaluate(ctx: StageContext) -> dict:
            "backend": jax.default_backend(), "iterations_mode": e.iterations_mode,
            "fixed_iterations": e.fixed_iterations if e.iterations_mode == "fixed" else None,
            "replay_from": str(Path(e.replay_from).resolve()) if e.iterations_mode == "replay" else None,
-           "parallel_episodes": e.parallel_episodes,
+           "parallel_episodes": e.parallel_episodes, "plan_devices": e.plan_devices,
            "calibration_episodes": e.calibration_episodes if e.iterations_mode == "calibrate" else None, "combos": {}}
     if cfg.world.ensemble_size > 1:
         out["ensemble"] = {"ensemble_size": cfg.world.ensemble_size, "propagation": e.propagation,

@@ -214,6 +214,13 @@ class EvalConfig:
     per-episode clock). What makes the paper's 300 episodes per policy affordable.
     ``env_workers``: simulator processes for those episodes (0: they step in this process);
     it does not change the results.
+
+    ``plan_devices`` (ours; default 1): split each CEM iteration's ``K`` candidates over that many
+    devices of the planning backend (:func:`mqvae_jax.plan.policy.plan_devices_of`). XLA:CPU runs
+    one plan on one core, so on a CPU this is how the controller's plan uses its other cores: run
+    the stage with ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (docs/performance.md).
+    The split plan equals the one-device plan to float rounding (tests/test_planning.py), so a
+    budgeted run gets more iterations, not other plans. One episode at a time only.
     """
 
     combos: tuple[str, ...] = ("beta_vae:unmasked", "qvae:masked")
@@ -238,6 +245,7 @@ class EvalConfig:
     parallel_episodes: int = 1
     env_workers: int = 0
     calibration_episodes: int = 0
+    plan_devices: int = 1
 
 
 #: ``evaluate.iterations_mode`` values (EvalConfig).

@@ -192,6 +192,14 @@ def _validate_evaluate(cfg: RunConfig) -> None:
         _require(e.calibration_episodes == 0, "evaluate.calibration_episodes",
                  f"applies to iterations_mode=calibrate only; must be 0 with {e.iterations_mode!r}, "
                  f"got {e.calibration_episodes}")
+    _require(e.plan_devices >= 1, "evaluate.plan_devices", f"must be >= 1, got {e.plan_devices}")
+    _require(e.num_candidates % e.plan_devices == 0, "evaluate.plan_devices",
+             f"must divide evaluate.num_candidates = {e.num_candidates}, got {e.plan_devices}")
+    _require(e.plan_devices == 1 or e.parallel_episodes == 1 or e.iterations_mode == "calibrate",
+             "evaluate.plan_devices",
+             f"applies to episodes planned one at a time; with parallel_episodes > 1 only iterations_mode=calibrate "
+             f"has them (its budgeted episodes), got plan_devices={e.plan_devices} with "
+             f"iterations_mode={e.iterations_mode!r}")
     _require(e.env_workers >= 0, "evaluate.env_workers", f"must be >= 0 (0: in this process), got {e.env_workers}")
     _require(e.env_workers == 0 or e.parallel_episodes > 1, "evaluate.env_workers",
              f"applies to evaluate.parallel_episodes > 1 only; must be 0 with one episode at a time, got {e.env_workers}")

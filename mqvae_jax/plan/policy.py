@@ -26,6 +26,10 @@ class LatentCEMPolicy:
 
     ``cpu_constrained=True`` runs encoding and planning on the host CPU even when an
     accelerator is present (the paper's setting: the controller's computer, not a GPU).
+    ``plan_devices`` (default 1): split each CEM iteration's candidates over the first that many
+    devices of the planning backend; on a CPU those are XLA's host devices
+    (``XLA_FLAGS=--xla_force_host_platform_device_count=N``), one thread each, which is how a
+    plan uses more than one core (:func:`plan_devices_of`).
 
     ``wm`` may be a :class:`~mqvae_jax.world.ensemble.WorldEnsemble`: the plan then propagates
     the candidates through its members by ``propagation`` and penalises their disagreement by
@@ -34,7 +38,7 @@ class LatentCEMPolicy:
 
     def __init__(self, vae_model, vae_params, wm: WorldModel | WorldEnsemble, cem_config: CEMConfig,
                  budget_s: float, cpu_constrained: bool = False, key=0, fuse: str = "auto",
-                 propagation: str = "expectation", disagreement_penalty: float = 0.0):
+                 propagation: str = "expectation", disagreement_penalty: float = 0.0, plan_devices: int = 1):
         if cem_config.action_dim != wm.action_dim:
             raise ValueError(f"cem_config.action_dim: {cem_config.action_dim} != world model's {wm.action_dim}")
         # The world model owns the mask it was trained with: the policy's state is exactly its input.
@@ -62,11 +66,15 @@ class LatentCEMPolicy:
             return s if idx is None else jnp.take(s, idx)
 
         self._encode = jax.jit(encode)
-        # The CPU's rollout layout even on a GPU host.
-        layout, chunk = default_rollout_layout(wm, "cpu") if cpu_constrained else (None, None)
+        split = plan_devices_of(plan_devices, cpu_constrained)
+        # The CPU's rollout layout even on a GPU host; the split's on a split plan.
+        backend = "cpu" if cpu_constrained else jax.default_backend()
+        layout, chunk = (default_rollout_layout(wm, backend, split=plan_devices)
+                         if cpu_constrained or plan_devices > 1 else (None, None))
         rollout = model_fn(wm, fuse=fuse, layout=layout, chunk=chunk, propagation=propagation,
                            disagreement_penalty=disagreement_penalty)
-        self.planner = RealtimeCEM(rollout, cem_config, budget_s, key=key, device=self.device)
+        self.planner = RealtimeCEM(rollout, cem_config, budget_s, key=key,
+                                   device=self.device if split is None else None, devices=split)
 
     def reset(self):
         """New episode: forget the warm-start solution."""
@@ -89,3 +97,21 @@ class LatentCEMPolicy:
         action, info = self.planner.act(s, iterations=iterations)
         info["encode_s"] = encode_s
         return action, info
+
+
+def plan_devices_of(plan_devices: int, cpu_constrained: bool = False):
+    """The devices a plan's candidates are split over: the first ``plan_devices`` of the CPU
+    (``cpu_constrained``) or of the default backend, or None for one device. Raises ValueError
+    naming ``plan_devices`` when the backend has fewer."""
+    n = int(plan_devices)
+    if n < 1:
+        raise ValueError(f"plan_devices: must be >= 1, got {plan_devices}")
+    if n == 1:
+        return None
+    backend = "cpu" if cpu_constrained else jax.default_backend()
+    devs = jax.devices(backend)
+    if len(devs) < n:
+        hint = (" (a CPU shows one device unless XLA_FLAGS=--xla_force_host_platform_device_count=N is set "
+                "before JAX starts)" if backend == "cpu" else "")
+        raise ValueError(f"plan_devices: {n} asked, the {backend} backend has {len(devs)}{hint}")
+    return devs[:n]

@@ -13,7 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mqvae_jax.plan.cem import CEMConfig, CEMState, as_pytree, init_state, iteration, solution, warm_start
+from mqvae_jax.plan.cem import (CEMConfig, CEMState, as_pytree, init_state, iteration, population_sharding, solution,
+                                 warm_start)
 
 
 class RealtimeCEM:
@@ -39,15 +40,26 @@ class RealtimeCEM:
     in :meth:`compile` (called by the first ``act`` if needed, reported as ``compile_s``).
 
     ``device``: put the weights, state and computation on this device (e.g. the CPU even
-    when a GPU is present, the paper's situation).
+    when a GPU is present, the paper's situation). ``devices`` (two or more): split each
+    iteration's ``K`` candidates over them instead (:func:`~mqvae_jax.plan.cem.population_sharding`;
+    weights, state and ``s0`` replicated). On a CPU, XLA's host devices each run on their own
+    thread while one device runs the rollout on one core, so this is how a plan uses several
+    cores (docs/performance.md, "both cores").
     """
 
-    def __init__(self, model_fn, config: CEMConfig, budget_s: float, key=0, device=None):
+    def __init__(self, model_fn, config: CEMConfig, budget_s: float, key=0, device=None, devices=None):
         if not budget_s > 0:
             raise ValueError(f"budget_s: must be > 0, got {budget_s}")
         self.config = config.validate()
         self.budget_s = float(budget_s)
-        self.device = device
+        self.sharding = population_sharding(self.config, devices) if devices is not None else None
+        if self.sharding is not None and device is not None:
+            raise ValueError("device, devices: give one of them")
+        if self.sharding is not None and self.config.selection == "pallas":
+            raise ValueError("devices: the 'pallas' selection is a one-device kernel; a split population uses top_k")
+        # replicated over the split's devices, or on the one device
+        self.device = (jax.sharding.NamedSharding(self.sharding.mesh, jax.sharding.PartitionSpec())
+                       if self.sharding is not None else device)
         self.model_fn = self._put(as_pytree(model_fn))
         self._key0 = key
         self._compiled = None
@@ -70,8 +82,8 @@ class RealtimeCEM:
         t = time.perf_counter()
         s0 = self._put(jnp.asarray(s0, jnp.float32))
         args = (self.config, self.model_fn, self.state, s0)
-        self._compiled = _iterate_act_jit.lower(*args, False).compile()
-        self._compiled_warm = _iterate_act_jit.lower(*args, True).compile()
+        self._compiled = _iterate_act_jit.lower(*args, False, self.sharding).compile()
+        self._compiled_warm = _iterate_act_jit.lower(*args, True, self.sharding).compile()
         self._s_shape = s0.shape
         # Throw-away runs of both programs prime allocations; a third gives the first
         # per-iteration estimate, and the copy of its outputs the copy's.
@@ -137,11 +149,11 @@ class RealtimeCEM:
                                     "iteration_s": times, "copy_s": end - tw, "compile_s": compile_s}
 
 
-def _iterate_act(config: CEMConfig, model_fn, state: CEMState, s0, warm: bool):
+def _iterate_act(config: CEMConfig, model_fn, state: CEMState, s0, warm: bool, sharding=None):
     if warm:
         state = warm_start(config, state)
-    state = iteration(config, model_fn, state, s0)
+    state = iteration(config, model_fn, state, s0, sharding)
     return state, solution(config, state)[0], state.best_score
 
 
-_iterate_act_jit = jax.jit(_iterate_act, static_argnums=(0, 4))
+_iterate_act_jit = jax.jit(_iterate_act, static_argnums=(0, 4, 5))

@@ -315,8 +315,9 @@ def folds_mean_head(wm: WorldModel) -> bool:
     return hL * F <= hL * S + S * F
 
 
-def default_rollout_layout(wm: WorldModel, backend: str) -> tuple[str, int]:
-    """``(layout, chunk)`` of the fastest measured rollout for ``wm`` on ``backend``.
+def default_rollout_layout(wm: WorldModel, backend: str, split: int = 1) -> tuple[str, int]:
+    """``(layout, chunk)`` of the fastest measured rollout for ``wm`` on ``backend``, its
+    candidates split over ``split`` devices (``evaluate.plan_devices``).
 
     The rule (``scripts/bench_cem.py --check-default`` checks it on every setting: the default
     must not be slower than ``base``; the quiet 2-core CPU runs in docs/performance.md decide
@@ -325,13 +326,16 @@ def default_rollout_layout(wm: WorldModel, backend: str) -> tuple[str, int]:
     activations stay in cache over the horizon) and the ``generic`` vmap rollout when it does
     not (|Z| = 8: quiet, 2026-12-14 and 2026-12-16, ``generic`` ran at ``base``'s speed and
     ``kf`` blocks of 2500 10-30 % slower), and ``fk`` in one block for the experiment-size ones
-    (width 10: the candidates fill the vector lanes). On accelerators one ``kf`` block (a block
-    loop only adds launches)."""
+    (width 10: the candidates fill the vector lanes). Split over two or more CPU devices
+    (one core each) the wide networks take ``kf`` blocks of 2500 whether or not the head folds:
+    quiet 2-core Xeon, 2026-12-20, two runs, |Z| = 8 split over 2 devices ``kf`` blocks 157 and
+    221 ms against ``generic`` 218 and 303 ms (``generic`` gains 1.1x from the split, the blocks
+    1.7x). On accelerators one ``kf`` block (a block loop only adds launches)."""
     if backend != "cpu":
         return "kf", 0
     if max(tuple(wm.dyn_hidden) + tuple(wm.rew_hidden)) < 50:
         return "fk", 0
-    return ("kf", 2500) if folds_mean_head(wm) else ("generic", 0)
+    return ("kf", 2500) if folds_mean_head(wm) or split > 1 else ("generic", 0)
 
 
 def model_fn(wm, fuse: str = "auto", unroll: bool = True, tanh: str = "rational",
