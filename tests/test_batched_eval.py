@@ -162,6 +162,8 @@ def test_parallel_evaluation_runs_the_serial_episodes_record_for_record(workers)
     ("highway", ["evaluate.plan_devices=3"], "evaluate.plan_devices"),  # 3 does not divide K = 10,000
     ("highway", ["evaluate.plan_devices=2", "evaluate.parallel_episodes=4", "evaluate.iterations_mode=fixed",
                  "evaluate.fixed_iterations=2"], "evaluate.plan_devices"),  # no episode planned alone
+    ("highway", ["world.ensemble_size=3", "evaluate.propagation=ts_inf", "evaluate.plan_devices=2"],
+     "evaluate.plan_devices"),  # 5,000 candidates per device over 3 TS-inf members
 ])
 def test_parallel_episode_settings_are_checked_naming_the_key(task, sets, key):
     from mqvae_jax.experiment import config as C

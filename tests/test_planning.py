@@ -237,6 +237,16 @@ from mqvae_jax.plan.realtime import RealtimeCEM
 one, split = RealtimeCEM(m, cfg, 10.0, key=2), RealtimeCEM(m, cfg, 10.0, key=2, devices=jax.devices())
 rt = [(one.act(s0, iterations=n)[0], split.act(s0, iterations=n)[0]) for n in (3, 2)]  # fresh, then warm
 rt_local = "f32[5,2,1000]" in split._compiled.as_text()
+from mqvae_jax.world.ensemble import stack_world_models
+ens = {e: stack_world_models([W.init_world_model(6, 2, W.WorldModelConfig(dyn_hidden=(10, 10), rew_hidden=(10, 10)),
+                                                  jax.random.PRNGKey(i)) for i in range(e)]) for e in (5, 3)}
+ts5 = W.model_fn(ens[5], propagation="ts_inf")  # shards of 1000: a multiple of 5, each candidate keeps its member
+ens_diff = float(np.max(np.abs(RealtimeCEM(ts5, cfg, 10.0, key=2).act(s0, iterations=2)[0]
+                               - RealtimeCEM(ts5, cfg, 10.0, key=2, devices=jax.devices()).act(s0, iterations=2)[0])))
+try:  # shards of 1000 over 3 members would renumber them
+    RealtimeCEM(W.model_fn(ens[3], propagation="ts_inf"), cfg, 10.0, devices=jax.devices())
+except ValueError as e:
+    ens_err = str(e)
 errs = {}
 for name, kw in (("odd", dict(num_candidates=4001)), ("pallas", dict(selection="pallas"))):
     try:
@@ -249,7 +259,8 @@ print(json.dumps({"n": jax.device_count(), "diff": {f: float(jnp.max(jnp.abs(get
                                      for f in ("mean", "std", "best_seq", "best_score")),
                   "act": np.asarray(act).tolist(), "sol": np.asarray(P.solution(cfg, a)[0]).tolist(),
                   "local": "f32[5,2,1000]" in hlo, "gathers": gathers, "errs": errs,
-                  "rt_diff": max(float(np.max(np.abs(x - y))) for x, y in rt), "rt_local": rt_local}))
+                  "rt_diff": max(float(np.max(np.abs(x - y))) for x, y in rt), "rt_local": rt_local,
+                  "ens_diff": ens_diff, "ens_err": ens_err}))
 """
 
 
@@ -257,7 +268,9 @@ def test_population_split_over_four_devices_matches_one_device_and_gathers_only_
     """Issue 8's code path on CPU: the K candidates sharded over 4 (virtual) devices give the
     one-device plan (XLA and Pallas rollouts); each device holds K/4 candidates and only the
     K scores are gathered. The real-time driver's split (``RealtimeCEM(devices=...)``, what
-    ``evaluate.plan_devices`` uses) acts as the one-device driver, fresh and warm-started."""
+    ``evaluate.plan_devices`` uses) acts as the one-device driver, fresh and warm-started, also
+    for a TS-inf ensemble whose shards keep every candidate's member; a split that would not is
+    refused."""
     import json
     import os
     import subprocess
@@ -275,6 +288,7 @@ def test_population_split_over_four_devices_matches_one_device_and_gathers_only_
     assert r["gathers"] and all("5,2" not in g for g in r["gathers"]), r["gathers"]
     assert "multiple of the 4 devices" in r["errs"]["odd"] and "selection" in r["errs"]["pallas"]
     assert r["rt_diff"] < 1e-5 and r["rt_local"], (r["rt_diff"], r["rt_local"])
+    assert r["ens_diff"] < 1e-5 and "3 ensemble members" in r["ens_err"], (r["ens_diff"], r["ens_err"])
 
 
 def test_plan_devices_beyond_the_backend_fail_naming_the_flag():

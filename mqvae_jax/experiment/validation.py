@@ -195,6 +195,11 @@ def _validate_evaluate(cfg: RunConfig) -> None:
     _require(e.plan_devices >= 1, "evaluate.plan_devices", f"must be >= 1, got {e.plan_devices}")
     _require(e.num_candidates % e.plan_devices == 0, "evaluate.plan_devices",
              f"must divide evaluate.num_candidates = {e.num_candidates}, got {e.plan_devices}")
+    if w.ensemble_size > 1 and e.propagation == "ts_inf" and e.plan_devices > 1:
+        _require((e.num_candidates // e.plan_devices) % w.ensemble_size == 0, "evaluate.plan_devices",
+                 f"with ts_inf each device's {e.num_candidates // max(e.plan_devices, 1)} candidates must be a "
+                 f"multiple of world.ensemble_size = {w.ensemble_size} (candidate k follows member k mod E), "
+                 f"got plan_devices={e.plan_devices}")
     _require(e.plan_devices == 1 or e.parallel_episodes == 1 or e.iterations_mode == "calibrate",
              "evaluate.plan_devices",
              f"applies to episodes planned one at a time; with parallel_episodes > 1 only iterations_mode=calibrate "

@@ -327,7 +327,7 @@ def plan(config: CEMConfig, model_fn, s0, state: CEMState | None = None, iterati
     ``jax.devices()`` for all); the weights, state and ``s0`` are replicated. The numbers
     are the one-device plan's up to float summation order."""
     m, state, s0, n = _plan_args(config, model_fn, s0, state, iterations, key)
-    return _plan_jit(config, m, state, s0, n, _sharding_of(config, devices))
+    return _plan_jit(config, m, state, s0, n, split_sharding(config, devices, m))
 
 
 def plan_and_act(config: CEMConfig, model_fn, s0, state: CEMState | None = None, iterations: int | None = None,
@@ -336,7 +336,7 @@ def plan_and_act(config: CEMConfig, model_fn, s0, state: CEMState | None = None,
     and one device-to-host copy: what a controller needs per control period.
     Returns ``(state, action np [A])``."""
     m, state, s0, n = _plan_args(config, model_fn, s0, state, iterations, key)
-    state, action = _plan_act_jit(config, m, state, s0, n, _sharding_of(config, devices))
+    state, action = _plan_act_jit(config, m, state, s0, n, split_sharding(config, devices, m))
     return state, np.asarray(jax.device_get(action))
 
 
@@ -345,15 +345,26 @@ def lower_plan(config: CEMConfig, model_fn, s0, state: CEMState | None = None, i
     """The program :func:`plan` runs for these arguments, lowered (``.compile().as_text()``
     is its optimised HLO): how tests and benchmarks inspect what a plan compiles to."""
     m, state, s0, n = _plan_args(config, model_fn, s0, state, iterations, key)
-    return _plan_jit.lower(config, m, state, s0, n, _sharding_of(config, devices))
+    return _plan_jit.lower(config, m, state, s0, n, split_sharding(config, devices, m))
 
 
-def _sharding_of(config, devices):
+def split_sharding(config: CEMConfig, devices, model_fn=None):
+    """:func:`population_sharding` of a plan of ``model_fn`` split over ``devices`` (None for
+    one device), refusing the splits that would change the plan: the one-device ``pallas``
+    selection, and TS-inf with a shard size that is no multiple of the ensemble's ``E`` (each
+    shard numbers its candidates from 0, and candidate k follows member k mod E)."""
     if devices is None:
         return None
     sh = population_sharding(config, devices)
-    if sh is not None and config.selection == "pallas":
+    if sh is None:
+        return None
+    if config.selection == "pallas":
         raise ValueError("selection: 'pallas' is a one-device kernel; a population split over devices uses top_k")
+    members = getattr(model_fn, "size", None) if getattr(model_fn, "propagation", None) == "ts_inf" else None
+    shard = config.num_candidates // len(list(devices))
+    if members and shard % members:
+        raise ValueError(f"num_candidates: {config.num_candidates} over {len(list(devices))} devices gives shards of "
+                         f"{shard}, no multiple of the {members} ensemble members TS-inf assigns candidates to")
     return sh
 
 

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mqvae_jax.plan.cem import (CEMConfig, CEMState, as_pytree, init_state, iteration, population_sharding, solution,
+from mqvae_jax.plan.cem import (CEMConfig, CEMState, as_pytree, init_state, iteration, solution, split_sharding,
                                  warm_start)
 
 
@@ -52,11 +52,9 @@ class RealtimeCEM:
             raise ValueError(f"budget_s: must be > 0, got {budget_s}")
         self.config = config.validate()
         self.budget_s = float(budget_s)
-        self.sharding = population_sharding(self.config, devices) if devices is not None else None
+        self.sharding = split_sharding(self.config, devices, model_fn)
         if self.sharding is not None and device is not None:
             raise ValueError("device, devices: give one of them")
-        if self.sharding is not None and self.config.selection == "pallas":
-            raise ValueError("devices: the 'pallas' selection is a one-device kernel; a split population uses top_k")
         # replicated over the split's devices, or on the one device
         self.device = (jax.sharding.NamedSharding(self.sharding.mesh, jax.sharding.PartitionSpec())
                        if self.sharding is not None else device)
