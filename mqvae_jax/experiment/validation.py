@@ -129,6 +129,24 @@ def _validate_world(cfg: RunConfig) -> None:
              f"must be >= 1 (1: one model, the paper), got {w.ensemble_size}")
 
 
+def _validate_plan_devices(cfg: RunConfig) -> None:
+    """``evaluate.plan_devices``: a split the planner can make without changing the plan."""
+    e, w = cfg.evaluate, cfg.world
+    _require(e.plan_devices >= 1, "evaluate.plan_devices", f"must be >= 1, got {e.plan_devices}")
+    _require(e.num_candidates % e.plan_devices == 0, "evaluate.plan_devices",
+             f"must divide evaluate.num_candidates = {e.num_candidates}, got {e.plan_devices}")
+    if w.ensemble_size > 1 and e.propagation == "ts_inf" and e.plan_devices > 1:
+        _require((e.num_candidates // e.plan_devices) % w.ensemble_size == 0, "evaluate.plan_devices",
+                 f"with ts_inf each device's {e.num_candidates // e.plan_devices} candidates must be a "
+                 f"multiple of world.ensemble_size = {w.ensemble_size} (candidate k follows member k mod E), "
+                 f"got plan_devices={e.plan_devices}")
+    _require(e.plan_devices == 1 or e.parallel_episodes == 1 or e.iterations_mode == "calibrate",
+             "evaluate.plan_devices",
+             f"applies to episodes planned one at a time; with parallel_episodes > 1 only iterations_mode=calibrate "
+             f"has them (its budgeted episodes), got plan_devices={e.plan_devices} with "
+             f"iterations_mode={e.iterations_mode!r}")
+
+
 def _validate_evaluate(cfg: RunConfig) -> None:
     e, t, w = cfg.evaluate, cfg.train, cfg.world
     _require(len(e.combos) > 0, "evaluate.combos", "needs at least one method:masking pair")
@@ -192,19 +210,7 @@ def _validate_evaluate(cfg: RunConfig) -> None:
         _require(e.calibration_episodes == 0, "evaluate.calibration_episodes",
                  f"applies to iterations_mode=calibrate only; must be 0 with {e.iterations_mode!r}, "
                  f"got {e.calibration_episodes}")
-    _require(e.plan_devices >= 1, "evaluate.plan_devices", f"must be >= 1, got {e.plan_devices}")
-    _require(e.num_candidates % e.plan_devices == 0, "evaluate.plan_devices",
-             f"must divide evaluate.num_candidates = {e.num_candidates}, got {e.plan_devices}")
-    if w.ensemble_size > 1 and e.propagation == "ts_inf" and e.plan_devices > 1:
-        _require((e.num_candidates // e.plan_devices) % w.ensemble_size == 0, "evaluate.plan_devices",
-                 f"with ts_inf each device's {e.num_candidates // max(e.plan_devices, 1)} candidates must be a "
-                 f"multiple of world.ensemble_size = {w.ensemble_size} (candidate k follows member k mod E), "
-                 f"got plan_devices={e.plan_devices}")
-    _require(e.plan_devices == 1 or e.parallel_episodes == 1 or e.iterations_mode == "calibrate",
-             "evaluate.plan_devices",
-             f"applies to episodes planned one at a time; with parallel_episodes > 1 only iterations_mode=calibrate "
-             f"has them (its budgeted episodes), got plan_devices={e.plan_devices} with "
-             f"iterations_mode={e.iterations_mode!r}")
+    _validate_plan_devices(cfg)
     _require(e.env_workers >= 0, "evaluate.env_workers", f"must be >= 0 (0: in this process), got {e.env_workers}")
     _require(e.env_workers == 0 or e.parallel_episodes > 1, "evaluate.env_workers",
              f"applies to evaluate.parallel_episodes > 1 only; must be 0 with one episode at a time, got {e.env_workers}")
