@@ -327,17 +327,6 @@ def prepare_setting(name: str, args) -> SimpleNamespace:
                            devs=devs, pop=pop, score_pop=score_pop, ref_pop=ref_pop, n_el=n_el, ref_elites=ref_elites)
 
 
-def split_default_model(st: SimpleNamespace, n: int):
-    """The default rollout of a plan split over ``n`` devices (``default_rollout_layout(...,
-    split=n)``, the layout ``LatentCEMPolicy(plan_devices=n)`` takes)."""
-    import jax
-
-    from mqvae_jax import world as W
-
-    layout, chunk = W.default_rollout_layout(st.wm, jax.default_backend(), split=n)
-    return W.model_fn(st.wm, layout=layout, chunk=chunk)
-
-
 def checked_runs(st: SimpleNamespace, variants, res: dict) -> list:
     """Every variant (and, with ``--devices``, its split placement) compiled once and checked
     against the reference scores and elites; ``[(label, variant, placement, model, state)]``
@@ -351,7 +340,7 @@ def checked_runs(st: SimpleNamespace, variants, res: dict) -> list:
     for v, placement in [(v, p) for v in variants for p in ([None] + ([st.devs] if st.devs else []))]:
         model = st.base_model if VARIANTS[v] is None else W.model_fn(st.wm, **VARIANTS[v])
         if v == "default" and placement is not None:  # what a split plan runs (evaluate.plan_devices)
-            model = split_default_model(st, len(placement))
+            model = W.model_fn(st.wm, split=len(placement))
         state = P.init_state(st.cfg, 0)
         label = v if placement is None else f"{v}@{len(placement)}dev"
         try:  # a variant that does not compile on this backend is reported, not fatal
@@ -410,7 +399,7 @@ def realtime_iterations(st: SimpleNamespace, res: dict, best: str, args, devices
     rt_v = "default" if "median_s" in res["jax"].get("default", {}) else best
     model = st.base_model if VARIANTS[rt_v] is None else W.model_fn(st.wm, **VARIANTS[rt_v])
     if devices is not None and rt_v == "default":
-        model = split_default_model(st, len(devices))
+        model = W.model_fn(st.wm, split=len(devices))
     out = {"variant": rt_v if devices is None else f"{rt_v}@{len(devices)}dev", "budget_scale": args.budget_scale}
     for budget in BUDGETS:
         rt = RealtimeCEM(model, P.CEMConfig(horizon=st.H, max_iterations=10_000, num_candidates=args.K,

@@ -355,15 +355,16 @@ def split_sharding(config: CEMConfig, devices, model_fn=None):
     shard numbers its candidates from 0, and candidate k follows member k mod E)."""
     if devices is None:
         return None
+    devices = list(devices)
     sh = population_sharding(config, devices)
     if sh is None:
         return None
     if config.selection == "pallas":
         raise ValueError("selection: 'pallas' is a one-device kernel; a population split over devices uses top_k")
     members = getattr(model_fn, "size", None) if getattr(model_fn, "propagation", None) == "ts_inf" else None
-    shard = config.num_candidates // len(list(devices))
+    shard = config.num_candidates // len(devices)
     if members and shard % members:
-        raise ValueError(f"num_candidates: {config.num_candidates} over {len(list(devices))} devices gives shards of "
+        raise ValueError(f"num_candidates: {config.num_candidates} over {len(devices)} devices gives shards of "
                          f"{shard}, no multiple of the {members} ensemble members TS-inf assigns candidates to")
     return sh
 

@@ -67,12 +67,10 @@ class LatentCEMPolicy:
 
         self._encode = jax.jit(encode)
         split = plan_devices_of(plan_devices, cpu_constrained)
-        # The CPU's rollout layout even on a GPU host; the split's on a split plan.
-        backend = "cpu" if cpu_constrained else jax.default_backend()
-        layout, chunk = (default_rollout_layout(wm, backend, split=plan_devices)
-                         if cpu_constrained or plan_devices > 1 else (None, None))
+        # The CPU's rollout layout even on a GPU host (for the split, if any).
+        layout, chunk = default_rollout_layout(wm, "cpu", split=plan_devices) if cpu_constrained else (None, None)
         rollout = model_fn(wm, fuse=fuse, layout=layout, chunk=chunk, propagation=propagation,
-                           disagreement_penalty=disagreement_penalty)
+                           disagreement_penalty=disagreement_penalty, split=plan_devices)
         self.planner = RealtimeCEM(rollout, cem_config, budget_s, key=key,
                                    device=self.device if split is None else None, devices=split)
 

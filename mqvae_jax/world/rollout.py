@@ -341,14 +341,14 @@ def default_rollout_layout(wm: WorldModel, backend: str, split: int = 1) -> tupl
 def model_fn(wm, fuse: str = "auto", unroll: bool = True, tanh: str = "rational",
              dtype: str = "float32", layout: str | None = None, chunk: int | None = None,
              impl: str = "xla", block_k: int = 64, num_warps: int = 4, center: bool = True,
-             propagation: str = "expectation", disagreement_penalty: float = 0.0):
+             propagation: str = "expectation", disagreement_penalty: float = 0.0, split: int = 1):
     """Pure ``(state [S], action [A]) -> (next_state [S], reward [])`` on predicted means, as a
     pytree-callable with batched ``score`` / ``score_hak`` rollouts for :mod:`mqvae_jax.plan.cem`.
     ``tanh`` / ``dtype`` select the tanh implementation and matmul operand dtype of
     ``score_hak`` (``"bfloat16"`` halves operand traffic on GPUs; accumulation stays float32),
     ``layout`` the hidden-state layout and ``chunk`` the candidate block size (``None`` for
     either: :func:`default_rollout_layout`, chosen from the quiet 2-core CPU measurements in
-    docs/performance.md).
+    docs/performance.md, for a plan split over ``split`` devices).
     ``impl="pallas"`` rolls each block of ``block_k`` candidates out over the whole horizon in
     one Pallas kernel (``num_warps`` Triton warps a block; ``tanh="approx"``, the GPU's
     ``tanh.approx.f32``, only there; ``fuse="auto"`` then decides at padded widths).
@@ -378,7 +378,7 @@ def model_fn(wm, fuse: str = "auto", unroll: bool = True, tanh: str = "rational"
                 raise ValueError(f"impl: {impl!r} rolls out one world model; an ensemble of {wm.size} members "
                                  f"needs impl='xla'")
             members = model_fn(wm.stacked, fuse=fuse, unroll=unroll, tanh=tanh, dtype=dtype, layout=layout,
-                               chunk=chunk, center=center)
+                               chunk=chunk, center=center, split=split)
             return EnsembleModelFn(members=members, propagation=propagation,
                                    disagreement_penalty=float(disagreement_penalty))
     if fuse not in ("auto", "yes", "no"):
@@ -391,7 +391,7 @@ def model_fn(wm, fuse: str = "auto", unroll: bool = True, tanh: str = "rational"
         raise ValueError(f"tanh: must be one of ('rational', 'xla') with impl='xla', got {tanh!r}")
     if dtype not in ("float32", "bfloat16"):
         raise ValueError(f"dtype: must be 'float32' or 'bfloat16', got {dtype!r}")
-    auto_layout, auto_chunk = default_rollout_layout(wm, jax.default_backend())
+    auto_layout, auto_chunk = default_rollout_layout(wm, jax.default_backend(), split=split)
     layout = auto_layout if layout is None else layout
     if layout not in ("kf", "fk", "generic"):
         raise ValueError(f"layout: must be 'kf', 'fk' or 'generic', got {layout!r}")
