@@ -8,13 +8,16 @@ changed), ``vecstd`` (standardised vector observation, ``train.vec_standardize``
 real camera's exposure, lighting jitter and sensor noise, ``collect.camera_*``) and
 ``camera_vecstd`` (both), and the camera's three options one at a time: ``exposure`` (the gain
 alone), ``sensor_noise`` (the per-pixel noise alone), ``light_jitter`` (the per-episode lighting
-alone). Every variant is the ``paper`` preset plus its overrides, so with today's preset (arm
+alone); ``exposure=G`` is the gain alone at level G (a dose-response scan between the clean
+render, G = 1, and the camera model's 0.55). Every variant is the ``paper`` preset plus its overrides, so with today's preset (arm
 state standardised) ``vecstd`` equals ``paper`` and ``camera`` equals ``camera_vecstd``. Per variant and method: the std spectrum, active dims, Hoyer, probe
 R^2 of every true factor from the active dims and from all dims (scored on held-out training
 episodes), the terms of eq. ``mqvae`` and their gradient norms (scripts/probe_latents.py).
 
     python scripts/stretch_variants.py --out variants.json [--seeds 5] [--variants paper,vecstd]
     python scripts/stretch_variants.py --out variants_quick.json --preset quick --seeds 1 --root runs/variants-quick
+    python scripts/stretch_variants.py --out exposure_scan.json --preset quick --seeds 1 \
+        --methods qvae,beta_vae --variants exposure=0.7,exposure=0.8,exposure=0.9
 """
 
 from __future__ import annotations
@@ -40,6 +43,16 @@ VARIANTS = {
 }
 
 
+def variant_overrides(name: str) -> tuple[str, ...]:
+    """The overrides of a named variant, or of ``exposure=G`` (the gain alone at level G)."""
+    if name in VARIANTS:
+        return VARIANTS[name]
+    if name.startswith("exposure="):
+        gain = float(name.split("=", 1)[1])  # ValueError -> the caller's one-line message
+        return (f"collect.camera_exposure={gain}",)
+    raise KeyError(name)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True, help="JSON file with every variant's probes")
@@ -59,10 +72,12 @@ def main(argv=None) -> int:
 
     results = {}
     for name in a.variants.split(","):
-        if name not in VARIANTS:
-            p.error(f"--variants: unknown {name!r}; known {sorted(VARIANTS)}")
+        try:
+            overrides = variant_overrides(name)
+        except (KeyError, ValueError):
+            p.error(f"--variants: unknown {name!r}; known {sorted(VARIANTS)} or exposure=G (a number)")
         combos = ",".join(f"{m}:{k}" for m in a.methods.split(",") for k in ("masked", "unmasked"))
-        sets = [*VARIANTS[name], f"train.methods={a.methods}", f"train.num_seeds={a.seeds}",
+        sets = [*overrides, f"train.methods={a.methods}", f"train.num_seeds={a.seeds}",
                 *([f"train.epochs={a.epochs}"] if a.epochs is not None else []),
                 f"evaluate.combos={combos}"]  # (evaluate does not run here; the combos must name trained methods)
         cfg = presets.config_from_args("stretch-reach", a.preset, sets)
