@@ -9,8 +9,9 @@ real camera's exposure, lighting jitter and sensor noise, ``collect.camera_*``) 
 ``camera_vecstd`` (both), and the camera's three options one at a time: ``exposure`` (the gain
 alone), ``sensor_noise`` (the per-pixel noise alone), ``light_jitter`` (the per-episode lighting
 alone); ``exposure=G`` is the gain alone at level G (a dose-response scan between the clean
-render, G = 1, and the camera model's 0.55). Every variant is the ``paper`` preset plus its overrides, so with today's preset (arm
-state standardised) ``vecstd`` equals ``paper`` and ``camera`` equals ``camera_vecstd``. Per variant and method: the std spectrum, active dims, Hoyer, probe
+render, G = 1, and the camera model's 0.55). Every variant is the ``paper`` preset plus its
+overrides, so with today's preset (arm state standardised) ``vecstd`` equals ``paper`` and
+``camera`` equals ``camera_vecstd``. Per variant and method: the std spectrum, active dims, Hoyer, probe
 R^2 of every true factor from the active dims and from all dims (scored on held-out training
 episodes), the terms of eq. ``mqvae`` and their gradient norms (scripts/probe_latents.py).
 
@@ -70,17 +71,27 @@ def main(argv=None) -> int:
 
     from mqvae_jax.experiment import pipeline, presets
 
-    results = {}
+    from mqvae_jax.experiment.config import ConfigError
+
+    # Every variant's config is resolved (and validated) before any training starts, so a bad name
+    # or value late in --variants fails in one line instead of after the earlier variants' runs.
+    combos = ",".join(f"{m}:{k}" for m in a.methods.split(",") for k in ("masked", "unmasked"))
+    plans = []
     for name in a.variants.split(","):
         try:
             overrides = variant_overrides(name)
         except (KeyError, ValueError):
             p.error(f"--variants: unknown {name!r}; known {sorted(VARIANTS)} or exposure=G (a number)")
-        combos = ",".join(f"{m}:{k}" for m in a.methods.split(",") for k in ("masked", "unmasked"))
         sets = [*overrides, f"train.methods={a.methods}", f"train.num_seeds={a.seeds}",
                 *([f"train.epochs={a.epochs}"] if a.epochs is not None else []),
                 f"evaluate.combos={combos}"]  # (evaluate does not run here; the combos must name trained methods)
-        cfg = presets.config_from_args("stretch-reach", a.preset, sets)
+        try:
+            plans.append((name, sets, presets.config_from_args("stretch-reach", a.preset, sets)))
+        except ConfigError as e:
+            p.error(f"--variants {name}: {e}")
+
+    results = {}
+    for name, sets, cfg in plans:
         root = Path(a.root) / name
         t0 = time.perf_counter()
         pipeline.run_pipeline(cfg, root, stages=["collect", "train-vae", "analyze"], progress=False)
