@@ -325,8 +325,10 @@ def test_tadam_weight_recursion_matches_reference_step():
 def test_vae_shapes_follow_table_net_vae():
     m = networks.VAE(latent_dim=50, vec_dim=2)
     k = jax.random.PRNGKey(0)
-    params = m.init(k, jnp.zeros((2, 64, 64, 3)), jnp.zeros((2, 2)), k)
-    out = m.apply(params, jnp.zeros((2, 64, 64, 3)), jnp.zeros((2, 2)), k)
+    # Shapes only: eval_shape traces the module without compiling it (an eager init compiles every
+    # conv op one by one, ~25 s on a 2-core CPU).
+    params = jax.eval_shape(m.init, k, jnp.zeros((2, 64, 64, 3)), jnp.zeros((2, 2)), k)
+    out = jax.eval_shape(m.apply, params, jnp.zeros((2, 64, 64, 3)), jnp.zeros((2, 2)), k)
     assert out["img_logits"].shape == (2, 64, 64, 3)
     assert out["vec_mean"].shape == (2, 2) and out["z"].shape == (2, 50)
     enc = params["params"]["encoder"]
