@@ -84,6 +84,24 @@ def test_a_run_where_nothing_works_gets_does_not_hold_or_not_measured():
     assert speed.verdict == CL.UNMEASURED
 
 
+def test_claims_that_need_the_masked_q_vae_say_when_its_mask_kept_no_dim():
+    """The paper-exact run's case: the median q-VAE keeps 0 dims, so no masked world model exists;
+    the claims that need it name that, not a missing setting; without the analysis they keep the
+    setting's reason."""
+    episodes = {"beta_vae_unmasked": _stretch_episodes(0, 6, 20), "qvae_unmasked": _stretch_episodes(0, 6, 20)}
+    empty = {"qvae": {"n_active": 0, "threshold": 0.15, "split": "train"}}
+    for analyses, want in ((empty, "no latent dim above the threshold 0.15 (train split)"), (None, "needs")):
+        run = _run("stretch-reach", episodes, analyses=analyses)
+        run.test_eval.pop("qvae_masked")
+        rows = {c.claim.split(":")[0]: c for c in R.claims(run)}
+        for name in ("prediction parity", "iterations gained by masking", "control"):
+            assert rows[name].verdict == CL.UNMEASURED and want in rows[name].why, (name, rows[name].why)
+        assert ("no masked q-VAE world model" in rows["control"].why) == (analyses is not None)
+    hw = _run("highway", {"qvae_unmasked": _highway_episodes([50, 40], 2)}, analyses=empty)
+    control = [c for c in R.claims(hw) if c.claim.startswith("control")]
+    assert len(control) == 1 and control[0].verdict == CL.UNMEASURED and "no masked q-VAE" in control[0].why
+
+
 def test_fixed_iterations_are_not_a_measurement_of_what_masking_buys():
     run = _run("stretch-reach", {"qvae_masked": _stretch_episodes(6, 6, 5),
                                  "beta_vae_unmasked": _stretch_episodes(6, 6, 5)}, mode="fixed")

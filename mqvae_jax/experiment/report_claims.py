@@ -34,13 +34,23 @@ def _recon_claims(run: Run, paper_note: str) -> list[CL.Claim]:
     return out
 
 
+def _empty_mask(run: Run) -> str | None:
+    """Why the masked q-VAE is missing when its mask kept nothing (else None): then no masked world
+    model exists, and the claims that need one say so instead of naming a missing setting."""
+    a = run.analyses.get("qvae")
+    if a is None or int(a.get("n_active", 1)) > 0:
+        return None
+    return (f"the median q-VAE keeps no latent dim above the threshold {float(a.get('threshold', 0.15)):g} "
+            f"({a.get('split', 'train')} split), so there is no masked q-VAE world model")
+
+
 def _prediction_claim(run: Run) -> CL.Claim:
     """Prediction parity: masked vs unmasked q-VAE world model, one-step reward error, paired."""
     name = "prediction parity: the masked q-VAE world model predicts the reward as well as the unmasked one"
     paper_note = "the minimal world model keeps the prediction (Figs. sim_world, exp_pred, exp_reward)"
     a, b = run.test_eval.get("qvae_masked"), run.test_eval.get("qvae_unmasked")
     if a is None or b is None:
-        return CL.unmeasured(name, paper_note, "needs both q-VAE world models (world.maskings)")
+        return CL.unmeasured(name, paper_note, _empty_mask(run) or "needs both q-VAE world models (world.maskings)")
     ea = (np.asarray(a["reward_pred"]) - np.asarray(a["reward_true"])) ** 2
     eb = (np.asarray(b["reward_pred"]) - np.asarray(b["reward_true"])) ** 2
     ratio = CL.bootstrap_ratio(list(ea), list(eb), paired=True)
@@ -64,7 +74,8 @@ def _iteration_claim(run: Run, a: str, b: str, bound: float, paper_note: str) ->
     mode = (run.ev or {}).get("iterations_mode", "budget")
     ia, ib = _iters(run, a), _iters(run, b)
     if not ia or not ib:
-        return CL.unmeasured(name, paper_note, f"needs {combo_label(a)} and {combo_label(b)} evaluated")
+        why = _empty_mask(run) if "qvae_masked" in (a, b) else None
+        return CL.unmeasured(name, paper_note, why or f"needs {combo_label(a)} and {combo_label(b)} evaluated")
     if mode == "fixed":
         return CL.unmeasured(name, paper_note, "evaluate.iterations_mode = fixed: the count is set, not measured")
     flat = [n for e in ia + ib for n in e]
@@ -86,7 +97,8 @@ def _stretch_control_claims(run: Run, paper) -> list[CL.Claim]:
     q, b = "qvae_masked", "beta_vae_unmasked"
     lq, lb = combo_label(q), combo_label(b)
     if q not in run.episodes or b not in run.episodes:
-        return [CL.unmeasured(f"control: {lq} vs {lb}", paper["success"], "needs both policies evaluated")]
+        return [CL.unmeasured(f"control: {lq} vs {lb}", paper["success"],
+                              _empty_mask(run) or "needs both policies evaluated")]
     out = [CL.rate_claim(f"control: {lq} reaches the target in most trials", paper["success"], *_outcomes(run, q), 0.5),
            CL.rate_difference_claim(f"control: {lq} succeeds more often than {lb}", paper["success"],
                                     _outcomes(run, q), _outcomes(run, b), (lq, lb))]
@@ -110,6 +122,9 @@ def _highway_control_claims(run: Run, paper) -> list[CL.Claim]:
     if "qvae_masked" in steps:
         out.append(CL.mean_claim(f"control: {combo_label('qvae_masked')} survives most of the {max_steps} steps",
                                  paper["success"], steps["qvae_masked"], max_steps / 2, "mean steps", "episodes"))
+    elif why := _empty_mask(run):
+        out.append(CL.unmeasured(f"control: {combo_label('qvae_masked')} survives most of the {max_steps} steps",
+                                 paper["success"], why))
     if "beta_vae_masked" in steps and "beta_vae_unmasked" in steps:
         out.append(CL.difference_claim("control: the mask makes the β-VAE policy worse (fewer steps survived)",
                                        paper["success"], steps["beta_vae_masked"], steps["beta_vae_unmasked"],
