@@ -85,19 +85,21 @@ def test_a_run_where_nothing_works_gets_does_not_hold_or_not_measured():
 
 
 def test_claims_that_need_the_masked_q_vae_say_when_its_mask_kept_no_dim():
-    """The paper-exact run's case: the median q-VAE keeps 0 dims, so no masked world model exists;
-    the claims that need it name that, not a missing setting; without the analysis they keep the
-    setting's reason."""
+    """The paper-exact run's case: the median q-VAE keeps 0 dims, so train-world skips the masked
+    q-VAE; the claims that need it name that, not a missing setting; without the stage's record
+    they keep the setting's reason."""
     episodes = {"beta_vae_unmasked": _stretch_episodes(0, 6, 20), "qvae_unmasked": _stretch_episodes(0, 6, 20)}
-    empty = {"qvae": {"n_active": 0, "threshold": 0.15, "split": "train"}}
-    for analyses, want in ((empty, "no latent dim above the threshold 0.15 (train split)"), (None, "needs")):
-        run = _run("stretch-reach", episodes, analyses=analyses)
+    empty = {"train-world": {"summary": {"qvae_masked": {"skipped": "no active latent dimension"}}}}
+    for stages, want in ((empty, "no latent dim above the threshold 0.15 (train split)"), ({}, "needs")):
+        run = _run("stretch-reach", episodes)
+        run.stages = stages
         run.test_eval.pop("qvae_masked")
         rows = {c.claim.split(":")[0]: c for c in R.claims(run)}
         for name in ("prediction parity", "iterations gained by masking", "control"):
             assert rows[name].verdict == CL.UNMEASURED and want in rows[name].why, (name, rows[name].why)
-        assert ("no masked q-VAE world model" in rows["control"].why) == (analyses is not None)
-    hw = _run("highway", {"qvae_unmasked": _highway_episodes([50, 40], 2)}, analyses=empty)
+        assert ("no masked q-VAE world model" in rows["control"].why) == bool(stages)
+    hw = _run("highway", {"qvae_unmasked": _highway_episodes([50, 40], 2)})
+    hw.stages = empty
     control = [c for c in R.claims(hw) if c.claim.startswith("control")]
     assert len(control) == 1 and control[0].verdict == CL.UNMEASURED and "no masked q-VAE" in control[0].why
 

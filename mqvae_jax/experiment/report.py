@@ -293,8 +293,7 @@ def world_section(run: Run, fig: Figures, summary: dict) -> str:
     md.append("Table size — world-model size (inputs+outputs summed over all layers, and parameters):\n\n"
               + _table(["model", "state dim", "dyn I/O", "rew I/O", "dyn params", "rew params", "total params"], rows)
               + "\n")
-    skipped = {n: v["skipped"] for n, v in ((run.stages["train-world"] or {}).get("summary") or {}).items()
-               if isinstance(v, dict) and "skipped" in v}
+    skipped = run.skipped_worlds()
     if skipped:
         md.append("Not trained: " + "; ".join(f"{combo_label(n)} ({why})" for n, why in skipped.items()) + ".\n")
     if cfg.task == "highway":

@@ -35,13 +35,15 @@ def _recon_claims(run: Run, paper_note: str) -> list[CL.Claim]:
 
 
 def _empty_mask(run: Run) -> str | None:
-    """Why the masked q-VAE is missing when its mask kept nothing (else None): then no masked world
-    model exists, and the claims that need one say so instead of naming a missing setting."""
-    a = run.analyses.get("qvae")
-    if a is None or int(a.get("n_active", 1)) > 0:
+    """Why the masked q-VAE is missing when train-world skipped it (else None): its mask kept no
+    dim, so no masked world model exists, and the claims that need one say so instead of naming a
+    missing setting."""
+    why = run.skipped_worlds().get("qvae_masked")
+    if why is None:
         return None
-    return (f"the median q-VAE keeps no latent dim above the threshold {float(a.get('threshold', 0.15)):g} "
-            f"({a.get('split', 'train')} split), so there is no masked q-VAE world model")
+    an = run.cfg.analyze
+    return (f"the median q-VAE keeps no latent dim above the threshold {an.threshold:g} ({an.split} split), "
+            f"so there is no masked q-VAE world model (train-world: {why})")
 
 
 def _prediction_claim(run: Run) -> CL.Claim:
@@ -119,12 +121,11 @@ def _highway_control_claims(run: Run, paper) -> list[CL.Claim]:
     max_steps = run.cfg.evaluate.max_steps
     steps = {c: [float(r["steps"]) for r in rs] for c, rs in run.episodes.items()}
     out = []
+    survives = f"control: {combo_label('qvae_masked')} survives most of the {max_steps} steps"
     if "qvae_masked" in steps:
-        out.append(CL.mean_claim(f"control: {combo_label('qvae_masked')} survives most of the {max_steps} steps",
-                                 paper["success"], steps["qvae_masked"], max_steps / 2, "mean steps", "episodes"))
+        out.append(CL.mean_claim(survives, paper["success"], steps["qvae_masked"], max_steps / 2, "mean steps", "episodes"))
     elif why := _empty_mask(run):
-        out.append(CL.unmeasured(f"control: {combo_label('qvae_masked')} survives most of the {max_steps} steps",
-                                 paper["success"], why))
+        out.append(CL.unmeasured(survives, paper["success"], why))
     if "beta_vae_masked" in steps and "beta_vae_unmasked" in steps:
         out.append(CL.difference_claim("control: the mask makes the β-VAE policy worse (fewer steps survived)",
                                        paper["success"], steps["beta_vae_masked"], steps["beta_vae_unmasked"],

@@ -51,6 +51,11 @@ class Run:
     ev: dict | None  # evaluate/summary.json
     episodes: dict  # combo -> episode records
 
+    def skipped_worlds(self) -> dict:
+        """combo -> why train-world did not train it (the stage's record, e.g. an empty mask)."""
+        summary = (self.stages.get("train-world") or {}).get("summary") or {}
+        return {n: v["skipped"] for n, v in summary.items() if isinstance(v, dict) and "skipped" in v}
+
 
 def load_run(root, cfg) -> Run:
     """Read every artifact the report uses, once."""
