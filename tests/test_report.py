@@ -247,3 +247,27 @@ def test_the_papers_minimal_realization_count_is_quoted_only_for_the_task_it_was
     highway = paper_minimal(SimpleNamespace(cfg=PR.make_config("highway", "tiny")))
     assert stretch.startswith("5 in theory")
     assert "5" not in highway and highway == "none given for this task"
+
+
+def test_the_control_table_gives_t_intervals_of_steps_reward_and_budgeted_iterations(tmp_path):
+    """Steps and reward over every episode; iterations, with calibrate, over the budgeted
+    calibration episodes only (the others ran a given count)."""
+    eps = [{**e, "total_reward": float(r), "calibration": i < 3}
+           for i, (e, r) in enumerate(zip(_highway_episodes([50, 30, 40, 20], 0), [10, 20, 30, 40]))]
+    for e, it in zip(eps, [4.0, 3.0, 5.0, 9.0]):
+        e["mean_iterations"] = it
+    run = _run("highway", {"qvae_masked": eps}, mode="calibrate")
+    run.ev.update(mode="native (cpu)", backend="cpu")
+    run.ev["combos"] = {"qvae_masked": {"episodes": 4, "successes": 1, "mean_steps": 35.0, "mean_total_reward": 25.0,
+                                        "mean_iterations": 5.25}}
+    text = R.control_section(run, R.Figures(tmp_path, 40), {})
+    row = next(ln for ln in text.splitlines() if ln.startswith("| q-VAE w/ mask"))
+    steps, reward, its = (CL.t_interval(x) for x in ([50, 30, 40, 20], [10, 20, 30, 40], [4, 3, 5]))
+    for m, lo, hi in (steps, reward, its):
+        assert f"{R._fmt(m)} [{R._fmt(lo)}, {R._fmt(hi)}]" in row, row
+    assert "5.25" not in row and "budgeted calibration episodes" in text
+    # records without the value: the summary's mean alone
+    run.episodes = {"qvae_masked": [{k: v for k, v in e.items() if k != "total_reward"} for e in eps]}
+    row = next(ln for ln in R.control_section(run, R.Figures(tmp_path, 40), {}).splitlines()
+               if ln.startswith("| q-VAE w/ mask"))
+    assert "| 25 |" in row

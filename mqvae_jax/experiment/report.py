@@ -329,6 +329,17 @@ def _per_seed(s: dict, key: str) -> str:  # "a / b / c" over world-model seeds
     return " / ".join(_fmt(v) for v in vals) if len(vals) > 1 else "–"
 
 
+def _mean_ci(vals: Sequence, fallback) -> str:
+    """Mean and Student t 95 % interval over episodes; the summary's mean alone when the episode
+    records do not hold the value (or fewer than 2 do)."""
+    x = [float(v) for v in vals if v is not None]
+    t = CL.t_interval(x) if len(x) == len(vals) else None
+    if t is None:
+        return _fmt(fallback)
+    m, lo, hi = t
+    return f"{_fmt(m)} [{_fmt(lo)}, {_fmt(hi)}]"
+
+
 def _rate_ci(s: dict) -> str:
     k, n = s.get("successes"), s.get("episodes")
     if k is None or not n:
@@ -361,11 +372,21 @@ def control_section(run: Run, fig: Figures, summary: dict) -> str:
         md.append(f"Fig. sim_ctrl — {e.episodes} episode(s) per policy (paper: 300), at most {e.max_steps} steps:"
                   f"\n\n![control]({p})\n")
     md.append(_iteration_table(run))
-    rows = [[combo_label(n), s.get("world_seeds", 1), s.get("episodes"), _rate_ci(s), _per_seed(s, "success_rate"),
-             s.get("mean_steps"), s.get("mean_total_reward"), s.get("mean_iterations")]
-            for n, s in ev["combos"].items() if "episodes" in s]
+    calibrated = ev.get("iterations_mode") == "calibrate"
+    rows = []
+    for n, s in ev["combos"].items():
+        if "episodes" not in s:
+            continue
+        recs = run.episodes.get(n) or []
+        # with calibrate, only the budgeted calibration episodes measure what fits the budget
+        budgeted = [r for r in recs if r.get("calibration")] if calibrated else recs
+        rows.append([combo_label(n), s.get("world_seeds", 1), s.get("episodes"), _rate_ci(s),
+                     _per_seed(s, "success_rate"), _mean_ci([r.get("steps") for r in recs], s.get("mean_steps")),
+                     _mean_ci([r.get("total_reward") for r in recs], s.get("mean_total_reward")),
+                     _mean_ci([r.get("mean_iterations") for r in budgeted], s.get("mean_iterations"))])
     md.append(_table(["policy", "world-model seeds", "episodes", "successes [Wilson 95 %]",
-                      "success rate per world-model seed", "mean steps", "mean total reward", "mean CEM iterations"],
+                      "success rate per world-model seed", "mean steps [t 95 %]", "mean total reward [t 95 %]",
+                      "mean CEM iterations [t 95 %" + (", budgeted calibration episodes]" if calibrated else "]")],
                      rows) + "\n")
     if any((s.get("world_seeds") or 1) > 1 for s in ev["combos"].values()):
         md.append("Every policy ran with each of its world-model seeds (`world.num_seeds`) on the same "
