@@ -378,12 +378,11 @@ def control_section(run: Run, fig: Figures, summary: dict) -> str:
         if "episodes" not in s:
             continue
         recs = run.episodes.get(n) or []
-        # with calibrate, only the budgeted calibration episodes measure what fits the budget
-        budgeted = [r for r in recs if r.get("calibration")] if calibrated else recs
         rows.append([combo_label(n), s.get("world_seeds", 1), s.get("episodes"), _rate_ci(s),
                      _per_seed(s, "success_rate"), _mean_ci([r.get("steps") for r in recs], s.get("mean_steps")),
                      _mean_ci([r.get("total_reward") for r in recs], s.get("mean_total_reward")),
-                     _mean_ci([r.get("mean_iterations") for r in budgeted], s.get("mean_iterations"))])
+                     _mean_ci([r.get("mean_iterations") for r in run.budgeted_episodes(n)],
+                              s.get("mean_iterations"))])
     md.append(_table(["policy", "world-model seeds", "episodes", "successes [Wilson 95 %]",
                       "success rate per world-model seed", "mean steps [t 95 %]", "mean total reward [t 95 %]",
                       "mean CEM iterations [t 95 %" + (", budgeted calibration episodes]" if calibrated else "]")],

@@ -62,11 +62,8 @@ def _prediction_claim(run: Run) -> CL.Claim:
 
 
 def _iters(run: Run, combo: str) -> list[list[int]]:
-    # with iterations_mode=calibrate only the calibration episodes ran under the budget
-    calibrated = (run.ev or {}).get("iterations_mode") == "calibrate"
-    return [r.get("iterations") or [r["mean_iterations"]] for r in run.episodes.get(combo, [])
-            if (r.get("iterations") or r.get("mean_iterations") is not None)
-            and (not calibrated or r.get("calibration"))]
+    return [r.get("iterations") or [r["mean_iterations"]] for r in run.budgeted_episodes(combo)
+            if r.get("iterations") or r.get("mean_iterations") is not None]
 
 
 def _iteration_claim(run: Run, a: str, b: str, bound: float, paper_note: str) -> CL.Claim:

@@ -51,6 +51,14 @@ class Run:
     ev: dict | None  # evaluate/summary.json
     episodes: dict  # combo -> episode records
 
+    def budgeted_episodes(self, combo: str) -> list[dict]:
+        """``combo``'s episodes that ran under the real-time budget: all of them, or with
+        ``iterations_mode=calibrate`` only the calibration episodes (the others ran a given count)."""
+        recs = self.episodes.get(combo) or []
+        if (self.ev or {}).get("iterations_mode") == "calibrate":
+            return [r for r in recs if r.get("calibration")]
+        return list(recs)
+
     def skipped_worlds(self) -> dict:
         """combo -> why train-world did not train it (the stage's record, e.g. an empty mask)."""
         summary = (self.stages.get("train-world") or {}).get("summary") or {}
