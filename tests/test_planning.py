@@ -248,7 +248,8 @@ try:  # shards of 1000 over 3 members would renumber them
 except ValueError as e:
     ens_err = str(e)
 errs = {}
-for name, kw in (("odd", dict(num_candidates=4001)), ("pallas", dict(selection="pallas"))):
+for name, kw in (("odd", dict(num_candidates=4001)), ("pallas", dict(selection="pallas")),
+                 ("few", dict(num_candidates=4000, elite_ratio=0.5))):
     try:
         P.plan(P.CEMConfig(horizon=5, max_iterations=1, **kw), m, s0, devices=jax.devices())
     except ValueError as e:
@@ -266,8 +267,10 @@ print(json.dumps({"n": jax.device_count(), "diff": {f: float(jnp.max(jnp.abs(get
 
 def test_population_split_over_four_devices_matches_one_device_and_gathers_only_scores():
     """Issue 8's code path on CPU: the K candidates sharded over 4 (virtual) devices give the
-    one-device plan (XLA and Pallas rollouts); each device holds K/4 candidates and only the
-    K scores are gathered. The real-time driver's split (``RealtimeCEM(devices=...)``, what
+    one-device plan (XLA and Pallas rollouts); each device holds K/4 candidates, and the only
+    collective of an iteration gathers each device's own top num_elites (sequences and scores
+    packed in one array), from which the global elites are selected; a split whose shards hold
+    fewer candidates than the elites is refused. The real-time driver's split (``RealtimeCEM(devices=...)``, what
     ``evaluate.plan_devices`` uses) acts as the one-device driver, fresh and warm-started, also
     for a TS-inf ensemble whose shards keep every candidate's member; a split that would not is
     refused."""
@@ -284,9 +287,11 @@ def test_population_split_over_four_devices_matches_one_device_and_gathers_only_
     assert max(r["diff"].values()) < 1e-5, r["diff"]
     assert r["pallas_diff"] < 1e-5
     np.testing.assert_allclose(r["act"], r["sol"], atol=1e-6)
-    # scores [4000] and per-device scalars, never the [5, 2, 4000] candidates
-    assert r["gathers"] and all("5,2" not in g for g in r["gathers"]), r["gathers"]
+    # one gather per iteration: [H * A + 1, 4 x 40] (each device's 40 elites and their scores),
+    # never the [5, 2, 4000] candidates or the 4000 scores
+    assert len(r["gathers"]) == 1 and r["gathers"][0].startswith("f32[11,160]"), r["gathers"]
     assert "multiple of the 4 devices" in r["errs"]["odd"] and "selection" in r["errs"]["pallas"]
+    assert "fewer than the 2000 elites" in r["errs"]["few"], r["errs"]
     assert r["rt_diff"] < 1e-5 and r["rt_local"], (r["rt_diff"], r["rt_local"])
     assert r["ens_diff"] < 1e-5 and "3 ensemble members" in r["ens_err"], (r["ens_diff"], r["ens_err"])
 

@@ -184,41 +184,27 @@ def _elites_top_k(config: CEMConfig, cand, scores):
             jnp.max(top))
 
 
-def _elites_masked(config: CEMConfig, cand, scores, w, sharded: bool):
+def _elites_masked(config: CEMConfig, cand, scores, w):
     """Elite moments from an elite mask ``w [K]`` (exactly ``num_elites`` ones): masked sums
-    instead of a gather, so with candidates sharded over devices every device reduces its
-    own shard (and, ``sharded``, the best candidate is read by a one-hot sum too, which is
-    exact, instead of an indexed read that would gather every candidate onto every device)."""
+    instead of a gather (the sort-free ``pallas`` selection)."""
     n = config.num_elites
     mean_e = jnp.sum(cand * w, axis=2) / n
     var_e = jnp.sum(jnp.square(cand - mean_e[..., None]) * w, axis=2) / n
     j = jnp.argmax(scores)  # the first of the highest, as top_k's first
-    if sharded:
-        seq = jnp.sum(jnp.where(jnp.arange(scores.shape[0]) == j, cand, 0.0), axis=2)
-    else:
-        seq = jax.lax.dynamic_index_in_dim(cand, j, 2, False)
-    return mean_e, jnp.sqrt(var_e), seq, jnp.max(scores)
+    return mean_e, jnp.sqrt(var_e), jax.lax.dynamic_index_in_dim(cand, j, 2, False), jnp.max(scores)
 
 
-def update_hak(config: CEMConfig, state: CEMState, candidates, scores, sharding=None) -> CEMState:
+def update_hak(config: CEMConfig, state: CEMState, candidates, scores) -> CEMState:
     """Elite selection and :func:`refit` for ``candidates [H, A, K]`` (the planner's layout)
     and ``scores [K]`` (higher is better; NaN / inf count as the worst score).
     ``config.selection`` picks how the elites are found (``top_k``: gather of ``lax.top_k``'s
-    indices; ``pallas``: the sort-free elite mask and masked sums); with ``sharding`` (the
-    candidates' :func:`population_sharding`) the elites are ``top_k``'s, turned into a mask
-    that stays sharded like the candidates, so no device receives them all."""
+    indices; ``pallas``: the sort-free elite mask and masked sums). (A population split over
+    devices selects per shard first: :func:`iteration`.)"""
     scores = jnp.where(jnp.isfinite(scores), scores, -jnp.inf)
-    if sharding is not None:
-        P_ = jax.sharding.PartitionSpec
-        (axis,) = sharding.mesh.axis_names
-        _, idx = jax.lax.top_k(scores, config.num_elites)
-        w = jnp.zeros_like(scores).at[idx].set(1.0)
-        w = jax.lax.with_sharding_constraint(w, jax.sharding.NamedSharding(sharding.mesh, P_(axis)))
-        moments = _elites_masked(config, candidates, scores, w, sharded=True)
-    elif config.selection == "pallas":
+    if config.selection == "pallas":
         from mqvae_jax.plan.pallas_select import elite_mask
 
-        moments = _elites_masked(config, candidates, scores, elite_mask(scores, config.num_elites), sharded=False)
+        moments = _elites_masked(config, candidates, scores, elite_mask(scores, config.num_elites))
     else:
         moments = _elites_top_k(config, candidates, scores)
     return refit(config, state, *moments)
@@ -248,16 +234,34 @@ def iteration(config: CEMConfig, model_fn, state: CEMState, s0, sharding=None) -
     if sharding is None:
         return update_hak(config, state.replace(key=key), cand, scores_hak(model_fn, s0, cand))
     # The population split over the devices of sharding's mesh: each device draws (threefry
-    # is partitionable, so the numbers are the unsharded ones) and rolls out its own K / n
-    # candidates; only the K scores are gathered for the top-k, and the refit reduces each
-    # shard under the elite mask (no gather of candidates).
+    # is partitionable, so the numbers are the unsharded ones), rolls out its own K / n
+    # candidates and keeps its own top num_elites; those few (scores and sequences, packed
+    # into one array) are the only thing gathered, in one collective per iteration. The
+    # global elites are the top num_elites of the gathered ones: every global elite is among
+    # its shard's top, and the shards are gathered in candidate order, so ties resolve as
+    # in the one-device top_k and the refit below is the one-device one.
+    elites, scores = _shard_elites(config, model_fn, s0, cand, sharding)
+    return refit(config, state.replace(key=key), *_elites_top_k(config, elites, scores))
+
+
+def _shard_elites(config: CEMConfig, model_fn, s0, cand, sharding):
+    """``(elites [H, A, n D], scores [n D])``: each of the ``D`` devices' top ``n =
+    num_elites`` candidates of its shard of ``cand [H, A, K]`` with their scores (NaN / inf
+    as the worst), gathered onto every device in shard order."""
     P_ = jax.sharding.PartitionSpec
     (axis,) = sharding.mesh.axis_names
+    n, (H, A) = config.num_elites, (config.horizon, config.action_dim)
+
+    def local(m, s, c):
+        sc = scores_hak(m, s, c)
+        top, idx = jax.lax.top_k(jnp.where(jnp.isfinite(sc), sc, -jnp.inf), n)
+        packed = jnp.concatenate([jnp.take(c, idx, axis=2).reshape(H * A, n), top[None]], axis=0)
+        return jax.lax.all_gather(packed, axis, axis=1, tiled=True)
+
     cand = jax.lax.with_sharding_constraint(cand, sharding)
-    scores = jax.shard_map(lambda m, s, c: scores_hak(m, s, c), mesh=sharding.mesh,
-                           in_specs=(P_(), P_(), P_(None, None, axis)), out_specs=P_(axis),
+    packed = jax.shard_map(local, mesh=sharding.mesh, in_specs=(P_(), P_(), P_(None, None, axis)), out_specs=P_(),
                            check_vma=False)(model_fn, s0, cand)
-    return update_hak(config, state.replace(key=key), cand, scores, sharding=sharding)
+    return packed[:-1].reshape(H, A, -1), packed[-1]
 
 
 def population_sharding(config: CEMConfig, devices) -> jax.sharding.NamedSharding | None:
@@ -351,7 +355,7 @@ def lower_plan(config: CEMConfig, model_fn, s0, state: CEMState | None = None, i
 def split_sharding(config: CEMConfig, devices, model_fn=None):
     """:func:`population_sharding` of a plan of ``model_fn`` split over ``devices`` (None for
     one device), refusing the splits that would change the plan: the one-device ``pallas``
-    selection, and TS-inf with a shard size that is no multiple of the ensemble's ``E`` (each
+    selection, shards smaller than the elite count (each selects its own elites), and TS-inf with a shard size that is no multiple of the ensemble's ``E`` (each
     shard numbers its candidates from 0, and candidate k follows member k mod E)."""
     if devices is None:
         return None
@@ -363,6 +367,9 @@ def split_sharding(config: CEMConfig, devices, model_fn=None):
         raise ValueError("selection: 'pallas' is a one-device kernel; a population split over devices uses top_k")
     members = getattr(model_fn, "size", None) if getattr(model_fn, "propagation", None) == "ts_inf" else None
     shard = config.num_candidates // len(devices)
+    if shard < config.num_elites:
+        raise ValueError(f"num_candidates: {config.num_candidates} over {len(devices)} devices gives shards of "
+                         f"{shard}, fewer than the {config.num_elites} elites each shard selects")
     if members and shard % members:
         raise ValueError(f"num_candidates: {config.num_candidates} over {len(devices)} devices gives shards of "
                          f"{shard}, no multiple of the {members} ensemble members TS-inf assigns candidates to")
