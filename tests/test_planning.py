@@ -265,7 +265,7 @@ print(json.dumps({"n": jax.device_count(), "diff": {f: float(jnp.max(jnp.abs(get
 """
 
 
-def test_population_split_over_four_devices_matches_one_device_and_gathers_only_scores():
+def test_population_split_over_four_devices_matches_one_device_and_gathers_only_each_shards_elites():
     """Issue 8's code path on CPU: the K candidates sharded over 4 (virtual) devices give the
     one-device plan (XLA and Pallas rollouts); each device holds K/4 candidates, and the only
     collective of an iteration gathers each device's own top num_elites (sequences and scores
