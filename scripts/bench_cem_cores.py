@@ -117,8 +117,8 @@ def summarise(label: str, results: list[dict], budget: float) -> dict:
     plans = [t for r in results for t in r["plan_s"]]
     med = statistics.median(plans)
     per_it = med / results[0]["iterations"]
-    row = {"label": label, "median_plan_s": med, "per_iteration_s": per_it, "iterations_in_budget": int(budget // per_it),
-           "workers": len(results), "plans": len(plans)}
+    row = {"label": label, "median_plan_s": med, "per_iteration_s": per_it,
+           "iterations_in_budget": int(budget // per_it), "workers": len(results), "plans": len(plans)}
     print(f"  {label:28s} plan {med * 1e3:7.1f} ms   per iteration {per_it * 1e3:6.2f} ms   "
           f"{row['iterations_in_budget']:3d} iterations in {budget} s", flush=True)
     return row

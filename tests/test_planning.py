@@ -270,10 +270,10 @@ def test_population_split_over_four_devices_matches_one_device_and_gathers_only_
     one-device plan (XLA and Pallas rollouts); each device holds K/4 candidates, and the only
     collective of an iteration gathers each device's own top num_elites (sequences and scores
     packed in one array), from which the global elites are selected; a split whose shards hold
-    fewer candidates than the elites is refused. The real-time driver's split (``RealtimeCEM(devices=...)``, what
-    ``evaluate.plan_devices`` uses) acts as the one-device driver, fresh and warm-started, also
-    for a TS-inf ensemble whose shards keep every candidate's member; a split that would not is
-    refused."""
+    fewer candidates than the elites is refused. The real-time driver's split
+    (``RealtimeCEM(devices=...)``, what ``evaluate.plan_devices`` uses) acts as the one-device
+    driver, fresh and warm-started, also for a TS-inf ensemble whose shards keep every
+    candidate's member; a split that would not is refused."""
     import json
     import os
     import subprocess

@@ -194,13 +194,18 @@ def _elites_masked(config: CEMConfig, cand, scores, w):
     return mean_e, jnp.sqrt(var_e), jax.lax.dynamic_index_in_dim(cand, j, 2, False), jnp.max(scores)
 
 
+def _finite_scores(scores):
+    """``scores`` with NaN / inf as the worst score (-inf), before any elite selection."""
+    return jnp.where(jnp.isfinite(scores), scores, -jnp.inf)
+
+
 def update_hak(config: CEMConfig, state: CEMState, candidates, scores) -> CEMState:
     """Elite selection and :func:`refit` for ``candidates [H, A, K]`` (the planner's layout)
     and ``scores [K]`` (higher is better; NaN / inf count as the worst score).
     ``config.selection`` picks how the elites are found (``top_k``: gather of ``lax.top_k``'s
     indices; ``pallas``: the sort-free elite mask and masked sums). (A population split over
     devices selects per shard first: :func:`iteration`.)"""
-    scores = jnp.where(jnp.isfinite(scores), scores, -jnp.inf)
+    scores = _finite_scores(scores)
     if config.selection == "pallas":
         from mqvae_jax.plan.pallas_select import elite_mask
 
@@ -253,8 +258,7 @@ def _shard_elites(config: CEMConfig, model_fn, s0, cand, sharding):
     n, (H, A) = config.num_elites, (config.horizon, config.action_dim)
 
     def local(m, s, c):
-        sc = scores_hak(m, s, c)
-        top, idx = jax.lax.top_k(jnp.where(jnp.isfinite(sc), sc, -jnp.inf), n)
+        top, idx = jax.lax.top_k(_finite_scores(scores_hak(m, s, c)), n)
         packed = jnp.concatenate([jnp.take(c, idx, axis=2).reshape(H * A, n), top[None]], axis=0)
         return jax.lax.all_gather(packed, axis, axis=1, tiled=True)
 
@@ -355,8 +359,9 @@ def lower_plan(config: CEMConfig, model_fn, s0, state: CEMState | None = None, i
 def split_sharding(config: CEMConfig, devices, model_fn=None):
     """:func:`population_sharding` of a plan of ``model_fn`` split over ``devices`` (None for
     one device), refusing the splits that would change the plan: the one-device ``pallas``
-    selection, shards smaller than the elite count (each selects its own elites), and TS-inf with a shard size that is no multiple of the ensemble's ``E`` (each
-    shard numbers its candidates from 0, and candidate k follows member k mod E)."""
+    selection, shards smaller than the elite count (each selects its own elites), and TS-inf
+    with a shard size that is no multiple of the ensemble's ``E`` (each shard numbers its
+    candidates from 0, and candidate k follows member k mod E)."""
     if devices is None:
         return None
     devices = list(devices)
