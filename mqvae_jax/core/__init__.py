@@ -1,7 +1,7 @@
 """The paper's mathematics and network modules, with no training loop or file layout.
 
 ``tsallis`` (q-log, q-exp, Tsallis divergence), ``distributions`` (continuous Bernoulli,
-Gaussian), ``losses`` (eq. ``mqvae``, eq. ``condition``), ``optim`` (t-Adam), ``latent`` (Hoyer
+Gaussian), ``losses`` (Eq. (23), Eq. (27)), ``optim`` (t-Adam), ``latent`` (Hoyer
 sparsity, per-dimension std, the mask), ``networks`` (the VAE and the world-model MLPs) and
 ``data`` (the dataset format every stage reads and writes). Nothing here imports another layer.
 """

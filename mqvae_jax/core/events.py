@@ -25,7 +25,7 @@ class ScalarLog:
     """
 
     def __init__(self, logdir, purge_step: int | None = None):
-        from tensorboardX import SummaryWriter
+        from tensorboardX import SummaryWriter  # tensorboardX (protobuf, ~0.5 s) loads only when a log is written
 
         self.logdir = Path(logdir)
         self.logdir.mkdir(parents=True, exist_ok=True)
@@ -61,7 +61,7 @@ def write_curves(logdir, curves: Mapping[str, Sequence[float]], first_step: int 
 
 
 def _masked_crc(data: bytes) -> int:
-    from tensorboardX.crc32c import crc32c
+    from tensorboardX.crc32c import crc32c  # tensorboardX (~0.5 s) loads only when event files are read
 
     x = crc32c(data) & 0xFFFFFFFF
     return (((x >> 15) | (x << 17)) + 0xA282EAD8) & 0xFFFFFFFF
@@ -88,7 +88,7 @@ def _records(path: Path) -> Iterator[bytes]:
 def read_scalars(logdir) -> dict[str, list[tuple[int, float]]]:
     """``{tag: [(step, value), ...]}`` of every event file directly in ``logdir`` (in file
     order, the way TensorBoard orders a run's files), with purged steps removed."""
-    from tensorboardX.proto.event_pb2 import Event, SessionLog
+    from tensorboardX.proto.event_pb2 import Event, SessionLog  # tensorboardX (~0.5 s): only reading needs it
 
     out: dict[str, list[tuple[int, float]]] = {}
     for path in sorted(Path(logdir).glob("events.out.tfevents.*")):

@@ -11,8 +11,9 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
-#: The paper's threshold on the per-dimension std of encoder means (Figs. sim_latent / exp_latent).
+#: The paper's threshold on the per-dimension std of encoder means (Figs. 9 / exp_latent).
 ACTIVE_THRESHOLD = 0.15
 
 
@@ -62,7 +63,7 @@ def apply_mask(z: jax.Array, mask) -> jax.Array:
 
 
 def importance_order(z_mean: jax.Array) -> jax.Array:
-    """Dimensions sorted by decreasing std (the x-axis order of Fig. sim_latent)."""
+    """Dimensions sorted by decreasing std (the x-axis order of Fig. 9)."""
     return jnp.argsort(-dimension_std(z_mean))
 
 
@@ -146,8 +147,6 @@ def _fit_mlp(x_fit, y_fit, x_val, y_val, x_test, in_mask, out_mask, key, *, hidd
 
     The masks let one compiled program serve every subset of input columns and targets
     (a dropped column is zeroed; a dropped target does not enter the loss)."""
-    import optax
-
     sizes = (x_fit.shape[1],) + tuple(hidden) + (y_fit.shape[1],)
     keys = jax.random.split(key, len(sizes) - 1)
     params = [(jax.random.normal(k, (a, b)) * jnp.sqrt(1.0 / a), jnp.zeros((b,)))

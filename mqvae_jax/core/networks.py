@@ -1,4 +1,4 @@
-"""Flax modules of the paper's networks (Table net_vae, Fig. impl_vae, Table net_world).
+"""Flax modules of the paper's networks (Table A1, Fig. 5, Table A2).
 
 How the tables are read where they are ambiguous:
 
@@ -16,6 +16,13 @@ How the tables are read where they are ambiguous:
   encoder, so the layers map 128->64->32->16->8->3 and the last one (no norm, no
   activation) outputs the continuous-Bernoulli logits of the 64x64x3 image.
 
+The likelihood of each observation class is a choice (:mod:`mqvae_jax.core.likelihoods`; the
+defaults are the paper's continuous Bernoulli image and predicted-std Gaussian vector). The
+decoder builds the scale output the chosen entry asks for: the vector's log-std head only for
+``gaussian_predicted``, a learned ``img_log_sigma`` / ``vec_log_sigma`` (a zero-initialised
+``bias`` offset from ``log sigma``) for ``gaussian_learned``, a constant for ``gaussian``. With the
+defaults the parameters are the ones above, exactly.
+
 ``conv_impl`` selects how the (transposed) convolutions are computed, with the same
 parameters either way: ``"xla"`` uses ``nn.Conv`` / ``nn.ConvTranspose``; ``"matmul"`` uses
 :class:`MatmulConv` (``transpose=True`` for the decoder), which gather the kernel windows by
@@ -32,12 +39,15 @@ mean / log-std, vector mean / log-std, image logits) is float32.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+import math
+from typing import Any, Callable, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from mqvae_jax.core.likelihoods import MODEL_LIKELIHOOD_DEFAULTS, Likelihood, get_likelihood, learned_log_sigma
 
 CONV_IMPLS = ("xla", "matmul")
 COMPUTE_DTYPES = ("float32", "bfloat16")
@@ -220,8 +230,35 @@ class Encoder(nn.Module):
         return mean, log_std
 
 
+class _LearnedLogSigma(nn.Module):
+    """One learned log-sigma per channel / component: ``log sigma_init`` plus a zero-initialised
+    ``bias`` offset, soft-floored (:func:`mqvae_jax.core.likelihoods.learned_log_sigma`)."""
+
+    features: int
+    sigma_init: float
+    floor: float | None = None
+
+    @nn.compact
+    def __call__(self):
+        offset = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        return learned_log_sigma(offset, self.sigma_init, self.floor)
+
+
+def _log_std_output(lik: Likelihood, sigma: float, shape, learned: Callable, predicted: Callable | None = None):
+    """The decoder's log-std output for ``lik``'s scale kind, broadcast to ``shape`` (``None``
+    for a likelihood without a scale). ``learned`` / ``predicted`` create the parameters."""
+    if lik.scale == "predicted":
+        return predicted()
+    if lik.scale == "learned":
+        return jnp.broadcast_to(learned(), shape)
+    if lik.scale == "fixed":
+        return jnp.full(shape, math.log(sigma), jnp.float32)
+    return None
+
+
 class Decoder(nn.Module):
-    """``z [B,|Z|] -> {img_logits [B,H,W,C], vec_mean [B,Dv], vec_log_std [B,Dv]}``."""
+    """``z [B,|Z|] -> {img_logits [B,H,W,C], vec_mean [B,Dv], vec_log_std [B,Dv]}`` plus
+    ``img_log_std [B,1,1,C]`` for a Gaussian image likelihood (module docstring)."""
 
     vec_dim: int = 2
     img_shape: Sequence[int] = (64, 64, 3)
@@ -231,10 +268,15 @@ class Decoder(nn.Module):
     deconv_channels: Sequence[int] = (128, 64, 32, 16, 8)
     conv_impl: str = "xla"
     dtype: Any = jnp.float32
+    image_likelihood: str = MODEL_LIKELIHOOD_DEFAULTS["image_likelihood"]
+    vector_likelihood: str = MODEL_LIKELIHOOD_DEFAULTS["vector_likelihood"]
+    image_sigma: float = MODEL_LIKELIHOOD_DEFAULTS["image_sigma"]
+    vector_sigma: float = MODEL_LIKELIHOOD_DEFAULTS["vector_sigma"]
 
     @nn.compact
     def __call__(self, z):
         check_conv_impl(self.conv_impl)
+        img_lik, vec_lik = get_likelihood("img", self.image_likelihood), get_likelihood("vec", self.vector_likelihood)
         dt = self.dtype
         x = z
         for u in self.joint_units:
@@ -243,7 +285,11 @@ class Decoder(nn.Module):
         for u in self.vec_units:
             v = _DenseBlock(u, dtype=dt)(v)
         vec_mean = nn.Dense(self.vec_dim, dtype=jnp.float32, name="vec_mean")(v)
-        vec_log_std = nn.Dense(self.vec_dim, dtype=jnp.float32, name="vec_log_std")(v)
+        vec_log_std = _log_std_output(
+            vec_lik, self.vector_sigma, vec_mean.shape,
+            learned=lambda: _LearnedLogSigma(self.vec_dim, self.vector_sigma, vec_lik.log_sigma_floor,
+                                             name="vec_log_sigma")(),
+            predicted=lambda: nn.Dense(self.vec_dim, dtype=jnp.float32, name="vec_log_std")(v))
 
         n_up = len(self.deconv_kernels)
         H, W, C = self.img_shape
@@ -263,12 +309,18 @@ class Decoder(nn.Module):
             if not last:
                 h = nn.LayerNorm(dtype=dt)(h)
                 h = nn.swish(h)
-        h = h.astype(jnp.float32)  # the continuous-Bernoulli logits
-        return {"img_logits": h, "vec_mean": vec_mean, "vec_log_std": vec_log_std}
+        h = h.astype(jnp.float32)  # pre-sigmoid: the CB logits, or the logits of a Gaussian's mean
+        out = {"img_logits": h, "vec_mean": vec_mean, "vec_log_std": vec_log_std}
+        img_log_std = _log_std_output(
+            img_lik, self.image_sigma, h.shape[:-3] + (1, 1, C),
+            learned=lambda: _LearnedLogSigma(C, self.image_sigma, img_lik.log_sigma_floor, name="img_log_sigma")())
+        if img_log_std is not None:
+            out["img_log_std"] = img_log_std
+        return out
 
 
 class VAE(nn.Module):
-    """The paper's VAE (Fig. impl_vae). ``vec_dim`` 2 (highway velocity) or 4 (stretch arm).
+    """The paper's VAE (Fig. 5). ``vec_dim`` 2 (highway velocity) or 4 (stretch arm).
 
     ``conv_impl`` (``"xla"`` or ``"matmul"``, see the module docstring) and ``dtype`` do not
     change the parameters, so a model trained with one can be applied with the other.
@@ -278,6 +330,10 @@ class VAE(nn.Module):
     in those units; ``decode`` returns it in the observation's own units (mean ``* scale +
     loc``, log-std ``+ log scale``). The model's likelihood of ``x_vec`` is the standardised
     one, ``log p(vec) + vec_log_jacobian()`` (:func:`mqvae_jax.core.losses.vae_log_densities`).
+
+    ``image_likelihood``, ``vector_likelihood``, ``image_sigma``, ``vector_sigma``: the likelihood
+    of each class (:mod:`mqvae_jax.core.likelihoods`; defaults: the paper's). ``decode`` returns
+    the distributions' parameters, :meth:`decode_mean` their means (what reconstructions show).
     """
 
     latent_dim: int = 50
@@ -287,11 +343,23 @@ class VAE(nn.Module):
     dtype: Any = jnp.float32
     vec_loc: tuple | None = None
     vec_scale: tuple | None = None
+    image_likelihood: str = MODEL_LIKELIHOOD_DEFAULTS["image_likelihood"]
+    vector_likelihood: str = MODEL_LIKELIHOOD_DEFAULTS["vector_likelihood"]
+    image_sigma: float = MODEL_LIKELIHOOD_DEFAULTS["image_sigma"]
+    vector_sigma: float = MODEL_LIKELIHOOD_DEFAULTS["vector_sigma"]
 
     def setup(self):
         self.encoder = Encoder(latent_dim=self.latent_dim, conv_impl=self.conv_impl, dtype=self.dtype)
         self.decoder = Decoder(vec_dim=self.vec_dim, img_shape=tuple(self.img_shape), conv_impl=self.conv_impl,
-                               dtype=self.dtype)
+                               dtype=self.dtype, **self.likelihood_fields())
+
+    def likelihood_fields(self) -> dict:
+        """The four likelihood attributes, as ``make_model`` / a saved model description hold them."""
+        return {k: getattr(self, k) for k in MODEL_LIKELIHOOD_DEFAULTS}
+
+    def likelihoods(self) -> dict[str, Likelihood]:
+        """``{"img": ..., "vec": ...}``: the registry entries of this model's likelihoods."""
+        return {"img": get_likelihood("img", self.image_likelihood), "vec": get_likelihood("vec", self.vector_likelihood)}
 
     def _standardise(self, vec):
         if self.vec_loc is None:
@@ -316,6 +384,12 @@ class VAE(nn.Module):
     def decode(self, z):
         return self._to_observation_units(self.decoder(z))
 
+    def decode_mean(self, z):
+        """``{"img": [B,H,W,C] in [0, 1], "vec": [B,Dv]}``: the means of the decoder's distributions
+        at ``z`` (for the continuous Bernoulli its mean, not ``sigmoid(logits)``)."""
+        out = self.decode(z)
+        return {name: lik.mean(out) for name, lik in self.likelihoods().items()}
+
     def __call__(self, img, vec, key):
         """Encode, draw ``z = mean + std * eps`` (reparameterisation), decode."""
         mean, log_std = self.encoder(img, self._standardise(vec))
@@ -325,7 +399,7 @@ class VAE(nn.Module):
 
 
 class GaussianMLP(nn.Module):
-    """World-model MLP (Table net_world): ``x -> (mean [out_dim], log_std [out_dim])``.
+    """World-model MLP (Table A2): ``x -> (mean [out_dim], log_std [out_dim])``.
 
     Hidden layers ``Dense -> LayerNorm -> Tanh``; linear heads for mean and log-std.
     """
@@ -342,9 +416,21 @@ class GaussianMLP(nn.Module):
         return mean, log_std
 
 
-def image_to_unit(img_uint8: jax.Array) -> jax.Array:
-    """uint8 image -> float32 in [0, 1] (the encoder input and the CB target)."""
-    return jnp.asarray(img_uint8, jnp.float32) / 255.0
+def image_to_unit(img: jax.Array) -> jax.Array:
+    """An image as float32 in [0, 1] (the encoder input and the likelihood's target).
+
+    ``uint8`` images (0..255) are scaled by 1/255; floating-point images are taken to be in
+    [0, 1] already and used as they are (their values are not checked: that would need a
+    device-to-host sync inside a jitted step). Any other dtype is refused, since whether it
+    holds 0..255 or 0..1 cannot be told from the dtype.
+    """
+    dtype = img.dtype if hasattr(img, "dtype") else jnp.asarray(img).dtype
+    if dtype == jnp.uint8:
+        return jnp.asarray(img, jnp.float32) / 255.0
+    if jnp.issubdtype(dtype, jnp.floating):
+        return jnp.asarray(img, jnp.float32)
+    raise TypeError(f"img: dtype {dtype} is not an image dtype; pass uint8 (0..255, scaled by 1/255) or "
+                    f"float in [0, 1] (used as is)")
 
 
 def count_params(params) -> int:

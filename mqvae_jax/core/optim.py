@@ -95,7 +95,7 @@ def tadam(
     """t-Adam optimizer.
 
     Args:
-      learning_rate: step size or schedule (paper: 1e-4 for the VAE, Table learn).
+      learning_rate: step size or schedule (paper: 1e-4 for the VAE, Table A3).
       b1, b2, eps: as in Adam.
       k_dof: Student-t degrees of freedom per parameter; ``k_dof = inf`` gives ``optax.adam``.
     """

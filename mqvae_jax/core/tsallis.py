@@ -5,7 +5,7 @@ Everything downstream works from log-densities. A 12,288-pixel image likelihood 
 here therefore take ``log x`` wherever a density is involved and never exponentiate a
 joint density.
 
-Definitions (paper, eq. ``qlog``):
+Definitions (paper, Eq. (5)):
 
     ln_q(x) = ln(x)                     if q == 1
             = (x^(1-q) - 1) / (1 - q)   otherwise
@@ -33,7 +33,7 @@ def log_q_from_log(log_x: jax.Array, q) -> jax.Array:
 
     Finite for any finite ``log_x`` as long as ``(1-q) log_x`` does not exceed ~88 (the
     float32 exp range); for ``q < 1`` and ``log_x -> -inf`` the result tends to the
-    finite lower bound ``-1/(1-q)`` (eq. ``qlog_lbnd``).
+    finite lower bound ``-1/(1-q)`` (Eq. (6)).
     """
     log_x = jnp.asarray(log_x)
     one_minus_q = 1.0 - jnp.asarray(q, dtype=log_x.dtype)
@@ -49,7 +49,7 @@ def log_q_from_log(log_x: jax.Array, q) -> jax.Array:
 
 
 def log_q(x: jax.Array, q) -> jax.Array:
-    """q-logarithm of a positive ``x`` (eq. ``qlog``)."""
+    """q-logarithm of a positive ``x`` (Eq. (5))."""
     return log_q_from_log(jnp.log(x), q)
 
 
@@ -70,7 +70,7 @@ def exp_q(x: jax.Array, q) -> jax.Array:
 
 
 def pseudo_add(ln_q_x1: jax.Array, ln_q_x2: jax.Array, q) -> jax.Array:
-    """Pseudo-additivity (eq. ``qlog_padd``): ``ln_q(x1 x2)`` from ``ln_q(x1)``, ``ln_q(x2)``.
+    """Pseudo-additivity (Eq. (9)): ``ln_q(x1 x2)`` from ``ln_q(x1)``, ``ln_q(x2)``.
 
     ``ln_q(x1 x2) = ln_q(x1) + ln_q(x2) + (1-q) ln_q(x1) ln_q(x2)``.
     """
@@ -83,7 +83,7 @@ def power_from_log(log_x: jax.Array, exponent) -> jax.Array:
 
 
 def tsallis_divergence_mc(log_p1: jax.Array, log_p2: jax.Array, q) -> jax.Array:
-    """Single-sample estimate of ``KL_q(p1 || p2) = -E_p1[ln_q(p2/p1)]`` (eq. ``tsallis_div``).
+    """Single-sample estimate of ``KL_q(p1 || p2) = -E_p1[ln_q(p2/p1)]`` (Eq. (11)).
 
     ``log_p1``, ``log_p2``: log-densities of samples drawn from ``p1``. Average the result
     over samples for a Monte-Carlo estimate. Equals the KL estimate at ``q = 1``.
@@ -97,7 +97,7 @@ def tsallis_divergence_decomposed_mc(log_p1: jax.Array, log_p2: jax.Array, q) ->
     ``KL_q(p1||p2) = -E_p1[p1^(q-1) {ln_q p2 - ln_q p1}]``.
 
     It is algebraically identical to :func:`tsallis_divergence_mc` sample by sample; the
-    modified q-VAE drops the common factor ``p1^(q-1)`` (eq. ``qvae3``).
+    modified q-VAE drops the common factor ``p1^(q-1)`` (Eq. (17)).
     """
     coeff = power_from_log(log_p1, q - 1.0)
     return -coeff * (log_q_from_log(log_p2, q) - log_q_from_log(log_p1, q))

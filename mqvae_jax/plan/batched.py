@@ -23,7 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mqvae_jax.plan.cem import CEMConfig, CEMState, as_pytree, init_state, iteration, solution, warm_start
+from mqvae_jax.plan.cem import CEMConfig, CEMState, as_model, init_state, iteration, solution, warm_start
+from mqvae_jax.plan.policy import LatentCEMPolicy
 
 
 def _slot_step(config: CEMConfig, model_fn, state: CEMState, s0, count, fresh):
@@ -62,10 +63,12 @@ class BatchedCEM:
     actions ``[B, A]`` and ``info`` with ``elapsed_s`` (the whole batch's call) and
     ``best_score [B]``. ``device``: where the weights, states and computation live.
     ``vectorize``: ``"vmap"`` / ``"map"`` (see ``_batched_step``); ``"auto"`` is ``"map"`` on a
-    CPU, ``"vmap"`` elsewhere.
+    CPU, ``"vmap"`` elsewhere. ``terminal_fn`` / ``termination_fn``: the rollout's optional
+    terminal value and termination, as in :func:`~mqvae_jax.plan.cem.plan`.
     """
 
-    def __init__(self, model_fn, config: CEMConfig, batch: int, key=0, device=None, vectorize: str = "auto"):
+    def __init__(self, model_fn, config: CEMConfig, batch: int, key=0, device=None, vectorize: str = "auto",
+                 terminal_fn=None, termination_fn=None):
         if batch < 1:
             raise ValueError(f"batch: must be >= 1, got {batch}")
         if vectorize not in VECTORIZE:
@@ -77,7 +80,7 @@ class BatchedCEM:
         self.config = config.validate()
         self.batch = int(batch)
         self.device = device
-        self.model_fn = self._put(as_pytree(model_fn))
+        self.model_fn = self._put(as_model(model_fn, terminal_fn, termination_fn))
         self._init = self._put(init_state(self.config, key))
         self.states = jax.tree.map(lambda x: jnp.stack([x] * self.batch), self._init)
         self.fresh = np.ones(self.batch, bool)
@@ -116,8 +119,6 @@ class BatchedLatentPolicy:
     def __init__(self, vae_model, vae_params, wm, cem_config: CEMConfig, batch: int, cpu_constrained: bool = False,
                  key=0, propagation: str = "expectation", disagreement_penalty: float = 0.0,
                  vectorize: str = "auto"):
-        from mqvae_jax.plan.policy import LatentCEMPolicy
-
         # The single-episode policy builds the encoder, mask and rollout; its planner is unused.
         self.single = LatentCEMPolicy(vae_model, vae_params, wm, cem_config, budget_s=1.0,
                                       cpu_constrained=cpu_constrained, key=key, propagation=propagation,

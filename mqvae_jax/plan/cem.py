@@ -6,11 +6,17 @@ vectorised over candidates), score ``R^k = sum_h r_{t+h}``, take the top ``ceil(
 elites (``lax.top_k``: no full sort) and smooth ``theta <- eta theta + (1 - eta) theta_elite``
 for ``theta = [mu, sigma]``. The best sequence seen so far is kept alongside.
 
-The model
----------
-``model_fn`` is any pure ``(state [S], action [A]) -> (next_state [S], reward [])``. It is
-passed to the jitted functions as a *pytree argument*, so that weights it carries are traced
-rather than baked in as constants: a new model of the same shapes reuses the compiled
+The model: the plug-in contract
+------------------------------
+``model_fn(state, action) -> (next_state, reward)`` is any pure JAX function of one state
+(an array, ``[S]`` here, any fixed shape) and one action ``[A]`` (float32, within the
+config's bounds), returning the next state (same shape and dtype: it is the ``scan`` carry)
+and a scalar reward ``[]``. The planner maps it over the ``K`` candidates (``vmap``) and the
+horizon (``scan``) and *maximises* the return ``sum_h r_h`` (a cost ``c`` is the reward ``-c``);
+a NaN / inf return counts as the worst. ``s0`` is the state at the start of the plan.
+
+It is passed to the jitted functions as a *pytree argument*, so that weights it carries are
+traced rather than baked in as constants: a new model of the same shapes reuses the compiled
 planner. Two ways to get that:
 
 * :func:`mqvae_jax.world.rollout.model_fn` returns such a pytree-callable for a learned model;
@@ -18,9 +24,23 @@ planner. Two ways to get that:
   ``f(params, state, action)``. A plain function (e.g. a true simulator step) also works; it
   is wrapped in ``Partial`` here and recompiles only when the function object changes.
 
-If ``model_fn`` has a ``score_hak(s0 [S], actions [H,A,K]) -> [K]`` (or
-``score(s0, actions [K,H,A])``) method, the planner uses it instead of the generic scan; the
-learned world model provides a fused rollout there. Internally candidates are ``[H, A, K]``.
+The score hook: if ``model_fn`` has a ``score_hak(s0 [S], actions [H, A, K]) -> [K]`` (or
+``score(s0 [S], actions [K, H, A]) -> [K]``) method, the planner calls it for the candidates'
+returns (higher is better) instead of the generic scan; the learned world model provides a
+fused rollout there. Internally candidates are ``[H, A, K]``.
+
+Terminal value and termination: ``plan``, ``plan_and_act``, ``iterate``, ``lower_plan``,
+``RealtimeCEM`` and ``BatchedCEM`` take ``terminal_fn(final_state [S]) -> value []`` (added to
+the return) and ``termination_fn(state [S], action [A], next_state [S]) -> bool []`` (the
+candidate's later rewards masked, no terminal value after it), both optional (``None``: the
+plan without them, the same program). They run in the generic rollout: :mod:`mqvae_jax.plan.hooks`.
+
+Keys: ``CEMState.key`` advances with every refit. :func:`sample_hak` / :func:`sample` without
+a key draw with ``split(state.key)[1]``, and :func:`update` / :func:`update_hak` /
+:func:`refit` return the state with ``key = split(state.key)[0]``, so a hand-written loop
+``cand = sample(config, st); st = update(config, st, cand, scores)`` draws fresh noise every
+iteration and is exactly :func:`iteration`'s recipe. A key given to ``sample`` is the caller's
+and is used as it is (split it yourself between calls).
 
 Static configuration (``K``, ``H``, ``nu``, ``eta``, bounds) is the hashable
 :class:`CEMConfig`; the planner's mutable parameters are the :class:`CEMState` pytree.
@@ -30,19 +50,19 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
 
 import flax.struct as struct
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mqvae_jax.plan.hooks import HookedModelFn, with_hooks  # noqa: F401  (public here too)
 from mqvae_jax.world.rollout import rollout_scores, scores_hak  # noqa: F401  (rollout_scores: public here too)
 
 
 @dataclasses.dataclass(frozen=True)
 class CEMConfig:
-    """Static CEM settings (Tables param_highway / param_stretch).
+    """Static CEM settings (Tables A4, A5).
 
     ``action_low`` / ``action_high`` are scalars or length-``action_dim`` tuples.
     ``init_std`` (scalar or tuple) is the proposal's std at the start of each plan; ``None``
@@ -57,19 +77,28 @@ class CEMConfig:
     horizon: int = 10
     max_iterations: int = 10
     action_dim: int = 2
-    action_low: Any = -1.0
-    action_high: Any = 1.0
+    action_low: float | tuple[float, ...] = -1.0
+    action_high: float | tuple[float, ...] = 1.0
     num_candidates: int = 10_000
     elite_ratio: float = 0.01
     smoothing: float = 0.4
-    init_std: Any = None
+    init_std: float | tuple[float, ...] | None = None
     return_mean: bool = False
     key_impl: str = "threefry2x32"
     selection: str = "top_k"
 
     def __post_init__(self):
+        self._broadcast()
+        self.validate()
+
+    def _broadcast(self):
+        """The per-component tuples of the action bounds and ``init_std`` (a scalar applies to every
+        component; ``init_std`` None is a quarter of the range)."""
         def vec(name, v):
-            t = tuple(float(x) for x in np.broadcast_to(np.asarray(v, np.float64), (self.action_dim,)))
+            try:
+                t = tuple(float(x) for x in np.broadcast_to(np.asarray(v, np.float64), (self.action_dim,)))
+            except ValueError:
+                raise ValueError(f"{name}: needs 1 or action_dim = {self.action_dim} values, got {v}") from None
             object.__setattr__(self, name, t)
 
         if self.action_dim < 1:
@@ -80,7 +109,6 @@ class CEMConfig:
             object.__setattr__(self, "init_std", tuple((h - l) / 4.0 for l, h in zip(self.action_low, self.action_high)))
         else:
             vec("init_std", self.init_std)
-        self.validate()
 
     @property
     def num_elites(self) -> int:
@@ -145,27 +173,42 @@ def init_state(config: CEMConfig, key=None) -> CEMState:
                     key=_key(config, key))
 
 
-def sample_hak(config: CEMConfig, state: CEMState, key) -> jax.Array:
+def sample_key(state: CEMState) -> jax.Array:
+    """The key this iteration's candidates are drawn with: ``split(state.key)[1]`` (the refit
+    moves ``state.key`` on to ``split(state.key)[0]``, :func:`next_key`)."""
+    return jax.random.split(state.key)[1]
+
+
+def next_key(state: CEMState) -> jax.Array:
+    """``state.key`` after this iteration: ``split(state.key)[0]``, never :func:`sample_key`'s."""
+    return jax.random.split(state.key)[0]
+
+
+def sample_hak(config: CEMConfig, state: CEMState, key=None) -> jax.Array:
     """``[H, A, K]`` candidates ``clip(mean + std * eps, low, high)``, the planner's internal
-    layout. Candidates are drawn and kept candidates-minor: with ``A = 2`` minor, every
-    elementwise op on ``[K, H, A]`` runs at a fraction of the vector width on CPU."""
+    layout, drawn with ``key`` (``None``: :func:`sample_key` of the state). Candidates are
+    drawn and kept candidates-minor: with ``A = 2`` minor, every elementwise op on
+    ``[K, H, A]`` runs at a fraction of the vector width on CPU."""
+    key = sample_key(state) if key is None else key
     lo, hi = config.bounds()
     eps = jax.random.normal(key, (config.horizon, config.action_dim, config.num_candidates), state.mean.dtype)
     return jnp.clip(state.mean[..., None] + state.std[..., None] * eps, lo[:, None], hi[:, None])
 
 
-def sample(config: CEMConfig, state: CEMState, key) -> jax.Array:
-    """``[K, H, A]`` candidates ``clip(mean + std * eps, low, high)``."""
+def sample(config: CEMConfig, state: CEMState, key=None) -> jax.Array:
+    """``[K, H, A]`` candidates ``clip(mean + std * eps, low, high)`` (``key``: as :func:`sample_hak`)."""
     return jnp.transpose(sample_hak(config, state, key), (2, 0, 1))
 
 
 def refit(config: CEMConfig, state: CEMState, elite_mean, elite_std, best_seq, best_score) -> CEMState:
     """The CEM refit, the one place it is written: ``theta <- eta theta + (1 - eta) theta_elite``
     for ``theta = [mean, std]`` (``elite_mean`` / ``elite_std [H, A]``), and the best sequence
-    seen replaced by ``best_seq [H, A]`` when ``best_score`` beats the one kept."""
+    seen replaced by ``best_seq [H, A]`` when ``best_score`` beats the one kept. The refit ends
+    an iteration, so it also moves the key on (:func:`next_key`): the next :func:`sample`
+    draws fresh noise."""
     eta = config.smoothing
     better = best_score > state.best_score
-    return state.replace(mean=eta * state.mean + (1 - eta) * elite_mean,
+    return state.replace(key=next_key(state), mean=eta * state.mean + (1 - eta) * elite_mean,
                          std=eta * state.std + (1 - eta) * elite_std,
                          best_seq=jnp.where(better, best_seq, state.best_seq),
                          best_score=jnp.where(better, best_score, state.best_score))
@@ -203,10 +246,11 @@ def update_hak(config: CEMConfig, state: CEMState, candidates, scores) -> CEMSta
     """Elite selection and :func:`refit` for ``candidates [H, A, K]`` (the planner's layout)
     and ``scores [K]`` (higher is better; NaN / inf count as the worst score).
     ``config.selection`` picks how the elites are found (``top_k``: gather of ``lax.top_k``'s
-    indices; ``pallas``: the sort-free elite mask and masked sums). (A population split over
-    devices selects per shard first: :func:`iteration`.)"""
+    indices; ``pallas``: the sort-free elite mask and masked sums); the key moves on as in
+    :func:`refit`. (A population split over devices selects per shard first: :func:`iteration`.)"""
     scores = _finite_scores(scores)
     if config.selection == "pallas":
+        # Pallas and its Triton backend (~50 ms) load only when this selection is asked for
         from mqvae_jax.plan.pallas_select import elite_mask
 
         moments = _elites_masked(config, candidates, scores, elite_mask(scores, config.num_elites))
@@ -217,7 +261,7 @@ def update_hak(config: CEMConfig, state: CEMState, candidates, scores) -> CEMSta
 
 def update(config: CEMConfig, state: CEMState, candidates, scores) -> CEMState:
     """Elite refit and smoothing. ``candidates [K,H,A]``, ``scores [K]`` (higher is better;
-    NaN / inf count as the worst score)."""
+    NaN / inf count as the worst score); the key moves on as in :func:`refit`."""
     return update_hak(config, state, jnp.transpose(candidates, (1, 2, 0)), scores)
 
 
@@ -231,13 +275,21 @@ def as_pytree(model_fn):
     return model_fn
 
 
+def as_model(model_fn, terminal_fn=None, termination_fn=None):
+    """What the jitted planner takes as its model: :func:`as_pytree` of ``model_fn``, wrapped
+    with the terminal value / termination hooks when either is given
+    (:func:`~mqvae_jax.plan.hooks.with_hooks`; both ``None``: the model alone, so the program
+    is the one without hooks)."""
+    return with_hooks(as_pytree(model_fn), terminal_fn, termination_fn)
+
+
 def iteration(config: CEMConfig, model_fn, state: CEMState, s0, sharding=None) -> CEMState:
     """One CEM iteration (sample, score, :func:`update_hak`), traceable: what :func:`plan`
-    loops over and the real-time driver compiles."""
-    key, sub = jax.random.split(state.key)
-    cand = sample_hak(config, state, sub)
+    loops over and the real-time driver compiles. The key: drawn with :func:`sample_key`,
+    moved on to :func:`next_key` by the refit."""
+    cand = sample_hak(config, state)
     if sharding is None:
-        return update_hak(config, state.replace(key=key), cand, scores_hak(model_fn, s0, cand))
+        return update_hak(config, state, cand, scores_hak(model_fn, s0, cand))
     # The population split over the devices of sharding's mesh: each device draws (threefry
     # is partitionable, so the numbers are the unsharded ones), rolls out its own K / n
     # candidates and keeps its own top num_elites; those few (scores and sequences, packed
@@ -246,7 +298,7 @@ def iteration(config: CEMConfig, model_fn, state: CEMState, s0, sharding=None) -
     # its shard's top, and the shards are gathered in candidate order, so ties resolve as
     # in the one-device top_k and the refit below is the one-device one.
     elites, scores = _shard_elites(config, model_fn, s0, cand, sharding)
-    return refit(config, state.replace(key=key), *_elites_top_k(config, elites, scores))
+    return refit(config, state, *_elites_top_k(config, elites, scores))
 
 
 def _shard_elites(config: CEMConfig, model_fn, s0, cand, sharding):
@@ -284,9 +336,9 @@ def population_sharding(config: CEMConfig, devices) -> jax.sharding.NamedShardin
 _iterate_jit = jax.jit(iteration, static_argnums=0)
 
 
-def iterate(config: CEMConfig, model_fn, state: CEMState, s0) -> CEMState:
-    """One CEM iteration (sample, evaluate, refit), jit-compiled."""
-    return _iterate_jit(config, as_pytree(model_fn), state, jnp.asarray(s0))
+def iterate(config: CEMConfig, model_fn, state: CEMState, s0, terminal_fn=None, termination_fn=None) -> CEMState:
+    """One CEM iteration (sample, evaluate, refit), jit-compiled; hooks as in :func:`plan`."""
+    return _iterate_jit(config, as_model(model_fn, terminal_fn, termination_fn), state, jnp.asarray(s0))
 
 
 def _plan(config, model_fn, state, s0, iterations, sharding=None):
@@ -317,42 +369,47 @@ def _count(iterations: int) -> jax.Array:
     return c
 
 
-def _plan_args(config, model_fn, s0, state, iterations, key):
+def _plan_args(config, model_fn, s0, state, iterations, key, hooks):
     state = init_state(config, key) if state is None else state
     iterations = config.max_iterations if iterations is None else int(iterations)
     if iterations < 0:
         raise ValueError(f"iterations: must be >= 0, got {iterations}")
-    return as_pytree(model_fn), state, jnp.asarray(s0), _count(iterations)
+    return as_model(model_fn, *hooks), state, jnp.asarray(s0), _count(iterations)
 
 
 def plan(config: CEMConfig, model_fn, s0, state: CEMState | None = None, iterations: int | None = None,
-         key=None, devices=None) -> CEMState:
+         key=None, devices=None, terminal_fn=None, termination_fn=None) -> CEMState:
     """Run ``iterations`` (default ``max_iterations``) CEM iterations in one dispatch (a
     ``fori_loop`` inside one jit; the count is a traced value, so changing it does not
-    recompile). Read the result with :func:`solution`.
+    recompile) from ``state`` (``None``: :func:`init_state` of ``key``, which is then the only
+    use of ``key``; to plan the next control period from a previous plan, pass
+    ``warm_start(config, state)``). Read the result with :func:`solution`.
 
     ``devices``: split the ``K`` candidates over these devices (:func:`population_sharding`;
     ``jax.devices()`` for all); the weights, state and ``s0`` are replicated. The numbers
-    are the one-device plan's up to float summation order."""
-    m, state, s0, n = _plan_args(config, model_fn, s0, state, iterations, key)
+    are the one-device plan's up to float summation order.
+
+    ``terminal_fn(final_state) -> value`` / ``termination_fn(state, action, next_state) ->
+    bool``: optional terminal value and termination of the rollout (:mod:`mqvae_jax.plan.hooks`)."""
+    m, state, s0, n = _plan_args(config, model_fn, s0, state, iterations, key, (terminal_fn, termination_fn))
     return _plan_jit(config, m, state, s0, n, split_sharding(config, devices, m))
 
 
 def plan_and_act(config: CEMConfig, model_fn, s0, state: CEMState | None = None, iterations: int | None = None,
-                 key=None, devices=None) -> tuple[CEMState, np.ndarray]:
+                 key=None, devices=None, terminal_fn=None, termination_fn=None) -> tuple[CEMState, np.ndarray]:
     """:func:`plan` and the first action of its :func:`solution`, as one compiled program
     and one device-to-host copy: what a controller needs per control period.
-    Returns ``(state, action np [A])``."""
-    m, state, s0, n = _plan_args(config, model_fn, s0, state, iterations, key)
+    Returns ``(state, action np [A])``; the next period passes ``warm_start(config, state)``."""
+    m, state, s0, n = _plan_args(config, model_fn, s0, state, iterations, key, (terminal_fn, termination_fn))
     state, action = _plan_act_jit(config, m, state, s0, n, split_sharding(config, devices, m))
     return state, np.asarray(jax.device_get(action))
 
 
 def lower_plan(config: CEMConfig, model_fn, s0, state: CEMState | None = None, iterations: int | None = None,
-               key=None, devices=None) -> jax.stages.Lowered:
+               key=None, devices=None, terminal_fn=None, termination_fn=None) -> jax.stages.Lowered:
     """The program :func:`plan` runs for these arguments, lowered (``.compile().as_text()``
     is its optimised HLO): how tests and benchmarks inspect what a plan compiles to."""
-    m, state, s0, n = _plan_args(config, model_fn, s0, state, iterations, key)
+    m, state, s0, n = _plan_args(config, model_fn, s0, state, iterations, key, (terminal_fn, termination_fn))
     return _plan_jit.lower(config, m, state, s0, n, split_sharding(config, devices, m))
 
 

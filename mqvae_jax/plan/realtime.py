@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mqvae_jax.plan.cem import (CEMConfig, CEMState, as_pytree, init_state, iteration, solution, split_sharding,
+from mqvae_jax.plan.cem import (CEMConfig, CEMState, as_model, init_state, iteration, solution, split_sharding,
                                  warm_start)
 
 
@@ -45,20 +45,25 @@ class RealtimeCEM:
     weights, state and ``s0`` replicated). On a CPU, XLA's host devices each run on their own
     thread while one device runs the rollout on one core, so this is how a plan uses several
     cores (docs/performance.md, "both cores").
+
+    ``terminal_fn`` / ``termination_fn``: the rollout's optional terminal value and termination,
+    as in :func:`~mqvae_jax.plan.cem.plan` (:mod:`mqvae_jax.plan.hooks`).
     """
 
-    def __init__(self, model_fn, config: CEMConfig, budget_s: float, key=0, device=None, devices=None):
+    def __init__(self, model_fn, config: CEMConfig, budget_s: float, key=0, device=None, devices=None,
+                 terminal_fn=None, termination_fn=None):
         if not budget_s > 0:
             raise ValueError(f"budget_s: must be > 0, got {budget_s}")
         self.config = config.validate()
         self.budget_s = float(budget_s)
+        model_fn = as_model(model_fn, terminal_fn, termination_fn)
         self.sharding = split_sharding(self.config, devices, model_fn)
         if self.sharding is not None and device is not None:
             raise ValueError("device, devices: give one of them")
         # replicated over the split's devices, or on the one device
         self.device = (jax.sharding.NamedSharding(self.sharding.mesh, jax.sharding.PartitionSpec())
                        if self.sharding is not None else device)
-        self.model_fn = self._put(as_pytree(model_fn))
+        self.model_fn = self._put(model_fn)
         self._key0 = key
         self._compiled = None
         self._s_shape = None

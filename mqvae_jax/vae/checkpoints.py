@@ -24,6 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mqvae_jax.core.data import atomic_write_text
+from mqvae_jax.core.likelihoods import MODEL_LIKELIHOOD_DEFAULTS
+from mqvae_jax.core.losses import ADDED_FIELD_DEFAULTS
 from mqvae_jax.core.networks import VAE
 from mqvae_jax.vae.config import FORMAT_VERSION, RESUMABLE_FIELDS, CheckpointError, CorruptCheckpointError
 from mqvae_jax.vae.engine import TrainState, init_state, to_host
@@ -104,15 +106,19 @@ def dataset_fingerprint(split: Mapping[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
+def _without_defaults(d: Mapping, defaults: Mapping) -> dict:
+    """``d`` without the fields that hold their default (fields added after runs were saved:
+    those runs keep their fingerprint and still resume)."""
+    return {k: v for k, v in d.items() if not (k in defaults and v == defaults[k])}
+
+
 def run_fingerprint(resolved: Mapping) -> str:
-    train_fields = {k: v for k, v in resolved["train"].items() if k not in RESUMABLE_FIELDS}
-    for field, default in (("compute_dtype", "float32"), ("vec_standardize", False)):
-        if train_fields.get(field) == default:  # the default: runs saved before the field still resume
-            train_fields.pop(field)
+    train_fields = _without_defaults({k: v for k, v in resolved["train"].items() if k not in RESUMABLE_FIELDS},
+                                     {"compute_dtype": "float32", "vec_standardize": False})
     keep = {
-        "qvae": resolved["qvae"],
+        "qvae": _without_defaults(resolved["qvae"], ADDED_FIELD_DEFAULTS),
         "train": train_fields,
-        "model": resolved["model"],
+        "model": _without_defaults(resolved["model"], MODEL_LIKELIHOOD_DEFAULTS),
         "dataset": {k: resolved["dataset"][k] for k in ("n_train", "n_val", "train_fingerprint", "val_fingerprint")},
     }
     return hashlib.sha256(json.dumps(keep, sort_keys=True).encode()).hexdigest()[:32]
@@ -139,7 +145,7 @@ def state_template(num_seeds: int, model: VAE, tx, img_shape, vec_dim, base_seed
 
 
 def checkpoint_manager(ckpt_dir: Path, keep: int):
-    import orbax.checkpoint as ocp
+    import orbax.checkpoint as ocp  # orbax (~0.3 s) loads only when checkpoints are written or read
 
     return ocp.CheckpointManager(
         ckpt_dir.absolute(),
@@ -149,7 +155,7 @@ def checkpoint_manager(ckpt_dir: Path, keep: int):
 
 
 def save_checkpoint(mngr, epoch: int, state: TrainState, S: int, fingerprint: str):
-    import orbax.checkpoint as ocp
+    import orbax.checkpoint as ocp  # orbax (~0.3 s) loads only when checkpoints are written or read
 
     host_state = to_host(jax.tree.map(lambda x: x[:S], state))
     meta = {"epoch": int(epoch), "fingerprint": fingerprint, "format_version": FORMAT_VERSION, "num_seeds": S,
@@ -165,7 +171,7 @@ def restore_checkpoint(mngr, step, S, model, tx, img_shape, vec_dim, tc, fingerp
     Raises :class:`CorruptCheckpointError` when it cannot be read or its content does not match
     the checksums saved with it, :class:`CheckpointError` when it belongs to another run.
     """
-    import orbax.checkpoint as ocp
+    import orbax.checkpoint as ocp  # orbax (~0.3 s) loads only when checkpoints are written or read
 
     quiet_orbax_event_loop_noise()
     where = f"{mngr.directory}/{step}"
@@ -210,7 +216,7 @@ def _first_line(e: BaseException) -> str:
 
 
 def save_median(out_dir: Path, params_host, model_meta: Mapping):
-    import orbax.checkpoint as ocp
+    import orbax.checkpoint as ocp  # orbax (~0.3 s) loads only when checkpoints are written or read
 
     mdir = out_dir / "median"
     mdir.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,6 @@
 """Configuration of a VAE training run and the engine's fixed vocabulary (metrics, guard terms).
 
-:class:`TrainConfig` holds the hyperparameters of Table ``learn`` (t-Adam, lr 1e-4, batch 256,
+:class:`TrainConfig` holds the hyperparameters of Table A3 (t-Adam, lr 1e-4, batch 256,
 25 seeds); the errors are the ones every part of :mod:`mqvae_jax.vae` raises.
 """
 
@@ -12,6 +12,7 @@ from typing import Mapping
 
 import numpy as np
 
+from mqvae_jax.core.latent import ACTIVE_THRESHOLD
 from mqvae_jax.core.losses import QVAEConfig
 from mqvae_jax.core.networks import check_compute_dtype, check_conv_impl
 
@@ -22,13 +23,14 @@ GUARD_TERMS = (
     "z_mean", "nll_vec", "nll_img", "log_pz", "log_pz_x", "recon", "prior_factor",
     "reg", "entropy", "loss", "grad", "update",
 )
+#: Validation metrics (means over the validation split, :mod:`mqvae_jax.vae.train` lists them);
+#: ``S`` is the exponent of Eq. (23)'s product (:func:`mqvae_jax.core.losses.tempered_log_density`)
+#: and ``log_px_<class>`` the per-class ``ln p(x_c|z)`` at the same sample: its inputs.
 VAL_METRICS = (
     "loss", "recon", "prior_factor", "reg", "entropy", "log_pz", "log_pz_x", "kl",
-    "img_mse", "img_nll", "vec_mse", "vec_nll", "hoyer", "active_dims",
+    "img_mse", "img_nll", "vec_mse", "vec_nll", "hoyer", "active_dims", "S", "log_px_vec", "log_px_img",
 )
 TRAIN_METRICS = ("loss", "recon", "reg", "entropy", "nll_img", "nll_vec")
-#: Latent size per task (Table net_vae: |Z| in {50, 30}).
-TASK_LATENT_DIM = {"highway": 50, "stretch-reach": 30}
 FORMAT_VERSION = 1
 
 
@@ -47,7 +49,7 @@ class CorruptCheckpointError(CheckpointError):
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """Hyperparameters of a training run (defaults: paper, Table ``learn``).
+    """Hyperparameters of a training run (defaults: paper, Table A3).
 
     Attributes:
       epochs: number of passes over the training split.
@@ -72,6 +74,9 @@ class TrainConfig:
       vec_standardize: standardise the vector observation with the training split's per-component
         mean and std (the encoder's input and the decoder's Gaussian; the stretch-reach arm
         velocities are ~2 % of the positions' scale). ``False`` feeds it raw, as before.
+      active_threshold: the per-dimension std above which the validation metric ``active_dims``
+        counts a latent dimension (the mask threshold of :mod:`mqvae_jax.core.latent`; a run passes
+        its own). A monitoring value only: it does not change the model, so a resume may change it.
       plant_nan: ``(seed_index, epoch, step)`` -- fault injection for testing the
         divergence guard: that seed's vector input is set to NaN at that (1-based) epoch
         and (0-based) step. ``None`` in real runs.
@@ -94,6 +99,7 @@ class TrainConfig:
     conv_impl: str = "matmul"
     compute_dtype: str = "float32"
     vec_standardize: bool = False
+    active_threshold: float = ACTIVE_THRESHOLD
     plant_nan: tuple[int, int, int] | None = None
 
     def __post_init__(self):
@@ -102,11 +108,13 @@ class TrainConfig:
 
     def validate(self) -> "TrainConfig":
         """Raise ``ValueError`` naming the first field that breaks its rule."""
-        for name in ("epochs", "batch_size", "num_seeds", "latent_dim", "checkpoint_every",
-                     "keep_checkpoints", "eval_batch_size"):
+        for name, most in (("epochs", 1_000_000), ("batch_size", 1_000_000), ("num_seeds", 10_000),
+                           ("latent_dim", 100_000), ("checkpoint_every", 1_000_000), ("keep_checkpoints", 1_000),
+                           ("eval_batch_size", 1_000_000)):
             v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
+            # the upper bounds are far above any run and catch a mistyped count (epochs=1e23)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or not 1 <= v <= most:
+                raise ValueError(f"{name}: must be an integer in [1, {most:,}], got {v!r}")
         if not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             raise ValueError(f"seed: must be an integer >= 0, got {self.seed!r}")
         if not (self.learning_rate > 0 and math.isfinite(self.learning_rate)):
@@ -118,6 +126,8 @@ class TrainConfig:
                 raise ValueError(f"{name}: must lie in [0, 1), got {getattr(self, name)}")
         if not self.eps > 0:
             raise ValueError(f"eps: must be > 0, got {self.eps}")
+        if not (self.active_threshold > 0 and math.isfinite(self.active_threshold)):
+            raise ValueError(f"active_threshold: must be finite and > 0, got {self.active_threshold}")
         if self.max_devices is not None and self.max_devices < 1:
             raise ValueError(f"max_devices: must be >= 1 or None, got {self.max_devices}")
         check_conv_impl(self.conv_impl)
@@ -158,7 +168,7 @@ class TrainConfig:
 
 
 RESUMABLE_FIELDS = ("epochs", "checkpoint_every", "keep_checkpoints", "eval_batch_size", "max_devices",
-                     "conv_impl")
+                     "conv_impl", "active_threshold")
 
 
 def default_label(qc: QVAEConfig) -> str:

@@ -16,8 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.experimental import multihost_utils
 
-from mqvae_jax.core.distributions import continuous_bernoulli_log_prob, continuous_bernoulli_mean, gaussian_log_prob
 from mqvae_jax.core.latent import ACTIVE_THRESHOLD, active_mask, hoyer_sparsity
 from mqvae_jax.core.losses import QVAEConfig, mqvae_terms, vae_log_densities, vae_objective
 from mqvae_jax.core.networks import VAE, check_compute_dtype, image_to_unit
@@ -85,12 +85,15 @@ def make_optimizer(tc: TrainConfig) -> optax.GradientTransformation:
 
 
 def make_model(latent_dim: int, vec_dim: int, img_shape=(64, 64, 3), conv_impl: str = "xla",
-               compute_dtype: str = "float32", vec_norm=None) -> VAE:
-    """The VAE of a run; ``vec_norm``: ``(loc, scale)`` of the vector observation, or ``None``."""
+               compute_dtype: str = "float32", vec_norm=None, likelihoods: Mapping | None = None) -> VAE:
+    """The VAE of a run; ``vec_norm``: ``(loc, scale)`` of the vector observation, or ``None``;
+    ``likelihoods``: the VAE's likelihood fields (``QVAEConfig.model_likelihoods()`` or a saved
+    model description's), the paper's defaults for those left out."""
     check_compute_dtype(compute_dtype)
     loc, scale = (None, None) if vec_norm is None else (tuple(map(float, vec_norm[0])), tuple(map(float, vec_norm[1])))
+    lik = {k: (float(v) if k.endswith("_sigma") else str(v)) for k, v in (likelihoods or {}).items()}
     return VAE(latent_dim=int(latent_dim), vec_dim=int(vec_dim), img_shape=tuple(int(v) for v in img_shape),
-               conv_impl=conv_impl, dtype=jnp.dtype(compute_dtype), vec_loc=loc, vec_scale=scale)
+               conv_impl=conv_impl, dtype=jnp.dtype(compute_dtype), vec_loc=loc, vec_scale=scale, **lik)
 
 
 def vector_norm(vec) -> tuple[tuple, tuple]:
@@ -230,24 +233,25 @@ def _per_sample_eval(params, img_u8, vec, key, *, model, qvae_config):
     """Per-sample validation quantities of one batch (``[B]`` each, ``z_mean [B,|Z|]``)."""
     img = image_to_unit(img_u8)
     out, log_like, log_pz, log_pz_x = vae_log_densities(params, img, vec, key, model=model, config=qvae_config)
-    terms = mqvae_terms([log_like[c] for c in qvae_config.class_names], log_pz, log_pz_x, qvae_config)
+    terms = mqvae_terms({c: log_like[c] for c in qvae_config.class_names}, log_pz, log_pz_x, qvae_config)
     mu, log_s = out["z_mean"], out["z_log_std"]
     kl = 0.5 * jnp.sum(mu * mu + jnp.exp(2.0 * log_s) - 1.0 - 2.0 * log_s, axis=-1)
     rec = model.apply(params, mu, method=VAE.decode)  # deterministic reconstruction at E[z|x]
-    img_mean = continuous_bernoulli_mean(rec["img_logits"])
+    lik = model.likelihoods()
     return {
         "loss": terms["loss"], "recon": terms["recon"], "prior_factor": terms["prior_factor"],
         "reg": terms["reg"], "entropy": terms["entropy"], "log_pz": log_pz, "log_pz_x": log_pz_x,
-        "kl": kl,
-        "img_mse": jnp.mean((img_mean - img) ** 2, axis=(1, 2, 3)),
-        "img_nll": -continuous_bernoulli_log_prob(img, rec["img_logits"], event_ndim=3),
-        "vec_mse": jnp.mean((rec["vec_mean"] - vec) ** 2, axis=-1),
-        "vec_nll": -gaussian_log_prob(vec, rec["vec_mean"], rec["vec_log_std"], event_ndim=1),
+        "kl": kl, "S": terms["S"], "log_px_img": log_like["img"], "log_px_vec": log_like["vec"],
+        "img_mse": jnp.mean((lik["img"].mean(rec) - img) ** 2, axis=(1, 2, 3)),
+        "img_nll": -lik["img"].log_prob(img, rec),
+        "vec_mse": jnp.mean((lik["vec"].mean(rec) - vec) ** 2, axis=-1),
+        "vec_nll": -lik["vec"].log_prob(vec, rec),
         "z_mean": mu,
     }
 
 
-def _seed_eval(params, seed_index, img_pad, vec_pad, *, model, qvae_config, n_val, eval_bs, base_seed):
+def _seed_eval(params, seed_index, img_pad, vec_pad, *, model, qvae_config, n_val, eval_bs, base_seed,
+               active_threshold=ACTIVE_THRESHOLD):
     """Validation metrics of one seed over the (padded) validation split."""
     nb = img_pad.shape[0] // eval_bs
     key = _val_key(base_seed + seed_index)
@@ -259,7 +263,7 @@ def _seed_eval(params, seed_index, img_pad, vec_pad, *, model, qvae_config, n_va
     out = {k: jnp.mean(v) for k, v in per.items()}
     # the paper's sparsity measures of the encoder means, per seed inside the vmapped program
     out["hoyer"] = hoyer_sparsity(z)
-    out["active_dims"] = jnp.sum(active_mask(z, ACTIVE_THRESHOLD)).astype(jnp.int32)
+    out["active_dims"] = jnp.sum(active_mask(z, active_threshold)).astype(jnp.int32)
     return out
 
 
@@ -277,17 +281,18 @@ class Programs(NamedTuple):
 
 
 def _numeric_key(tc: TrainConfig) -> tuple:
-    return (tc.batch_size, tc.learning_rate, tc.seed, tc.k_dof, tc.b1, tc.b2, tc.eps, tc.plant_nan)
+    return (tc.batch_size, tc.learning_rate, tc.seed, tc.k_dof, tc.b1, tc.b2, tc.eps, tc.plant_nan, tc.active_threshold)
 
 
 @functools.lru_cache(maxsize=16)
 def _programs(qvae_config: QVAEConfig, numeric: tuple, latent_dim: int, vec_dim: int, img_shape: tuple,
               n_train: int, n_val: int, num_seeds: int, eval_bs: int, device_ids: tuple,
               conv_impl: str, compute_dtype: str = "float32", vec_norm=None) -> Programs:
-    batch_size, lr, base_seed, k_dof, b1, b2, eps, plant_nan = numeric
+    batch_size, lr, base_seed, k_dof, b1, b2, eps, plant_nan, active_threshold = numeric
     tc = TrainConfig(batch_size=batch_size, learning_rate=lr, seed=base_seed, k_dof=k_dof, b1=b1, b2=b2, eps=eps)
-    model = make_model(latent_dim, vec_dim, img_shape, conv_impl, compute_dtype, vec_norm)
-    eval_model = make_model(latent_dim, vec_dim, img_shape, conv_impl, vec_norm=vec_norm)  # validation in float32
+    lik = qvae_config.model_likelihoods()  # from the objective's config, so the model and the loss agree
+    model = make_model(latent_dim, vec_dim, img_shape, conv_impl, compute_dtype, vec_norm, lik)
+    eval_model = make_model(latent_dim, vec_dim, img_shape, conv_impl, vec_norm=vec_norm, likelihoods=lik)  # float32
     tx = make_optimizer(tc)
     by_id = {d.id: d for d in jax.devices()}
     devices = [by_id[i] for i in device_ids]
@@ -311,7 +316,7 @@ def _programs(qvae_config: QVAEConfig, numeric: tuple, latent_dim: int, vec_dim:
         donate_argnums=(0,),
     )
     eval_fn = functools.partial(_seed_eval, model=eval_model, qvae_config=qvae_config, n_val=n_val, eval_bs=eval_bs,
-                                base_seed=base_seed)
+                                base_seed=base_seed, active_threshold=active_threshold)
     evaluate = jax.jit(
         jax.vmap(eval_fn, in_axes=(0, 0, None, None)),
         in_shardings=(seed_sh, seed_sh, repl, repl), out_shardings=seed_sh,
@@ -344,8 +349,6 @@ def put_global(x, sharding):
 
 def to_host(tree):
     if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
         return multihost_utils.process_allgather(tree, tiled=True)
     return jax.device_get(tree)
 

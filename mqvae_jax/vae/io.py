@@ -11,16 +11,31 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mqvae_jax.core.distributions import continuous_bernoulli_mean
+from mqvae_jax.core.likelihoods import MODEL_LIKELIHOOD_DEFAULTS
 from mqvae_jax.core.networks import VAE, image_to_unit
-from mqvae_jax.vae.config import CheckpointError
-from mqvae_jax.vae.engine import make_model
+from mqvae_jax.vae.checkpoints import (
+    checkpoint_manager, quiet_orbax_event_loop_noise, restore_checkpoint, tree_checksum,
+)
+from mqvae_jax.vae.config import CheckpointError, TrainConfig
+from mqvae_jax.vae.engine import make_model, make_optimizer
 
 
 def model_vec_norm(model_entry):
     """``(loc, scale)`` recorded in a model description (``model.json`` / ``config.json``'s ``model``), or ``None``."""
     vn = model_entry.get("vec_norm")
     return None if vn is None else (tuple(vn[0]), tuple(vn[1]))
+
+
+def model_likelihoods(model_entry) -> dict:
+    """The likelihood fields recorded in a model description; a description saved before they
+    existed has none, and its model is built with the defaults (the paper's likelihoods)."""
+    return {k: model_entry[k] for k in MODEL_LIKELIHOOD_DEFAULTS if k in model_entry}
+
+
+def model_from_entry(model_entry, conv_impl: str = "xla") -> VAE:
+    """The VAE a model description (``model.json`` / ``config.json``'s ``model``) describes."""
+    return make_model(model_entry["latent_dim"], model_entry["vec_dim"], model_entry["img_shape"], conv_impl,
+                      vec_norm=model_vec_norm(model_entry), likelihoods=model_likelihoods(model_entry))
 
 
 def load_vae(out_dir, seed: int | None = None) -> tuple[VAE, Any]:
@@ -31,7 +46,7 @@ def load_vae(out_dir, seed: int | None = None) -> tuple[VAE, Any]:
     Raises :class:`CheckpointError` when it is missing, unreadable, or does not match the
     architecture recorded beside it.
     """
-    import orbax.checkpoint as ocp
+    import orbax.checkpoint as ocp  # orbax (~0.3 s) loads only when a model is read, not to encode with one in memory
 
     if seed is not None:
         return _load_seed(Path(out_dir), int(seed))
@@ -49,7 +64,7 @@ def load_vae(out_dir, seed: int | None = None) -> tuple[VAE, Any]:
         raise CheckpointError(f"{mpath}: no median model in {out_dir}{why}; train it with train_vae first")
     try:
         mm = json.loads(mpath.read_text())
-        model = make_model(mm["latent_dim"], mm["vec_dim"], mm["img_shape"], vec_norm=model_vec_norm(mm))
+        model = model_from_entry(mm)
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{mpath}: corrupt model description ({type(e).__name__}: {e})") from e
     shapes = jax.eval_shape(
@@ -57,8 +72,6 @@ def load_vae(out_dir, seed: int | None = None) -> tuple[VAE, Any]:
         jax.random.key(0),
     )
     template = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
-    from mqvae_jax.vae.checkpoints import quiet_orbax_event_loop_noise, tree_checksum
-
     quiet_orbax_event_loop_noise()
     try:
         with ocp.StandardCheckpointer() as ckptr:
@@ -88,8 +101,8 @@ def _encode_batch(model, params, img_u8, vec):
 @functools.partial(jax.jit, static_argnames=("model",))
 def _reconstruct_batch(model, params, img_u8, vec):
     mean, _ = model.apply(params, image_to_unit(img_u8), jnp.asarray(vec, jnp.float32), method=VAE.encode)
-    out = model.apply(params, mean, method=VAE.decode)
-    return continuous_bernoulli_mean(out["img_logits"]), out["vec_mean"]
+    out = model.apply(params, mean, method=VAE.decode_mean)
+    return out["img"], out["vec"]
 
 
 def _batched(fn, model, params, img_uint8, vec, batch_size):
@@ -120,8 +133,9 @@ def encode_dataset(model: VAE, params, img_uint8, vec, batch_size: int = 1024):
 def reconstruct(model: VAE, params, img_uint8, vec, batch_size: int = 1024):
     """Reconstruction at ``z = E[z|x]``: numpy ``(img [N,H,W,C] in [0,1], vec [N,Dv])``.
 
-    The image is the continuous-Bernoulli mean of the decoder logits, the vector the
-    Gaussian mean.
+    Both are the means of the model's likelihoods (:meth:`mqvae_jax.core.networks.VAE.decode_mean`):
+    for the continuous Bernoulli the distribution's mean of the decoder logits (not their
+    sigmoid), for a Gaussian image the sigmoid of the logits, for the vector the Gaussian mean.
     """
     return _batched(_reconstruct_batch, model, params, img_uint8, vec, batch_size)
 
@@ -129,10 +143,6 @@ def reconstruct(model: VAE, params, img_uint8, vec, batch_size: int = 1024):
 
 def _load_seed(out_dir: Path, seed: int) -> tuple[VAE, Any]:
     """Seed ``seed``'s parameters from the run's final checkpoint (every seed of a run is there)."""
-    from mqvae_jax.vae.checkpoints import checkpoint_manager, restore_checkpoint
-    from mqvae_jax.vae.config import TrainConfig
-    from mqvae_jax.vae.engine import make_optimizer
-
     cpath = out_dir / "config.json"
     try:
         resolved = json.loads(cpath.read_text())
@@ -143,7 +153,7 @@ def _load_seed(out_dir: Path, seed: int) -> tuple[VAE, Any]:
     seeds = [tc.seed + i for i in range(tc.num_seeds)]
     if seed not in seeds:
         raise CheckpointError(f"seed: {seed} is not a seed of {out_dir} (its seeds are {seeds[0]}..{seeds[-1]})")
-    model = make_model(mm["latent_dim"], mm["vec_dim"], mm["img_shape"], vec_norm=model_vec_norm(mm))
+    model = model_from_entry(mm)
     mngr = checkpoint_manager(out_dir / "checkpoints", tc.keep_checkpoints)
     try:
         step = mngr.latest_step()

@@ -2,8 +2,9 @@
 
 ``metrics.jsonl`` (one row per epoch per live seed: :func:`read_metrics` reads it, a line cut
 by a kill mid-write included), the same rows as TensorBoard event files
-(``tensorboard/seed_<s>/``, tags ``val/<metric>`` and ``train/<metric>``), the divergence
-guard's one record per diverged seed, the median seed (:func:`median_index`) and
+(``tensorboard/seed_<s>/``, tags ``val/<metric>`` and ``train/<metric>``), one record per
+diverged seed (the divergence guard tripped, or the final validation loss is NaN / inf although
+every step stayed finite; each with its ``cause``), the median seed (:func:`median_index`) and
 ``summary.json`` with the median model (``median/``). :func:`mqvae_jax.vae.train.train_vae`
 calls these once per epoch and once at the end.
 """
@@ -15,17 +16,17 @@ import math
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Mapping
+from typing import Mapping
 
 import jax
 
 from mqvae_jax.core.data import atomic_write_text
+from mqvae_jax.core.events import ScalarLog
+from mqvae_jax.core.likelihoods import MODEL_LIKELIHOOD_DEFAULTS
 from mqvae_jax.vae.checkpoints import dumps, save_median
 from mqvae_jax.vae.config import FORMAT_VERSION, GUARD_TERMS, VAL_METRICS, TrainingError
 from mqvae_jax.vae.engine import to_host
-
-if TYPE_CHECKING:  # the run's shared state, owned by the training loop
-    from mqvae_jax.vae.train import _Run
+from mqvae_jax.vae.run_context import TrainRun
 
 
 def read_metrics_file(path: Path) -> list[dict]:
@@ -52,13 +53,26 @@ def read_metrics(run_dir) -> list[dict]:
 
 
 def divergence_record(seed_value, epoch, step, term_idx, steps_per_epoch) -> dict:
-    """Where and on which term the divergence guard froze a seed, with its one-line message."""
+    """Where and on which term the divergence guard froze a seed, with its one-line message and
+    its ``cause`` in a few words."""
     term = GUARD_TERMS[int(term_idx)]
     gstep = (int(epoch) - 1) * steps_per_epoch + int(step)
     return {
         "seed": int(seed_value), "epoch": int(epoch), "step": int(step), "global_step": gstep, "term": term,
+        "cause": f"guard tripped on a non-finite {term} at epoch {int(epoch)}, step {int(step)}",
         "message": (f"seed {int(seed_value)} diverged at epoch {int(epoch)}, step {int(step)} (global step {gstep}): "
                     f"non-finite {term}; it keeps its last finite parameters and is left out of the median"),
+    }
+
+
+def nonfinite_loss_record(seed_value, epoch, loss: float) -> dict:
+    """A seed the guard let through (every step stayed finite) whose final validation loss is
+    not: it diverged all the same (its loss is NaN or inf on data it did not train on)."""
+    kind = "NaN" if math.isnan(loss) else "inf"
+    return {
+        "seed": int(seed_value), "epoch": int(epoch), "term": "val_loss", "cause": f"{kind} validation loss",
+        "message": (f"seed {int(seed_value)}: final validation loss is {loss} although every training step stayed "
+                    f"finite; it is left out of the median"),
     }
 
 
@@ -70,7 +84,7 @@ def median_index(values: Mapping[int, float]) -> int | None:
     return finite[(len(finite) - 1) // 2][1]
 
 
-def epoch_rows(run: _Run, host: Mapping, epoch: int, reported_dead: set, write) -> list[dict]:
+def epoch_rows(run: TrainRun, host: Mapping, epoch: int, reported_dead: set, write) -> list[dict]:
     """One metrics row per live seed; a seed that died this epoch is reported once."""
     rows = []
     for i, seed in enumerate(run.seeds):
@@ -91,11 +105,9 @@ def epoch_rows(run: _Run, host: Mapping, epoch: int, reported_dead: set, write) 
     return rows
 
 
-def tensorboard_logs(run: _Run, start_epoch: int) -> dict:
+def tensorboard_logs(run: TrainRun, start_epoch: int) -> dict:
     """One TensorBoard run folder per seed, ``out_dir/tensorboard/seed_<s>`` (TensorBoard overlays
     them); on resume the epochs after the checkpoint are purged, as ``metrics.jsonl`` is cut."""
-    from mqvae_jax.core.events import ScalarLog
-
     purge = start_epoch + 1 if start_epoch else None
     return {s: ScalarLog(run.out_dir / "tensorboard" / f"seed_{s}", purge_step=purge) for s in run.seeds}
 
@@ -119,7 +131,7 @@ def append_rows(path: Path, rows: list[dict]) -> None:
         os.fsync(f.fileno())
 
 
-def summarise(run: _Run, resolved: dict, loop: dict, dev: dict, devices, start_epoch: int) -> dict:
+def summarise(run: TrainRun, resolved: dict, loop: dict, dev: dict, devices, start_epoch: int) -> dict:
     """``summary.json`` and the median model (lower middle of the final validation losses)."""
     tc, progs, seeds, state = run.tc, run.progs, run.seeds, loop["state"]
     S = tc.num_seeds
@@ -131,7 +143,8 @@ def summarise(run: _Run, resolved: dict, loop: dict, dev: dict, devices, start_e
     final_loss = {seeds[i]: float(last_val["loss"][i]) for i in range(S)}
     diverged = [
         divergence_record(seeds[i], host["div_epoch"][i], host["div_step"][i], host["div_term"][i], progs.steps)
-        for i in range(S) if not host["alive"][i]
+        if not host["alive"][i] else nonfinite_loss_record(seeds[i], tc.epochs, final_loss[seeds[i]])
+        for i in range(S) if not host["alive"][i] or not math.isfinite(final_loss[seeds[i]])
     ]
     median_seed = median_index({seeds[i]: final_loss[seeds[i]] for i in range(S) if host["alive"][i]})
     epochs_run, train_time, first = loop["epochs_run"], loop["train_time"], loop["first_epoch_s"]
@@ -160,6 +173,8 @@ def summarise(run: _Run, resolved: dict, loop: dict, dev: dict, devices, start_e
         "devices": len(devices),
         "platform": devices[0].platform,
     }
+    if "temperature" in resolved:  # the temperature rule's record (temperature="auto")
+        summary["temperature"] = resolved["temperature"]
     if median_seed is not None:
         i = seeds.index(median_seed)
         params_i = to_host(jax.tree.map(lambda x: x[i], state.params))
@@ -168,6 +183,7 @@ def summarise(run: _Run, resolved: dict, loop: dict, dev: dict, devices, start_e
             save_median(run.out_dir, params_i, {
                 "format_version": FORMAT_VERSION, "latent_dim": mm["latent_dim"], "vec_dim": mm["vec_dim"],
                 "img_shape": mm["img_shape"], **({"vec_norm": mm["vec_norm"]} if "vec_norm" in mm else {}),
+                **{k: mm[k] for k in MODEL_LIKELIHOOD_DEFAULTS if k in mm},
                 "seed": median_seed, "epoch": tc.epochs,
                 "fingerprint": run.fingerprint, "qvae": resolved["qvae"], "label": resolved["label"],
                 "val_loss": final_loss[median_seed],

@@ -1,6 +1,6 @@
 """Training engine for the (modified q-)VAE: many seeds in one compiled program.
 
-The paper trains 25 seeds per method with t-Adam (lr 1e-4, batch 256, Table ``learn``)
+The paper trains 25 seeds per method with t-Adam (lr 1e-4, batch 256, Table A3)
 and keeps the median model (appendix). Here one call of :func:`train_vae` trains all
 seeds of one :class:`~mqvae_jax.core.losses.QVAEConfig` at once:
 
@@ -32,15 +32,18 @@ the summary and the median model are written by :mod:`mqvae_jax.vae.records`.
 Validation metrics (per epoch, per seed, over the whole validation split). The loss
 terms use a reparameterised ``z`` drawn with a per-seed key that is fixed across epochs
 (so curves are not jittered by fresh noise); the reconstruction errors use the
-deterministic reconstruction at ``z = E[z|x]`` with the continuous-Bernoulli mean, as
-:func:`reconstruct` does:
+deterministic reconstruction at ``z = E[z|x]`` with the mean of the model's likelihood (the
+continuous-Bernoulli mean by default), as :func:`reconstruct` does:
 
 ``loss`` (per-sample modified q-VAE loss, the selection criterion), ``recon``,
 ``prior_factor``, ``reg`` (``ln_q p(z)``), ``entropy`` (``-ln_q p(z|x)``), ``log_pz``,
 ``log_pz_x``, ``kl`` (analytic ``KL(p(z|x) || N(0, I))``), ``img_mse`` (per pixel),
-``img_nll`` (continuous-Bernoulli NLL per image), ``vec_mse`` (per component),
+``img_nll`` (the image likelihood's NLL per image), ``vec_mse`` (per component),
 ``vec_nll`` (Gaussian NLL per vector), ``hoyer`` (Hoyer sparsity of the encoder means),
-``active_dims`` (dimensions whose encoder-mean std exceeds 0.15).
+``active_dims`` (dimensions whose encoder-mean std exceeds 0.15), ``S`` (the exponent of
+Eq. (23)'s product, ``(1-q) ln p(z) + sum_c (1-q_c) ln p(x_c|z)``: 0 for a beta-VAE;
+:mod:`mqvae_jax.core.temperature`), ``log_px_vec`` / ``log_px_img`` (``ln p(x_c|z)`` at the
+sampled ``z``, the inputs of ``S`` and of the loss).
 
 Multi-host: call ``jax.distributed.initialize()`` in every process before
 :func:`train_vae` (same arguments everywhere, the dataset readable by every process).
@@ -52,19 +55,17 @@ process (including 4 forced CPU devices).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import shutil
 import sys
 import time
 from pathlib import Path
-from typing import Callable, Mapping, NamedTuple
+from typing import Callable, Mapping
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mqvae_jax.core import data as data_lib
 from mqvae_jax.core.data import atomic_write_text
 from mqvae_jax.core.losses import QVAEConfig
 from mqvae_jax.vae.checkpoints import (
@@ -74,15 +75,18 @@ from mqvae_jax.vae.config import (
     FORMAT_VERSION, RESUMABLE_FIELDS, CheckpointError, CorruptCheckpointError, TrainConfig, TrainingError,  # noqa: F401
     default_label,
 )
-from mqvae_jax.vae.io import model_vec_norm
+from mqvae_jax.vae.io import model_from_entry, model_vec_norm
 from mqvae_jax.vae.engine import (
-    Programs, build_programs, make_model, make_optimizer, put_global, seed_inputs, select_devices, to_host,
-    vector_norm,
+    build_programs, make_optimizer, put_global, seed_inputs, select_devices, to_host,
 )
 from mqvae_jax.vae.records import (  # noqa: F401 - median_index, read_metrics(_file): importable from here as before
     append_rows, epoch_rows, median_index, read_metrics, read_metrics_file, summarise, tensorboard_logs,
     tensorboard_tags,
 )
+from mqvae_jax.vae.run_context import TrainRun
+from mqvae_jax.vae.splits import RunData as _Data, device_data as _device_data, load_run_data as _load_data
+from mqvae_jax.vae.splits import vec_norm_entry as _vec_norm_entry
+from mqvae_jax.vae.temperature import resolve_with_data
 
 def train_vae(dataset_dir, out_dir, qvae_config: QVAEConfig, train_config: TrainConfig, *, resume: bool = True,
               progress: bool = True, label: str | None = None,
@@ -95,7 +99,11 @@ def train_vae(dataset_dir, out_dir, qvae_config: QVAEConfig, train_config: Train
         its config matches (only ``epochs``, ``checkpoint_every``, ``keep_checkpoints``,
         ``eval_batch_size`` and ``max_devices`` may change); with ``resume=False`` its
         outputs are replaced.
-      qvae_config: the objective (VAE, beta-VAE and q-VAE are configs).
+      qvae_config: the objective (VAE, beta-VAE and q-VAE are configs) and the likelihoods of the
+        model. With ``temperature="auto"`` its ``q``, ``q_c`` are set first by the temperature
+        rule (:func:`mqvae_jax.vae.temperature.resolve_temperature`: a short ``q = 1`` warm-up);
+        the record goes to ``config.json`` and ``summary.json`` under ``temperature``, and a
+        resumed run reuses its measurement.
       train_config: :class:`TrainConfig`.
       progress: show a tqdm bar (epoch, loss, sparsity, images/s).
       label: legend name of the run (default from the config, see :func:`default_label`).
@@ -104,76 +112,34 @@ def train_vae(dataset_dir, out_dir, qvae_config: QVAEConfig, train_config: Train
     Returns:
       the summary dict also written to ``summary.json``.
     Raises:
-      DatasetError (bad dataset file), ValueError/SparsityConditionError (bad config),
-      CheckpointError (corrupt or mismatched checkpoint), TrainingError.
+      DatasetError (bad dataset file), ValueError / QVAEConfigError (bad config; its subclass
+      SparsityConditionError for the indices' order and Eq. (27)), TemperatureRuleError (the
+      measured nats admit no temperature), CheckpointError (corrupt or mismatched checkpoint),
+      TrainingError.
     """
     qc = qvae_config.validate()
     tc = train_config.validate()
     dataset_dir, out_dir = Path(dataset_dir), Path(out_dir)
     data = _load_data(dataset_dir, tc)
+    qc, temperature = resolve_with_data(data, qc, tc, previous=_recorded_temperature(out_dir) if resume else None)
     devices = select_devices(tc.max_devices)
     resolved = _resolve(qc, tc, label, dataset_dir, data, devices)
+    if temperature is not None:
+        resolved["temperature"] = temperature
     is_main = jax.process_index() == 0
     _prepare_out_dir(out_dir, resolved, resume, is_main)
     progs = build_programs(qc, tc, vec_dim=data.vec_dim, img_shape=data.img_shape, n_train=data.n_train,
                            n_val=data.n_val, devices=devices, vec_norm=model_vec_norm(resolved["model"]))
-    run = _Run(tc=tc, progs=progs, out_dir=out_dir, fingerprint=resolved["fingerprint"], is_main=is_main,
-               seeds=[tc.seed + i for i in range(tc.num_seeds)], label=resolved["label"])
+    run = TrainRun(tc=tc, progs=progs, out_dir=out_dir, fingerprint=resolved["fingerprint"], is_main=is_main,
+                   seeds=[tc.seed + i for i in range(tc.num_seeds)], label=resolved["label"])
     mngr = checkpoint_manager(out_dir / "checkpoints", tc.keep_checkpoints)
-    state, start_epoch = _init_or_restore(run, mngr, data, resume)
+    state, start_epoch = _init_or_restore(run, mngr, data, resume, resolved["model"])
     dev = _device_data(data, progs, tc)
     del data
     loop = _epochs(run, mngr, state, start_epoch, dev, progress, on_event)
     summary = summarise(run, resolved, loop, dev, devices, start_epoch)
     mngr.close()
     return summary
-
-
-class _Data(NamedTuple):
-    meta: dict
-    train: dict
-    val: dict
-    n_train: int
-    n_val: int
-    img_shape: tuple
-    vec_dim: int
-
-
-@dataclasses.dataclass
-class _Run:
-    """What every step of one :func:`train_vae` call shares."""
-
-    tc: TrainConfig
-    progs: Programs
-    out_dir: Path
-    fingerprint: str
-    is_main: bool
-    seeds: list
-    label: str = ""
-
-    @property
-    def metrics_path(self) -> Path:
-        return self.out_dir / "metrics.jsonl"
-
-
-def _load_data(dataset_dir: Path, tc: TrainConfig) -> _Data:
-    """The train and val splits, checked against each other and the batch size."""
-    meta = data_lib.load_meta(dataset_dir)
-    train = data_lib.load_split(dataset_dir / "train.npz")
-    val = data_lib.load_split(dataset_dir / "val.npz")
-    n_train, n_val = train["img"].shape[0], val["img"].shape[0]
-    img_shape = tuple(train["img"].shape[1:])
-    vec_dim = int(train["vec"].shape[1])
-    if val["vec"].shape[1] != vec_dim or tuple(val["img"].shape[1:]) != img_shape:
-        raise data_lib.DatasetError(
-            f"val/vec: validation split shapes {val['img'].shape[1:]}, {val['vec'].shape[1:]} differ from train "
-            f"{img_shape}, ({vec_dim},)"
-        )
-    if n_train < tc.batch_size:
-        raise ValueError(f"batch_size: {tc.batch_size} exceeds the training split size {n_train}")
-    if n_val < 2:
-        raise data_lib.DatasetError(f"val/img: the validation split needs >= 2 tuples (per-dimension std), got {n_val}")
-    return _Data(meta, train, val, n_train, n_val, img_shape, vec_dim)
 
 
 def _resolve(qc: QVAEConfig, tc: TrainConfig, label, dataset_dir: Path, data: _Data, devices) -> dict:
@@ -184,7 +150,7 @@ def _resolve(qc: QVAEConfig, tc: TrainConfig, label, dataset_dir: Path, data: _D
         "qvae": qc.to_dict(),
         "train": tc.to_dict(),
         "model": {"latent_dim": tc.latent_dim, "vec_dim": data.vec_dim, "img_shape": list(data.img_shape),
-                  **_vec_norm_entry(tc, data)},
+                  **_vec_norm_entry(tc, data), **qc.model_likelihoods()},
         "dataset": {
             "dir": str(dataset_dir.absolute()), "meta": data.meta, "n_train": data.n_train, "n_val": data.n_val,
             "train_fingerprint": dataset_fingerprint(data.train), "val_fingerprint": dataset_fingerprint(data.val),
@@ -196,13 +162,13 @@ def _resolve(qc: QVAEConfig, tc: TrainConfig, label, dataset_dir: Path, data: _D
     return resolved
 
 
-def _vec_norm_entry(tc: TrainConfig, data: _Data) -> dict:
-    """``{"vec_norm": [loc, scale]}`` from the training split when ``tc.vec_standardize``, else
-    nothing (so runs without it keep their config and fingerprint)."""
-    if not tc.vec_standardize:
-        return {}
-    loc, scale = vector_norm(data.train["vec"])
-    return {"vec_norm": [list(loc), list(scale)]}
+def _recorded_temperature(out_dir: Path) -> dict | None:
+    """The temperature record of the run already in ``out_dir`` (``config.json``), if any."""
+    try:
+        rec = json.loads((out_dir / "config.json").read_text()).get("temperature")
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return None
+    return rec if isinstance(rec, dict) else None
 
 
 def _comparable(cfg: Mapping) -> dict:
@@ -242,7 +208,7 @@ def _prepare_out_dir(out_dir: Path, resolved: dict, resume: bool, is_main: bool)
         atomic_write_text(config_path, dumps(resolved))
 
 
-def _init_or_restore(run: _Run, mngr, data: _Data, resume: bool):
+def _init_or_restore(run: TrainRun, mngr, data: _Data, resume: bool, model_entry: Mapping):
     """``(state, start_epoch)``: the latest checkpoint (``metrics.jsonl`` cut back to it) or a fresh init."""
     tc, progs = run.tc, run.progs
     S, S_pad = tc.num_seeds, progs.num_seeds_padded
@@ -253,8 +219,7 @@ def _init_or_restore(run: _Run, mngr, data: _Data, resume: bool):
         if run.is_main and (run.out_dir / "tensorboard").exists():  # the event files restart with the metrics
             shutil.rmtree(run.out_dir / "tensorboard")
         return progs.init(*seed_inputs(progs, S)), 0
-    model = make_model(tc.latent_dim, data.vec_dim, data.img_shape, tc.conv_impl,
-                       vec_norm=_vec_norm_entry(tc, data).get("vec_norm"))
+    model = model_from_entry(model_entry, tc.conv_impl)
     host_state, latest = _restore_newest_intact(run, mngr, model, make_optimizer(tc), data)
     state = jax.tree.map(
         lambda x: put_global(np.concatenate([x, np.zeros((S_pad - S,) + x.shape[1:], x.dtype)]) if S_pad > S else x,
@@ -269,7 +234,7 @@ def _init_or_restore(run: _Run, mngr, data: _Data, resume: bool):
     return state, int(latest)
 
 
-def _restore_newest_intact(run: _Run, mngr, model, tx, data: _Data):
+def _restore_newest_intact(run: TrainRun, mngr, model, tx, data: _Data):
     """``(host_state, step)`` of the newest checkpoint that restores and matches its checksums.
 
     A corrupt newer checkpoint is reported, deleted (so training can write that step again) and
@@ -296,23 +261,9 @@ def _restore_newest_intact(run: _Run, mngr, model, tx, data: _Data):
     )
 
 
-def _device_data(data: _Data, progs: Programs, tc: TrainConfig) -> dict:
-    """The splits on device, replicated; the validation split padded to whole eval batches."""
-    eval_bs = min(tc.eval_batch_size, data.n_val)
-    pad = -(-data.n_val // eval_bs) * eval_bs - data.n_val
-    return {
-        "train_img": put_global(data.train["img"], progs.replicated),
-        "train_vec": put_global(data.train["vec"], progs.replicated),
-        "val_img": put_global(np.concatenate([data.val["img"], np.zeros((pad,) + data.img_shape, np.uint8)]),
-                              progs.replicated),
-        "val_vec": put_global(np.concatenate([data.val["vec"], np.zeros((pad, data.vec_dim), np.float32)]),
-                              progs.replicated),
-    }
-
-
-def _epochs(run: _Run, mngr, state, start_epoch: int, dev: dict, progress: bool, on_event) -> dict:
+def _epochs(run: TrainRun, mngr, state, start_epoch: int, dev: dict, progress: bool, on_event) -> dict:
     """The epoch loop: train, validate, write metrics, checkpoint; returns the final state and timings."""
-    if progress:
+    if progress:  # tqdm.auto (and its notebook check) loads only when a bar is shown
         from tqdm.auto import tqdm
     else:  # tqdm.auto warns (TqdmWarning) in a notebook without ipywidgets even for a disabled bar
         from tqdm import tqdm

@@ -3,7 +3,8 @@
 An ensemble is ``E`` world models of one shape, each trained on its own bootstrap resample of
 the training split (with replacement) from its own initialisation, all ``E`` in one compiled
 program (:func:`mqvae_jax.world.training.train_world_models` with ``bootstrap=True``). It is one
-pytree, :class:`WorldEnsemble`: a :class:`~mqvae_jax.world.model.WorldModel` whose parameters
+pytree, :class:`WorldEnsemble` (defined in :mod:`mqvae_jax.world.pytrees`, re-exported here): a
+:class:`~mqvae_jax.world.model.WorldModel` whose parameters
 carry a leading ``[E]`` member axis, saved and loaded as one file by
 :func:`~mqvae_jax.world.model.save_world_model` / :func:`~mqvae_jax.world.model.load_world_model`.
 
@@ -30,7 +31,7 @@ r_e(s_h, a_h)`` for ``e = 1..E``, and the score is ``propagated return - kappa *
 std_e R_e``; under TS-inf the first term is the candidate's own member's return. The members'
 dynamics disagreement enters through where the trajectory goes, not as a term of its own.
 With ``kappa = 0`` TS-inf evaluates no other member and runs each member's fast single-model
-rollout (:meth:`~mqvae_jax.world.rollout.WorldModelFn.score_hak`, ``vmap``-ed over the members).
+rollout (:meth:`~mqvae_jax.world.single_rollout.WorldModelFn.score_hak`, ``vmap``-ed over the members).
 """
 
 from __future__ import annotations
@@ -40,52 +41,13 @@ import jax
 import jax.numpy as jnp
 
 from mqvae_jax.world.layers import centred, layer_norm, ln_tanh_centred, ln_tanh_fk, mlp_layers, rational_tanh
-from mqvae_jax.world.model import WorldModel, WorldModelConfig
-from mqvae_jax.world.rollout import WorldModelFn
+from mqvae_jax.world.model import WorldModelConfig
+from mqvae_jax.world.pytrees import WorldEnsemble, WorldModel  # noqa: F401 - WorldModel: importable from here as before
+from mqvae_jax.world.single_rollout import WorldModelFn
 from mqvae_jax.world.training import train_world_models
 
 #: The propagation methods of :class:`EnsembleModelFn` (``evaluate.propagation``).
 PROPAGATIONS = ("expectation", "ts_inf")
-
-
-@struct.dataclass
-class WorldEnsemble:
-    """``E`` world models of one shape as one pytree: ``stacked`` is a
-    :class:`~mqvae_jax.world.model.WorldModel` whose every parameter has a leading ``[E]``
-    member axis (its static fields, the mask included, are the members' own)."""
-
-    stacked: WorldModel
-
-    @property
-    def size(self) -> int:
-        """``E``, the number of members (static: read from the parameters' shape)."""
-        return int(jax.tree.leaves(self.stacked.dyn_params)[0].shape[0])
-
-    def member(self, i: int) -> WorldModel:
-        """Member ``i`` as a single :class:`~mqvae_jax.world.model.WorldModel`."""
-        if not 0 <= i < self.size:
-            raise IndexError(f"member: index {i} out of range for an ensemble of {self.size}")
-        return self.stacked.replace(dyn_params=jax.tree.map(lambda x: x[i], self.stacked.dyn_params),
-                                    rew_params=jax.tree.map(lambda x: x[i], self.stacked.rew_params))
-
-    def members(self) -> list[WorldModel]:
-        return [self.member(i) for i in range(self.size)]
-
-    def dynamics(self, s, a):
-        """``(mean [E, ..., S], log_std [E, ..., S])`` of every member's ``p(s'|s,a)``."""
-        return jax.vmap(lambda m: m.dynamics(s, a))(self.stacked)
-
-    def reward(self, s, a):
-        """``(mean [E, ...], log_std [E, ...])`` of every member's ``p(r|s,a)``."""
-        return jax.vmap(lambda m: m.reward(s, a))(self.stacked)
-
-
-# The members' shared static fields, read through the ensemble as through one of its models
-# (the policy and the rollout layout rule ask an ensemble what they ask a model).
-for _name in ("state_dim", "action_dim", "latent_dim", "dyn_hidden", "rew_hidden", "mask", "predict_delta",
-              "min_log_std", "max_log_std"):
-    setattr(WorldEnsemble, _name, property(lambda self, _n=_name: getattr(self.stacked, _n),
-                                           doc=f"The members' ``{_name}``."))
 
 
 def stack_world_models(wms) -> WorldEnsemble:
@@ -135,7 +97,7 @@ def train_world_ensembles(train, val, cfg: WorldModelConfig, keys, size: int, *,
 class EnsembleModelFn:
     """The planner's model interface for an ensemble (module docstring: propagation and score).
 
-    ``members`` is the :class:`~mqvae_jax.world.rollout.WorldModelFn` of the stacked model (its
+    ``members`` is the :class:`~mqvae_jax.world.single_rollout.WorldModelFn` of the stacked model (its
     weights carry the ``[E]`` member axis; ``vmap`` over it gives each member's rollout with the
     layout options it was built with). A pytree like the single model's: new weights of the same
     shapes reuse the compiled planner; ``propagation`` and ``disagreement_penalty`` are static.

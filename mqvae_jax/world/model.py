@@ -1,12 +1,14 @@
 """World model on the (masked) latent space: dynamics ``p(s'|s,a)`` and reward ``p(r|s,a)``.
 
-Both are diagonal Gaussians given by :class:`mqvae_jax.core.networks.GaussianMLP` (Table net_world:
+Both are diagonal Gaussians given by :class:`mqvae_jax.core.networks.GaussianMLP` (Table A2:
 ``Dense -> LayerNorm -> Tanh`` hidden layers, linear mean / log-std heads). The state ``s`` is
 the encoder mean ``E_{p(z|x)}[z]`` of the VAE, restricted to the kept latent dimensions
-(``mask``) or all ``|Z|`` of them. This module owns the config, the model (its mask included),
-its likelihood (:func:`nll`, :func:`divergence_bound`), decoding predicted states, its size
-(Table size) and its file (save / load, one model or an ensemble); the NLL training and the
-tuples it learns from are :mod:`mqvae_jax.world.training`.
+(``mask``) or all ``|Z|`` of them. This module owns the config, a fresh model
+(:func:`init_world_model`), its likelihood (:func:`nll`, :func:`divergence_bound`), decoding
+predicted states, its size (Table 2) and its file (save / load, one model or an ensemble);
+the model itself, :class:`WorldModel` (its mask included), and :class:`WorldEnsemble` are the
+pytrees of :mod:`mqvae_jax.world.pytrees` (re-exported here); the NLL training and the tuples
+it learns from are :mod:`mqvae_jax.world.training`.
 
 Reading of the paper where it is silent (recorded here so results can be judged):
 
@@ -26,17 +28,15 @@ import functools
 import json
 import math
 from pathlib import Path
-from typing import Any
-
-import flax.struct as struct
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from mqvae_jax.core.data import atomic_write
-from mqvae_jax.core.distributions import gaussian_log_prob
+from mqvae_jax.core.distributions import continuous_bernoulli_mean, gaussian_log_prob
 from mqvae_jax.core.latent import mask_indices
 from mqvae_jax.core.networks import GaussianMLP, count_params
+from mqvae_jax.world.pytrees import WorldEnsemble, WorldModel
 
 FORMAT_VERSION = 1
 #: ``format_version`` of a file holding an ensemble (:func:`save_world_model`).
@@ -52,10 +52,10 @@ class WorldModelError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class WorldModelConfig:
-    """Hyper-parameters of the world model (Tables net_world and learn)."""
+    """Hyper-parameters of the world model (Tables A2 and learn)."""
 
-    dyn_hidden: tuple = (50, 50)
-    rew_hidden: tuple = (20, 10)
+    dyn_hidden: tuple[int, ...] = (50, 50)
+    rew_hidden: tuple[int, ...] = (20, 10)
     dyn_lr: float = 1e-3
     rew_lr: float = 3e-4
     batch_size: int = 512
@@ -106,54 +106,6 @@ class WorldModelConfig:
 
 
 # --------------------------------------------------------------------------- model
-
-
-@struct.dataclass
-class WorldModel:
-    """Trained world model. ``dyn_params`` / ``rew_params`` are flax variable dicts of
-    :class:`GaussianMLP`; everything else is static (part of the pytree structure).
-
-    ``mask`` is the ``[|Z|]`` bool mask (as a tuple) the state was built with, or ``None``
-    when the state is all ``|Z|`` = ``latent_dim`` dimensions.
-    """
-
-    dyn_params: Any
-    rew_params: Any
-    state_dim: int = struct.field(pytree_node=False)
-    action_dim: int = struct.field(pytree_node=False)
-    latent_dim: int = struct.field(pytree_node=False)
-    dyn_hidden: tuple = struct.field(pytree_node=False)
-    rew_hidden: tuple = struct.field(pytree_node=False)
-    mask: tuple | None = struct.field(pytree_node=False, default=None)
-    predict_delta: bool = struct.field(pytree_node=False, default=False)
-    min_log_std: float = struct.field(pytree_node=False, default=-7.0)
-    max_log_std: float = struct.field(pytree_node=False, default=2.0)
-
-    @property
-    def dyn_net(self) -> GaussianMLP:
-        return GaussianMLP(hidden=self.dyn_hidden, out_dim=self.state_dim)
-
-    @property
-    def rew_net(self) -> GaussianMLP:
-        return GaussianMLP(hidden=self.rew_hidden, out_dim=1)
-
-    def _bound(self, log_std):
-        # Soft clamp (PETS-style): keeps gradients alive at both bounds.
-        hi, lo = self.max_log_std, self.min_log_std
-        log_std = hi - jax.nn.softplus(hi - log_std)
-        return lo + jax.nn.softplus(log_std - lo)
-
-    def dynamics(self, s, a):
-        """``(s [..., S], a [..., A]) -> (mean [..., S], log_std [..., S])`` of ``p(s'|s,a)``."""
-        mean, log_std = self.dyn_net.apply(self.dyn_params, jnp.concatenate([s, a], axis=-1))
-        if self.predict_delta:
-            mean = mean + s
-        return mean, self._bound(log_std)
-
-    def reward(self, s, a):
-        """``(s [..., S], a [..., A]) -> (mean [...], log_std [...])`` of ``p(r|s,a)``."""
-        mean, log_std = self.rew_net.apply(self.rew_params, jnp.concatenate([s, a], axis=-1))
-        return mean[..., 0], self._bound(log_std[..., 0])
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
@@ -213,7 +165,7 @@ def beta_nll_terms(wm: WorldModel, s, a, s_next, r, beta: float):
 @jax.jit
 def nll(wm: WorldModel, data) -> dict:
     """Per-sample negative log-likelihoods ``dict(dyn [N], rew [N])`` (nats; ``dyn`` summed
-    over the ``S`` state dimensions). The test NLL of Fig. sim_world."""
+    over the ``S`` state dimensions). The test NLL of Fig. 11."""
     dyn, rew = nll_terms(wm, data["s"], data["a"], data["s_next"], data["r"])
     return {"dyn": dyn, "rew": rew}
 
@@ -282,14 +234,12 @@ def unmask_latent(s, mask, fill=None):
 def decode_states(vae_model, vae_params, wm: WorldModel, states, fill=None) -> dict:
     """Decode predicted states ``[T, S]`` to observations: ``img`` ``[T,64,64,3]`` in [0, 1]
     (continuous-Bernoulli mean) and ``vec`` ``[T, Dv]`` (Gaussian mean)."""
-    from mqvae_jax.core.distributions import continuous_bernoulli_mean
-
     z = unmask_latent(states, wm.mask, fill)
     out = vae_model.apply(vae_params, z, method=vae_model.decode)
     return {"img": continuous_bernoulli_mean(out["img_logits"]), "vec": out["vec_mean"]}
 
 
-# --------------------------------------------------------------------------- size (Table size)
+# --------------------------------------------------------------------------- size (Table 2)
 
 
 def layer_sizes(wm: WorldModel) -> dict:
@@ -305,7 +255,7 @@ def layer_sizes(wm: WorldModel) -> dict:
 
 
 def param_count(wm: WorldModel) -> dict:
-    """``dict(dynamics, reward, total)`` numbers of trainable parameters (Table size)."""
+    """``dict(dynamics, reward, total)`` numbers of trainable parameters (Table 2)."""
     d, r = count_params(wm.dyn_params), count_params(wm.rew_params)
     return {"dynamics": d, "reward": r, "total": d + r}
 
@@ -330,8 +280,6 @@ def save_world_model(path, wm) -> None:
     ``ensemble_size`` in the metadata (``format_version`` :data:`ENSEMBLE_FORMAT_VERSION`, so a
     reader that knows only single models refuses it by its version). A single model's file is
     unchanged (:data:`FORMAT_VERSION`)."""
-    from mqvae_jax.world.ensemble import WorldEnsemble
-
     path = Path(path)
     size = wm.size if isinstance(wm, WorldEnsemble) else None
     one = wm.stacked if size is not None else wm
@@ -399,7 +347,5 @@ def load_world_model(path, expect_state_dim: int | None = None, expect_action_di
     wm = tmpl.replace(dyn_params=fill(tmpl.dyn_params, "dyn"), rew_params=fill(tmpl.rew_params, "rew"))
     if size is None:
         return wm
-    from mqvae_jax.world.ensemble import WorldEnsemble
-
     return WorldEnsemble(stacked=wm)
 

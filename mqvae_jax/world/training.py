@@ -2,7 +2,7 @@
 
 :func:`latent_transitions` builds the tuples from the VAE's encoder means (restricted to the
 mask's dimensions, or all of them). :func:`train_world_models` fits dynamics and reward by
-negative log-likelihood with Adam (Table learn: lr 1e-3 dynamics, 3e-4 reward, batch 512, one
+negative log-likelihood with Adam (Table A3: lr 1e-3 dynamics, 3e-4 reward, batch 512, one
 optimiser each, same minibatches), ``E`` members in one compiled program (``vmap`` over the
 members, every epoch inside ``lax.scan``); :func:`train_world_model` is one member of it and
 :func:`bootstrap_rows` the resample an ensemble member trains on.
@@ -134,7 +134,7 @@ def train_world_models(train: Mapping, val: Mapping | None, cfg: WorldModelConfi
     block = max(1, min(cfg.epochs, 100))
     out = []
     bar = None
-    if progress:
+    if progress:  # tqdm.auto (and its notebook check) loads only when a bar is shown
         from tqdm.auto import tqdm
 
         bar = tqdm(total=cfg.epochs, desc="world model" + (f" x{len(keys)}" if len(keys) > 1 else ""), unit="epoch")
