@@ -23,18 +23,21 @@ from envs.highway.adapter import (
 from envs.highway.collect import PRESETS, collect, collect_main, resolve_options
 from envs.highway.evaluate import evaluate, evaluate_main, evaluate_parallel, run_episode, summarize
 
-try:  # the gymnasium id (needs gymnasium; highway-env is imported only when the env is made)
+# The gymnasium id, registered here because gymnasium.make("envs.highway:mqvae/Highway-v0") imports
+# exactly this module before it looks the id up (register() is idempotent: re-imports are silent).
+# Registering needs gymnasium only; highway-env is imported when the env is made.
+try:
     from envs.highway.gym_wrapper import register as _register_gym
-except ImportError:  # pragma: no cover - depends on the installation
-    pass
+except ModuleNotFoundError as e:  # gymnasium is optional for the adapter; any other failure is a bug
+    if (e.name or "").partition(".")[0] != "gymnasium":
+        raise
 else:
     _register_gym()
 
 
 def __getattr__(name):
-    # the expert pulls in JAX and the planner; load it on first use
     if name in ("ExpertPolicy", "RandomPolicy"):
-        from envs.highway import expert
+        from envs.highway import expert  # the expert pulls in JAX and the planner: loaded on first use
 
         return getattr(expert, name)
     raise AttributeError(f"module 'envs.highway' has no attribute {name!r}")

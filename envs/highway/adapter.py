@@ -5,8 +5,17 @@ with ``ContinuousAction`` (normalised ``[acceleration, steering]`` in ``[-1, 1]^
 highway-env to ``[-5, 5] m/s^2`` and ``[-pi/4, pi/4] rad``) at a 10 Hz policy frequency.
 
 Observation (paper Sec. "Simulation"): the 300x150 RGB frame that highway-env renders for
-``render_mode="rgb_array"``, resized to 64x64x3 uint8 by :func:`resize_frame` (the one place
-the resize happens), plus the ego velocity ``(vx, vy)`` [m/s] as float32.
+``render_mode="rgb_array"``, resized to 64x64x3 uint8 (0-255) by :func:`resize_frame` (the one
+place the resize happens), plus the ego velocity ``(vx, vy)`` [m/s] as float32: highway-env's
+world frame, x along the road and y across it toward the right-hand lanes, each bounded by
+``Vehicle.MAX_SPEED`` (40 m/s) plus one frame of the largest acceleration, 40.5 m/s at 10 Hz
+(:func:`envs.highway.gym_wrapper.velocity_bound`).
+
+Action: float32 [2] in [-1, 1]^2 (clipped), normalised ``[acceleration, steering]`` as above.
+Reward: highway-env's own, normalised to [0, 1] with its default weights. ``step``'s info:
+``crashed``, ``offroad`` (bools), ``speed`` (the ego's signed speed along its heading, m/s),
+``steps`` (control steps taken). The gymnasium view is ``mqvae/Highway-v0``
+(:mod:`envs.highway.gym_wrapper`); docs/envs.md tabulates it.
 
 Episode: at most ``max_steps`` = 200 control steps (20 s); it *terminates* on a collision or
 when the ego leaves the road (``offroad_terminal``), and is *truncated* at ``max_steps``.
@@ -33,6 +42,8 @@ from typing import Any
 
 import numpy as np
 
+from envs.quiet import ensure_sdl_runtime_dir
+
 IMG_SHAPE = (64, 64, 3)
 FRAME_SHAPE = (150, 300, 3)  # H, W, C of highway-env's rgb_array render at 300x150
 VEHICLES_COUNT = 10
@@ -56,7 +67,7 @@ def resize_frame(frame: np.ndarray) -> np.ndarray:
         before subsampling, so thin lane markings and distant cars are averaged rather than
         aliased away. The 2:1 frame is squashed to a square, as in the paper.
     """
-    from PIL import Image
+    from PIL import Image  # Pillow loads with the first frame: importing envs.highway for its constants skips it
 
     frame = np.asarray(frame)
     if frame.dtype != np.uint8:
@@ -100,13 +111,12 @@ def default_env_config(vehicles_count: int = VEHICLES_COUNT, max_steps: int = MA
 
 def _env_class():
     """``HighwayEnv`` with the ego-velocity observation (imported lazily: GPU hosts lack highway-env)."""
-    from gymnasium import spaces
-
-    from envs.quiet import ensure_sdl_runtime_dir
+    from gymnasium import spaces  # gymnasium is optional for the adapter: needed only once an env is made
 
     ensure_sdl_runtime_dir()  # else SDL prints "XDG_RUNTIME_DIR is invalid" (harmless, envs/quiet.py)
+    # highway-env (and pygame) load only when a simulator is made: GPU hosts lack highway-env
     from highway_env.envs.common.observation import ObservationType
-    from highway_env.envs.highway_env import HighwayEnv
+    from highway_env.envs.highway_env import HighwayEnv  # as above: only when a simulator is made
 
     class EgoVelocityObservation(ObservationType):
         def space(self):
@@ -209,7 +219,7 @@ class HighwayAdapter:
 
     def true_state(self):
         """The simulator's state as a :class:`envs.highway.kinematics.TrueState` (for the expert)."""
-        from envs.highway.kinematics import state_from_env
+        from envs.highway.kinematics import state_from_env  # the JAX kinematics model: only the expert asks
 
         return state_from_env(self.env)
 

@@ -16,23 +16,30 @@ import argparse
 import json
 import platform
 import sys
+import tempfile
 import time
 
 import jax
 import numpy as np
 
+from envs.highway import expert as X
+from envs.highway import kinematics as K
+from envs.highway.adapter import make_env, resize_frame
+from envs.highway.collect import collect, resolve_parallel
+from envs.highway.kinematics import validate_against_env
+from envs.highway.vector import default_workers
+from mqvae_jax.plan import cem as P
+
 
 def _have_highway() -> bool:
     try:
-        import highway_env  # noqa: F401
+        import highway_env  # noqa: F401 - a probe only: highway-env is optional (the GPU host lacks it)
     except ImportError:
         return False
     return True
 
 
 def bench_env(n_steps: int = 100, vehicles: int = 10) -> dict:
-    from envs.highway.adapter import make_env, resize_frame
-
     env = make_env(seed=0, vehicles_count=vehicles)
     t_step = t_render = t_resize = 0.0
     steps = 0
@@ -56,11 +63,7 @@ def bench_env(n_steps: int = 100, vehicles: int = 10) -> dict:
 
 
 def _state(vehicles: int):
-    from envs.highway import kinematics as K
-
     if _have_highway():
-        from envs.highway.adapter import make_env
-
         env = make_env(seed=0, vehicles_count=vehicles)
         s = K.to_vector(env.true_state())
         cfg = K.ModelConfig.from_env_config(env.config)
@@ -78,9 +81,6 @@ def _state(vehicles: int):
 
 
 def bench_plan(candidates=(500,), iterations: int = 5, horizon: int = 10, vehicles: int = 10, reps: int = 10) -> list:
-    from envs.highway import kinematics as K
-    from mqvae_jax.plan import cem as P
-
     s0, cfg = _state(vehicles)
     model = K.make_model_fn(cfg)
     out = []
@@ -102,9 +102,6 @@ def bench_plan_batch(batches=(1, 16), num_candidates: int = 500, iterations: int
                      reps: int = 3) -> list:
     """The expert's plan for ``B`` envs in one call (:func:`envs.highway.expert._plan_batch`, the
     batched planner of parallel collection) against ``B`` serial plans: ms per env."""
-    from envs.highway import expert as X
-    from mqvae_jax.plan import cem as P
-
     s0, cfg = _state(vehicles)
     cem = X.cem_config(num_candidates, 10, iterations)
     model = X.kinematics.make_model_fn(cfg)
@@ -143,10 +140,6 @@ def bench_collect(workers=(1, 0), planners=("auto",), tuples: int = 300, reps: i
     reported beside it, and ``wall_tuples_per_s`` includes it. The ratio is against the
     serial run of the same repetition.
     """
-    import tempfile
-
-    from envs.highway.collect import collect, resolve_parallel
-
     settings = []
     for w in workers:
         w_res, _ = resolve_parallel(w, "auto")
@@ -187,15 +180,10 @@ def bench_collect(workers=(1, 0), planners=("auto",), tuples: int = 300, reps: i
 
 
 def _cpus() -> int:
-    from envs.highway.vector import default_workers
-
     return default_workers()
 
 
 def bench_validation(seeds=(0, 1, 2, 3, 4), steps: int = 60, horizon: int = 10) -> list:
-    from envs.highway.adapter import make_env
-    from envs.highway.kinematics import validate_against_env
-
     env = make_env()
     out = [validate_against_env(env, seed=s, steps=steps, horizon=horizon) for s in seeds]
     env.close()

@@ -44,9 +44,12 @@ from pathlib import Path
 
 import numpy as np
 
+from envs.highway.adapter import default_env_config, episode_seed, make_env
 from envs.highway.runners import (  # noqa: F401 - LANE_WIDTH, EpisodeRows, collect_episode: importable from here
     LANE_WIDTH, BatchedRunner, EpisodeRows, EpisodeRunner, SerialRunner, collect_episode,
 )
+from envs.highway.truestate import STATE_NAMES, state_size
+from envs.highway.vector import EnvWorkers, default_workers
 from mqvae_jax.core.data import (
     KEYS, SPLITS, DatasetError, atomic_write, save_meta, validate_split,
 )
@@ -105,8 +108,6 @@ def check_state(arrays, name: str, n_features: int) -> None:
 
 
 def _n_features() -> int:
-    from envs.highway.truestate import STATE_NAMES
-
     return len(STATE_NAMES)
 
 
@@ -150,8 +151,6 @@ def _collect_split(runner, split: str, need: int, E: int, seed: int, chunk_dir: 
     """The first chunks of ``split`` whose tuples cover ``need``: loaded when on disk, else
     collected through ``runner`` (episodes in index order, as many at once as it has slots;
     a chunk is written when its ``E`` episodes are done). Returns ``(parts, chunks used)``."""
-    from envs.highway.adapter import episode_seed
-
     parts: dict[int, dict] = {}
     pending: dict[int, dict[int, dict]] = {}
     lengths: list[int] = []
@@ -261,8 +260,6 @@ def resolve_parallel(workers: int | None, planner: str = "auto") -> tuple[int, s
     """``(workers, planner)`` with the defaults filled in: ``workers`` None or 0 is the core
     count; ``planner="auto"`` is ``"batched"`` on an accelerator, ``"workers"`` on a CPU
     (``"serial"`` when ``workers`` is 1)."""
-    from envs.highway.vector import default_workers
-
     if planner not in PLANNERS:
         raise ValueError(f"planner: must be one of {list(PLANNERS)}, got {planner!r}")
     workers = default_workers() if not workers else int(workers)
@@ -271,7 +268,7 @@ def resolve_parallel(workers: int | None, planner: str = "auto") -> tuple[int, s
     if workers == 1:
         return 1, "serial"
     if planner == "auto":
-        import jax
+        import jax  # JAX (~1.5 s) loads only to ask for the backend: envs.highway imports without it
 
         planner = "workers" if jax.default_backend() == "cpu" else "batched"
     return workers, planner
@@ -288,11 +285,9 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
     ``noise_std=0.5``). ``workers`` / ``planner``: see the module docstring (they do not change
     the data).
     """
-    import highway_env
+    import highway_env  # highway-env (and pygame) load only when data is collected: the GPU host lacks it
 
-    from envs.highway.adapter import default_env_config
-    from envs.highway.expert import _options, cem_config
-    from envs.highway.truestate import STATE_NAMES
+    from envs.highway.expert import _options, cem_config  # the expert pulls in JAX and the planner (~1.9 s)
 
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -340,19 +335,15 @@ def _make_runner(planner: str, workers: int, seed: int, env_kwargs: dict, expert
     """The runner of ``planner``: serial, worker processes that plan, or workers planned in batch."""
     nv = env_kwargs["vehicles_count"]
     if planner == "serial":
-        from envs.highway.adapter import make_env
-        from envs.highway.expert import ExpertPolicy
+        from envs.highway.expert import ExpertPolicy  # the expert pulls in JAX and the planner (~1.9 s)
 
         env = make_env(**env_kwargs)
         expert = ExpertPolicy(env, seed=seed, **expert_kwargs)
         expert.warm_up()  # compile now, as the workers do: collection speed is measured after start-up
         return SerialRunner(env, expert, nv)
-    from envs.highway.vector import EnvWorkers
-
     if planner == "workers":
         return EpisodeRunner(EnvWorkers(workers, env_kwargs, expert_kwargs, nv))
-    from envs.highway.expert import BatchedExpert
-    from envs.highway.truestate import state_size
+    from envs.highway.expert import BatchedExpert  # the expert pulls in JAX and the planner (~1.9 s)
 
     return BatchedRunner(EnvWorkers(workers, env_kwargs, None, nv), BatchedExpert(env_config, workers, **expert_kwargs),
                          env_config["lanes_count"], state_size(nv))

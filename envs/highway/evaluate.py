@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from envs.highway.adapter import MAX_STEPS, VEHICLES_COUNT, episode_seed, make_env
+from envs.highway.vector import EnvWorkers
 
 
 def run_episode(env, policy, seed: int, max_steps: int = MAX_STEPS) -> dict:
@@ -74,7 +75,7 @@ def evaluate(policy, episodes: int, seed: int = 0, max_steps: int = MAX_STEPS, p
         raise ValueError(f"max_steps: env allows {env.max_steps} steps, fewer than max_steps={max_steps}")
     records = []
     bar = None
-    if progress:
+    if progress:  # tqdm.auto (and its notebook check) loads only when a bar is shown
         from tqdm.auto import tqdm
 
         bar = tqdm(total=episodes, desc="highway eval", unit="ep")
@@ -116,8 +117,6 @@ class _WorkerEnvs:
     slot ``b`` is env ``b % per`` of worker ``b // per``; one message per worker and call."""
 
     def __init__(self, n: int, workers: int, env_kwargs: dict):
-        from envs.highway.vector import EnvWorkers
-
         workers = min(workers, n)
         self.per = -(-n // workers)
         self.w = EnvWorkers(-(-n // self.per), env_kwargs, None, VEHICLES_COUNT, envs_per_worker=self.per)
@@ -179,7 +178,7 @@ def evaluate_parallel(policy, episodes: int, counts, seed: int = 0, max_steps: i
     records: dict[int, dict] = {}
     upcoming = iter(range(first, first + episodes))
     bar = None
-    if progress:
+    if progress:  # tqdm.auto (and its notebook check) loads only when a bar is shown
         from tqdm.auto import tqdm
 
         bar = tqdm(total=episodes, desc=f"highway eval x{B}", unit="ep")
@@ -249,7 +248,7 @@ def summarize(records: list[dict]) -> dict:
 def evaluate_main(argv=None) -> int:
     """``python -m envs.highway.evaluate --policy expert|random --episodes N --out FILE``:
     baselines on the true simulator (the learned controllers run through the pipeline)."""
-    from envs.highway.expert import ExpertPolicy, RandomPolicy
+    from envs.highway.expert import ExpertPolicy, RandomPolicy  # the expert pulls in JAX and the planner (~1.9 s)
 
     p = argparse.ArgumentParser(prog="envs.highway.evaluate", description=evaluate_main.__doc__)
     p.add_argument("--policy", choices=("expert", "random"), default="expert")

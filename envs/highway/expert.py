@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.highway import kinematics, truestate
+from mqvae_jax.plan import cem as planning
 
 
 def cem_config(num_candidates: int = 500, horizon: int = 10, iterations: int = 5, elite_ratio: float | None = None,
@@ -26,8 +27,6 @@ def cem_config(num_candidates: int = 500, horizon: int = 10, iterations: int = 5
     """The expert's :class:`~mqvae_jax.plan.cem.CEMConfig` (one place for the serial and the
     batched expert): the paper's nu = 0.01 leaves too few elites at the expert's small K, so at
     least 10 are kept."""
-    from mqvae_jax.plan import cem as planning
-
     if iterations < 1:
         raise ValueError(f"iterations: must be >= 1, got {iterations}")
     elite_ratio = max(0.01, 10.0 / num_candidates) if elite_ratio is None else elite_ratio
@@ -70,8 +69,6 @@ class ExpertPolicy:
     def __init__(self, adapter, num_candidates: int = 500, horizon: int = 10, iterations: int = 5,
                  elite_ratio: float | None = None, smoothing: float = 0.4, init_std: float = 0.5,
                  noise_std: float = 0.0, seed: int = 0):
-        from mqvae_jax.plan import cem as planning
-
         if noise_std < 0:
             raise ValueError(f"noise_std: must be >= 0, got {noise_std}")
         self._planning = planning
@@ -127,14 +124,12 @@ def _plan_batch(cem, model_fn, states, s0, fresh, key_data, iterations):
     key, or :func:`~mqvae_jax.plan.cem.warm_start` of its previous plan) then ``iterations``
     CEM iterations on ``s0 [B, S]``. Per slot it is the serial expert's computation, so the
     numbers are the serial ones (checked bit for bit on the CPU by the parallel-collection test)."""
-    from mqvae_jax.plan import cem as P
-
     def one(state, s, is_fresh, kd):
-        init = P.init_state(cem, jax.random.wrap_key_data(kd, impl=cem.key_impl))
-        warm = P.warm_start(cem, state)
+        init = planning.init_state(cem, jax.random.wrap_key_data(kd, impl=cem.key_impl))
+        warm = planning.warm_start(cem, state)
         state = jax.tree.map(lambda a, b: jnp.where(is_fresh, a, b), init, warm)
-        state = P._plan(cem, model_fn, state, s, iterations)
-        return state, P.solution(cem, state)[0]
+        state = planning._plan(cem, model_fn, state, s, iterations)
+        return state, planning.solution(cem, state)[0]
 
     return jax.vmap(one)(states, s0, fresh, key_data)
 
@@ -155,8 +150,6 @@ class BatchedExpert:
     def __init__(self, env_config: dict, batch: int, num_candidates: int = 500, horizon: int = 10,
                  iterations: int = 5, elite_ratio: float | None = None, smoothing: float = 0.4,
                  init_std: float = 0.5, noise_std: float = 0.0):
-        from mqvae_jax.plan import cem as P
-
         if batch < 1:
             raise ValueError(f"batch: must be >= 1, got {batch}")
         if noise_std < 0:
@@ -166,12 +159,12 @@ class BatchedExpert:
         self.noise_std = float(noise_std)
         self.batch = int(batch)
         self.model_fn = kinematics.make_model_fn(kinematics.ModelConfig.from_env_config(env_config))
-        one = P.init_state(self.cem, 0)
+        one = planning.init_state(self.cem, 0)
         self._states = jax.tree.map(lambda a: jnp.stack([a] * self.batch), one)
         self._fresh = np.ones(self.batch, bool)
         self._key_data = np.zeros((self.batch,) + jax.random.key_data(one.key).shape, np.uint32)
         self._rngs: list = [None] * self.batch
-        self._count = P._count(self.iterations)
+        self._count = planning._count(self.iterations)
         # compile now (collection speed is measured from the first step); every slot is
         # reset() before its first episode, which overwrites what this leaves behind
         self.act(np.zeros((self.batch, truestate.state_size(env_config["vehicles_count"])), np.float32),

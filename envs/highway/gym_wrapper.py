@@ -1,10 +1,14 @@
 """A ``gymnasium.Env`` view of the highway task (:class:`envs.highway.adapter.HighwayAdapter`).
 
-Registered as ``mqvae/Highway-v0`` when :mod:`envs.highway` is imported (and gymnasium and
-highway-env are installed). Observation ``{"img": uint8 [64, 64, 3], "vec": float32 [2]}`` (the
-ego velocity), action float32 [2] in [-1, 1] (normalised acceleration, steering);
-``terminated`` on a crash or leaving the road, ``truncated`` at ``max_steps``. Keyword
-arguments go to :class:`HighwayAdapter`.
+Registered as ``mqvae/Highway-v0`` when :mod:`envs.highway` is imported (with gymnasium
+installed; highway-env is imported only when the env is made), so the module-prefixed id works
+in a fresh interpreter (gymnasium imports the module before it looks the id up)::
+
+    env = gymnasium.make("envs.highway:mqvae/Highway-v0", vehicles_count=10, max_steps=200)
+
+Keyword arguments go to :class:`HighwayAdapter` (``vehicles_count``, ``max_steps``, highway-env
+config overrides). Spaces, reward, episode end and info keys: :class:`HighwayGym` and
+docs/envs.md.
 """
 
 from __future__ import annotations
@@ -20,14 +24,40 @@ def velocity_bound(config: dict) -> float:
     """Largest |vx|, |vy| of the ego (m/s): highway-env clips the acceleration once the speed
     passes ``Vehicle.MAX_SPEED``, so the speed exceeds it by at most one frame of the largest
     acceleration (``ContinuousAction``'s 5 m/s^2 for ``1 / simulation_frequency`` s)."""
+    # highway-env (and pygame) load only when an env is made: registering the id needs gymnasium only
     from highway_env.envs.common.action import ContinuousAction
-    from highway_env.vehicle.kinematics import Vehicle
+    from highway_env.vehicle.kinematics import Vehicle  # as above: highway-env only once an env is made
 
     a_max = max(abs(a) for a in ContinuousAction.ACCELERATION_RANGE)
     return float(max(abs(Vehicle.MAX_SPEED), abs(Vehicle.MIN_SPEED)) + a_max / config["simulation_frequency"])
 
 
 class HighwayGym(gym.Env):
+    """highway-env's ``highway-v0`` scene as the paper's image task, 10 Hz control.
+
+    Observation, ``Dict``:
+
+    * ``img``: uint8 [64, 64, 3], RGB 0-255: highway-env's 300x150 top-down render squashed to a
+      square (:func:`envs.highway.adapter.resize_frame`).
+    * ``vec``: float32 [2] = (vx, vy), the ego velocity in m/s in highway-env's world frame (x
+      along the road, y across it, toward the right-hand lanes). Both in [-v, v] with
+      v = :func:`velocity_bound` (40.5 m/s with the task's 10 Hz simulation).
+
+    Action: float32 [2] in [-1, 1] (clipped): normalised [acceleration, steering], which
+    highway-env's ``ContinuousAction`` maps to [-5, 5] m/s^2 and [-pi/4, pi/4] rad.
+
+    Reward: highway-env's, in [0, 1] with its default weights: 0.4 x speed (forward speed mapped
+    from [20, 30] m/s to [0, 1]) + 0.1 x lane (1 in the right-most lane) - 1 x collision, mapped
+    from [-1, 0.5] to [0, 1] and zeroed off the road; so in [2/3, 1] while driving, at most 1/3 on
+    a crash. ``terminated`` on a collision or leaving the road; ``truncated`` after ``max_steps``
+    (200, i.e. 20 s) steps otherwise.
+
+    Info, the same keys from ``reset`` and ``step``: ``crashed`` (bool), ``offroad`` (bool),
+    ``speed`` (float, m/s: the ego's signed speed along its heading) and ``steps`` (int, control
+    steps taken). Every value exists at reset: the initial state's (steps 0, not crashed, on
+    the road).
+    """
+
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
     GYM_ID = "mqvae/Highway-v0"
 
@@ -49,14 +79,23 @@ class HighwayGym(gym.Env):
         # highway-env draws the scene from its own generator; seed it from ours so that
         # reset(seed=s) is reproducible and reset() continues the seeded stream
         obs = self.adapter.reset(int(self.np_random.integers(2**32)))
-        return obs, {"steps": 0}
+        return obs, self._reset_info()
+
+    def _reset_info(self) -> dict:
+        """The keys :meth:`HighwayAdapter.step` reports, read from the freshly reset scene (gymnasium
+        expects one info structure from reset and step; a user indexing ``info["speed"]`` after
+        reset must not fail)."""
+        ego = self.adapter.env.vehicle
+        return {"crashed": bool(ego.crashed), "offroad": not bool(ego.on_road), "speed": float(ego.speed),
+                "steps": self.adapter.steps}
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.adapter.step(np.asarray(action, np.float32))
         return obs, reward, terminated, truncated, info
 
     def render(self):
-        return self.adapter.last_obs["img"] if self.adapter.last_obs is not None else None
+        # a copy: drawing on the returned frame must not change the observation the caller holds
+        return self.adapter.last_obs["img"].copy() if self.adapter.last_obs is not None else None
 
     def close(self):
         self.adapter.close()

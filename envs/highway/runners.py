@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from envs.highway.truestate import ego_features, state_vector_from_env
+
 LANE_WIDTH = 4.0  # highway-env's StraightLane.DEFAULT_WIDTH, the road of highway-v0
 
 
@@ -35,8 +37,6 @@ class EpisodeRows:
         return len(self.rows["reward"])
 
     def arrays(self) -> dict:
-        from envs.highway.truestate import ego_features
-
         r, n = self.rows, len(self)
         feats = ego_features(np.stack(r["s"] + r["next_s"][-1:]), self.lanes_count, LANE_WIDTH)
         return {
@@ -52,8 +52,6 @@ class EpisodeRows:
 
 def collect_episode(env, expert, episode_seed: int, episode_id: int, num_vehicles: int | None = None) -> dict:
     """One expert episode on ``env`` (a HighwayAdapter) as a dict of tuple arrays (the serial path)."""
-    from envs.highway.truestate import state_vector_from_env
-
     obs = env.reset(episode_seed)
     expert.reset(episode_seed)
     s = state_vector_from_env(env.env, num_vehicles)

@@ -27,6 +27,9 @@ import time
 import traceback
 from multiprocessing.connection import wait
 
+from envs.highway.adapter import make_env
+from envs.highway.runners import collect_episode
+from envs.highway.truestate import state_vector_from_env
 from mqvae_jax.core.processes import compile_cache_env, cores, environ
 
 #: Environment of the worker processes (set around ``Process.start``; ``spawn`` copies it).
@@ -47,15 +50,12 @@ def default_workers() -> int:
 
 
 def _worker(conn, env_kwargs: dict, expert_kwargs: dict | None, num_vehicles: int, num_envs: int = 1) -> None:
-    from envs.highway.adapter import make_env
-    from envs.highway.truestate import state_vector_from_env
-
     try:
         envs = [make_env(**env_kwargs) for _ in range(num_envs)]
         env = envs[0]
         expert = None
         if expert_kwargs is not None:
-            from envs.highway.expert import ExpertPolicy
+            from envs.highway.expert import ExpertPolicy  # JAX and the planner load only in workers that plan
 
             expert = ExpertPolicy(env, **expert_kwargs)
             expert.warm_up()  # compile before reporting ready
@@ -81,8 +81,6 @@ def _worker(conn, env_kwargs: dict, expert_kwargs: dict | None, num_vehicles: in
             elif cmd == "envs_step":
                 out = [envs[j].step(a) for j, a in arg]
             elif cmd == "episode":
-                from envs.highway.runners import collect_episode
-
                 seed, episode_id = arg
                 out = collect_episode(env, expert, seed, episode_id, num_vehicles)
             elif cmd == "close":

@@ -6,19 +6,17 @@ and cosine: :func:`slip_of_steering`), ``IDMVehicle``'s longitudinal control (:f
 against the car :func:`leader` finds ahead) and ``ControlledVehicle``'s steering towards a lane
 (:func:`steering_slip`), and the separating-axis collision test of two rectangles
 (:func:`boxes_overlap`). Every function is elementwise / batched float32 JAX and reads its
-constants from a :class:`~envs.highway.kinematics.ModelConfig`.
+constants from a :class:`~envs.highway.model_config.ModelConfig`.
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 
-if TYPE_CHECKING:  # the constants; the config is defined with the model
-    from envs.highway.kinematics import ModelConfig
+from envs.highway.model_config import ModelConfig
 
 
 def _not_zero(x, eps=1e-2):

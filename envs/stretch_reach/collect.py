@@ -41,7 +41,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .env import ENV_VERSION, Y_RANGE, Z_RANGE, StretchReach, feedback_action
+from mqvae_jax.core.data import save_dataset
+
+from .env import (
+    ENV_VERSION, FEEDBACK_DAMPING, FEEDBACK_GAIN, SUCCESS_REWARD, Y_RANGE, Z_RANGE, StretchReach, feedback_action,
+)
 
 PRESETS = {
     "quick": {"train": 600, "val": 40, "test": 60},
@@ -169,8 +173,6 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
       random_goal_prob: per-episode probability that the controller aims at a uniform random
         workspace point instead of the target (0: the paper's collector).
     """
-    from mqvae_jax.core.data import save_dataset
-
     if preset not in PRESETS:
         raise ValueError(f"preset: must be one of {sorted(PRESETS)}, got {preset!r}")
     if batch < 1:
@@ -188,7 +190,7 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
     env, rollout = _cached_rollout(opts, NOISE_STD, explore_prob, random_goal_prob)
     key = jax.random.PRNGKey(seed)
     pbar = None
-    if progress:
+    if progress:  # tqdm.auto (and its notebook check) loads only when a bar is shown
         from tqdm.auto import tqdm
 
         # The sizes, not the preset's name: the quick run preset collects the paper's sizes.
@@ -202,8 +204,6 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
     finally:
         if pbar is not None:
             pbar.close()
-    from .env import FEEDBACK_DAMPING, FEEDBACK_GAIN
-
     meta = {
         "task": "stretch-reach", "preset": preset, "seed": int(seed), "env_version": ENV_VERSION,
         "options": {k: list(v) if isinstance(v, tuple) else v for k, v in env.options.items()},
@@ -222,8 +222,6 @@ def collect(out_dir, preset: str = "quick", seed: int = 0, progress: bool = True
 
 def _success_rate(arrays) -> float:
     """Fraction of complete episodes in a split that ended in success (reward >= -0.02 at done)."""
-    from .env import SUCCESS_REWARD
-
     ends = arrays["done"]
     if not ends.any():
         return float("nan")

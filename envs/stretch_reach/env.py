@@ -7,7 +7,15 @@ Functional, brax-style API (pure; ``jit`` and ``vmap`` over keys/states/actions)
     state = env.step(state, action)        # action [2] in [-1, 1]: (arm y, lift z)
     img, vec = env.observation(state)      # uint8 [64, 64, 3], float32 [4] = (y, z, vy, vz)
 
-Task (paper, section "Experiment" and Table param_stretch): the tip of the telescoping arm moves in
+Observation ``state.obs = {"img", "vec"}``: ``img`` uint8 [n, n, 3], n = ``image_size`` (64), RGB
+0-255 from the head camera; ``vec`` float32 [4] = (y, z, vy, vz) of the fingertip in the task frame,
+y the arm's extension and z the lift height in m, their velocities in m/s, bounded by
+:meth:`StretchReach.vec_bounds`: y in [0.86, 1.01], z in [-0.01, 0.51] (the joint limits, 1 cm
+outside the workspace), vy in [-0.1, 0.1], vz in [-0.2, 0.2] (twice the velocity servos' command
+range). Action float32 [2] in [-1, 1] (see "Action mapping" below). The gymnasium view is
+``mqvae/StretchReach-v0`` (:mod:`envs.stretch_reach.gym_wrapper`); docs/envs.md tabulates both.
+
+Task (paper, section "Experiment" and Table A5): the tip of the telescoping arm moves in
 the y-z plane (y in [0.87, 1.0] m, z in [0, 0.5] m); an object is placed at height ``target_z`` in
 [0.15, 0.45] m and the target point is 2 cm above it. Reward ``r = -(e + 0.3 v)``, e the y-z distance
 from the tip to the target point, v the tip speed; success when ``r >= -0.02``; failure after 20
@@ -41,8 +49,11 @@ XML_PATH = str(importlib.resources.files("envs.stretch_reach") / "stretch_reach.
 
 from envs.quiet import quiet_imports
 
+from .render import Renderer
+
 with quiet_imports():  # MJX's "Failed to import warp" lines and jaxopt's deprecation warning (envs/quiet.py)
-    import mujoco.mjx  # noqa: F401  (imported here once, so later `from mujoco import mjx` is silent)
+    import mujoco
+    from mujoco import mjx
 
     try:  # brax is optional: the env needs only MJX
         from brax.envs.base import Env as _BraxEnv
@@ -153,8 +164,6 @@ def _check_options(opts: Mapping[str, Any]) -> dict:
 
 def load_mj_model(substeps: int = 10, control_dt: float = 1.0):
     """The reduced Stretch ``mujoco.MjModel`` with ``timestep = control_dt / substeps``."""
-    import mujoco
-
     m = mujoco.MjModel.from_xml_path(XML_PATH)
     m.opt.timestep = control_dt / substeps
     return m
@@ -164,11 +173,6 @@ class StretchReach(_BraxEnv):
     """The stretch-reach task; see the module docstring. ``options`` override :data:`DEFAULT_OPTIONS`."""
 
     def __init__(self, **options):
-        import mujoco
-        from mujoco import mjx
-
-        from .render import Renderer
-
         self.options = _check_options(options)
         o = self.options
         self.mj_model = load_mj_model(o["substeps"], o["control_dt"])
@@ -199,8 +203,6 @@ class StretchReach(_BraxEnv):
         displacement = (1 - c) v_cmd + c v0 (exact for this linear servo). Measured once on the
         CPU MuJoCo model, so the software limit stays exact under any timestep or servo gains.
         """
-        import mujoco
-
         m = self.mj_model
         d = mujoco.MjData(m)
         d.qpos[self._arm_q], d.qpos[self._lift_q] = 0.93, 0.25
@@ -226,8 +228,6 @@ class StretchReach(_BraxEnv):
         positions (hard limits, 1 cm outside the workspace) and twice the velocity servos'
         command range for the velocities (a first-order servo tracking a command inside its
         ctrlrange stays inside it; the factor 2 covers transients at the joint limits)."""
-        import mujoco
-
         m = self.mj_model
         jid = {n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in ("arm", "lift")}
         pos = np.array([m.jnt_range[jid["arm"]], m.jnt_range[jid["lift"]]], np.float32)
@@ -284,8 +284,6 @@ class StretchReach(_BraxEnv):
         return self._reset_at(yz, target_z, x, k_cam)
 
     def _reset_at(self, yz, target_z, object_x, camera_key=None) -> State:
-        from mujoco import mjx
-
         d = self._data0
         qpos = d.qpos.at[self._arm_q].set(yz[0]).at[self._lift_q].set(yz[1])
         mocap = d.mocap_pos.at[self._mocap].set(jnp.stack([object_x, jnp.float32(self.options["target_y"]), target_z]))
@@ -306,8 +304,6 @@ class StretchReach(_BraxEnv):
 
     def step(self, state: State, action: jax.Array) -> State:
         """One 1 s control step: velocity command from ``action`` [2] (clipped to [-1, 1])."""
-        from mujoco import mjx
-
         o = self.options
         d = state.pipeline_state
         a = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
@@ -349,8 +345,6 @@ class StretchReach(_BraxEnv):
         d = state.pipeline_state
         if size is None or size == self.options["image_size"]:
             return self.renderer.render(d.geom_xpos, d.geom_xmat)
-        from .render import Renderer
-
         return Renderer(self.mj_model, "head_rgb", size, size, fovy=self.options["fovy"]).render(
             d.geom_xpos, d.geom_xmat)
 

@@ -1,8 +1,14 @@
 """A ``gymnasium.Env`` for one stretch-reach environment (wraps the jitted functional env).
 
-Registered as ``mqvae/StretchReach-v0`` when :mod:`envs.stretch_reach` is imported:
-``gymnasium.make("mqvae/StretchReach-v0", target_z_range=(0.2, 0.3))`` passes its keyword
-arguments on to :class:`StretchReachGym` (and from there to :class:`StretchReach`).
+Registered as ``mqvae/StretchReach-v0`` when :mod:`envs.stretch_reach` is imported, so the
+module-prefixed id works in a fresh interpreter (gymnasium imports the module before it looks
+the id up)::
+
+    env = gymnasium.make("envs.stretch_reach:mqvae/StretchReach-v0", target_z_range=(0.2, 0.3))
+
+Keyword arguments go on to :class:`StretchReachGym` and from there to :class:`StretchReach`
+(its ``DEFAULT_OPTIONS``). Spaces, reward, episode end and info keys: the class docstring and
+docs/envs.md.
 """
 
 from __future__ import annotations
@@ -13,13 +19,34 @@ import numpy as np
 from gymnasium import spaces
 
 from .env import STEP_KEY, StretchReach
+from .render import Renderer
 
 
 class StretchReachGym(gym.Env):
-    """Single-environment gymnasium view of :class:`StretchReach`.
+    """Single-environment gymnasium view of :class:`StretchReach` (1 Hz control).
 
-    Observation: ``{"img": uint8 [64, 64, 3], "vec": float32 [4]}``; action: float32 [2] in [-1, 1].
-    ``terminated`` = success (r >= -0.02), ``truncated`` = ``max_steps`` reached without success.
+    Observation, ``Dict``:
+
+    * ``img``: uint8 [n, n, 3], n = ``image_size`` (64), RGB 0-255 from the head camera.
+    * ``vec``: float32 [4] = (y, z, vy, vz) of the fingertip in the task frame: y, the arm's
+      extension, in [0.86, 1.01] m; z, the lift height, in [-0.01, 0.51] m; vy in [-0.1, 0.1] m/s;
+      vz in [-0.2, 0.2] m/s. The bounds are :meth:`StretchReach.vec_bounds`: the MJCF's joint
+      ranges, 1 cm outside the workspace y in [0.87, 1.0] m, z in [0, 0.5] m, and twice the
+      velocity servos' command range (+-0.05, +-0.1 m/s), which covers their transients.
+
+    Action: float32 [2] in [-1, 1] (clipped), a velocity command ``(vy, vz) = a * (0.05, 0.1)``
+    m/s for the arm (y) and the lift (z), held for the 1 s step; commands that would carry the tip
+    out of the workspace within the step are reduced.
+
+    Reward ``-(e + 0.3 v)`` <= 0, e the y-z distance (m) from the tip to the target point 2 cm
+    above the object, v the tip speed (m/s). ``terminated`` = success (reward >= -0.02);
+    ``truncated`` = ``max_steps`` (20) steps without success.
+
+    Info, the same keys from ``reset`` and ``step``: ``success`` (bool), ``target_z`` (float, m:
+    the object's height), ``steps`` (int, control steps taken), ``distance`` (float, m: e) and
+    ``speed`` (float, m/s: v). Every value exists at reset: the initial state's (success False,
+    steps 0, speed 0 at rest).
+
     ``reset(seed=..., options={"target_z": h})`` fixes the object height. ``render()`` returns the
     camera image (``render_size`` picks a larger one for videos).
     """
@@ -85,8 +112,6 @@ class StretchReachGym(gym.Env):
         if self.render_size is None or self.render_size == self.env.options["image_size"]:
             return np.asarray(self._state.obs["img"])
         if self._big is None:
-            from .render import Renderer
-
             r = Renderer(self.env.mj_model, "head_rgb", self.render_size, self.render_size, fovy=self.env.options["fovy"])
             self._big = jax.jit(r.render)
         d = self._state.pipeline_state

@@ -13,7 +13,10 @@ from __future__ import annotations
 import argparse
 
 import jax
+import mujoco
 import numpy as np
+from mujoco import mjx  # silent: the package's env module imported MJX first, inside quiet_imports
+from PIL import Image
 
 from .env import TARGET_OFFSET, StretchReach
 from .render import Renderer
@@ -27,8 +30,6 @@ def _states(env):
 
 def scene_picture(env: StretchReach | None = None, reference: bool = False) -> np.ndarray:
     """uint8 image [H, W, 3]: side view, head view, and the 64x64 observations."""
-    from mujoco import mjx
-
     env = env or StretchReach(x_jitter=0.0)
     side = Renderer(env.mj_model, "side", 360, 360, background_rgb=(0.86, 0.89, 0.93))
     head = Renderer(env.mj_model, "head_rgb", 256, 256)
@@ -59,8 +60,6 @@ def scene_picture(env: StretchReach | None = None, reference: bool = False) -> n
 
 
 def _mujoco_views(env, qpos, mocap_pos):
-    import mujoco
-
     m = env.mj_model
     d = mujoco.MjData(m)
     d.qpos[:] = qpos
@@ -78,8 +77,6 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--reference", action="store_true", help="append mujoco.Renderer head views")
     args = p.parse_args(argv)
-    from PIL import Image
-
     Image.fromarray(scene_picture(reference=args.reference)).save(args.out)
     print(f"wrote {args.out}")
     return 0

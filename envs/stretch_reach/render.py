@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 _PLANE, _SPHERE, _BOX = 0, 2, 6  # mujoco.mjtGeom values
@@ -51,8 +52,6 @@ def camera_from_model(mj_model, name: str, height: int, width: int, fovy: float 
     Only cameras fixed to the world body are accepted: the image pipeline treats the camera as
     a constant of the scene.
     """
-    import mujoco
-
     cid = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, name)
     if cid < 0:
         raise ValueError(f"camera: no camera named {name!r} in the model")
@@ -212,8 +211,6 @@ class Renderer:
     def __init__(self, mj_model, camera: str = "head_rgb", height: int = 64, width: int = 64,
                  fovy: float | None = None, light_dir=None, ambient: float = 0.35, diffuse: float = 0.65,
                  headlight: float = 0.6, background_rgb=(0.0, 0.0, 0.0)):
-        import mujoco
-
         self.cam = camera_from_model(mj_model, camera, height, width, fovy)
         self.height, self.width = int(height), int(width)
         if light_dir is None:
