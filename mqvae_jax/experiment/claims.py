@@ -2,11 +2,17 @@
 interval and a verdict computed from them.
 
 Verdicts: ``holds`` (the interval lies on the claim's side of its bound), ``does not hold``
-(it lies on the other side), ``not measured at this scale`` (the interval straddles the bound,
-or the run lacks what the claim needs: a stage, two seeds, successful trials, a budget that
-binds). Intervals: Wilson score for one success rate, Newcombe's hybrid score interval for the
-difference of two, Student / Welch t for means and for ratios of geometric means (on logs), a
-percentile bootstrap (seeded, so a report is reproducible) for ratios of arithmetic means.
+(it lies on the other side), ``inconclusive`` (the run has the units a verdict needs, but the
+interval straddles the bound), ``not measured at this scale`` (the run lacks what the claim
+needs: too few units, or a quantity it did not measure).
+
+**The unit of replication is the VAE seed.** Every claim is about the method, and the method's
+randomness acts first on the VAE (its seed), then on the world models trained on one VAE's
+latents, then on the trials. A claim gets ``holds`` / ``does not hold`` only with at least
+:data:`MIN_VAE_SEEDS` VAE seeds per method and, for the closed loop, at least
+:data:`MIN_WORLD_MODELS` world models per VAE seed; otherwise it is ``not measured at this scale``
+and says what is missing ("1 VAE seed per method; needs 3"). The intervals resample or summarise
+at that structure (:mod:`mqvae_jax.experiment.stats`); flat procedures come from scipy.
 
 Where the paper gives no number the bound is ours and the row says so: "the same level" of
 reconstruction or prediction is read as "within a factor :data:`PARITY_FACTOR`".
@@ -15,115 +21,23 @@ reconstruction or prediction is read as "within a factor :data:`PARITY_FACTOR`".
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Mapping, Sequence
 
 import numpy as np
 
-Z95 = 1.959963984540054
+from mqvae_jax.experiment import stats as ST
+from mqvae_jax.experiment.stats import Nested
+
 #: "The same level" (of reconstruction / prediction error; the paper gives no number): at most this
 #: factor worse than the method compared with. Our reading, fixed before any run was looked at.
 PARITY_FACTOR = 2.0
-BOOTSTRAP_SAMPLES = 4000
+#: A verdict needs this many VAE seeds per method (the top level of the design) ...
+MIN_VAE_SEEDS = 3
+#: ... and, in the closed loop, this many world models per VAE seed.
+MIN_WORLD_MODELS = 2
 
-HOLDS, FAILS, UNMEASURED = "holds", "does not hold", "not measured at this scale"
-
-
-# --------------------------------------------------------------------------- intervals
-
-
-def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion ``k / n`` (``n >= 1``)."""
-    if n < 1:
-        raise ValueError(f"n: needs at least one trial, got {n}")
-    p = k / n
-    den = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    # the bounds at k = 0 and k = n are exactly 0 and 1 (the formula leaves rounding residue there)
-    return (0.0 if k == 0 else max(0.0, centre - half)), (1.0 if k == n else min(1.0, centre + half))
-
-
-def newcombe(k1: int, n1: int, k2: int, n2: int, z: float = Z95) -> tuple[float, float, float]:
-    """``(p1 - p2, lo, hi)``: Newcombe's hybrid score interval (method 10) of a difference of
-    two independent proportions, built from the two Wilson intervals."""
-    p1, p2 = k1 / n1, k2 / n2
-    l1, u1 = wilson(k1, n1, z)
-    l2, u2 = wilson(k2, n2, z)
-    d = p1 - p2
-    return d, d - math.sqrt((p1 - l1) ** 2 + (u2 - p2) ** 2), d + math.sqrt((u1 - p1) ** 2 + (p2 - l2) ** 2)
-
-
-def _t(df: float) -> float:
-    from scipy import stats
-
-    return float(stats.t.ppf(0.975, df))
-
-
-def t_interval(x: Sequence[float]) -> tuple[float, float, float] | None:
-    """``(mean, lo, hi)``: Student t interval of the mean; None for fewer than 2 values."""
-    x = np.asarray(x, float)
-    if x.size < 2:
-        return None
-    m, se = float(x.mean()), float(x.std(ddof=1) / math.sqrt(x.size))
-    h = _t(x.size - 1) * se
-    return m, m - h, m + h
-
-
-def welch(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float] | None:
-    """``(mean(a) - mean(b), lo, hi)``: Welch's t interval; None if either has < 2 values."""
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    if a.size < 2 or b.size < 2:
-        return None
-    va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size
-    d = float(a.mean() - b.mean())
-    se = math.sqrt(va + vb)
-    if se == 0.0:
-        return d, d, d
-    df = (va + vb) ** 2 / (va ** 2 / (a.size - 1) + vb ** 2 / (b.size - 1))
-    h = _t(df) * se
-    return d, d - h, d + h
-
-
-def geometric_ratio(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float] | None:
-    """``(gm(a) / gm(b), lo, hi)``: ratio of geometric means, Welch's interval on the logs
-    (errors are positive and spread multiplicatively); None if either has < 2 values."""
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    if np.any(a <= 0) or np.any(b <= 0):
-        raise ValueError("geometric_ratio: values must be > 0")
-    w = welch(np.log(a), np.log(b))
-    return None if w is None else tuple(math.exp(v) for v in w)
-
-
-def bootstrap_ratio(a: Sequence[Sequence[float]] | Sequence[float], b, paired: bool = False, seed: int = 0,
-                    n_boot: int = BOOTSTRAP_SAMPLES) -> tuple[float, float, float] | None:
-    """``(mean(a) / mean(b), lo, hi)``, percentile bootstrap. ``a`` and ``b`` are lists of
-    groups (e.g. the per-step iterations of each episode: episodes are resampled, their steps
-    pooled) or of plain values; ``paired`` resamples the same indices of both (equal lengths).
-    None when a side has fewer than 2 groups or its mean is 0."""
-    ga = [np.atleast_1d(np.asarray(g, float)) for g in a]
-    gb = [np.atleast_1d(np.asarray(g, float)) for g in b]
-    if len(ga) < 2 or len(gb) < 2:
-        return None
-    sa, na = np.array([g.sum() for g in ga]), np.array([g.size for g in ga], float)
-    sb, nb = np.array([g.sum() for g in gb]), np.array([g.size for g in gb], float)
-    if sb.sum() == 0:
-        return None
-    point = float((sa.sum() / na.sum()) / (sb.sum() / nb.sum()))
-    rng = np.random.default_rng(seed)
-    ia = rng.integers(0, len(ga), size=(n_boot, len(ga)))
-    ib = ia if paired else rng.integers(0, len(gb), size=(n_boot, len(gb)))
-    if paired and len(ga) != len(gb):
-        raise ValueError(f"bootstrap_ratio: paired needs equal lengths, got {len(ga)} and {len(gb)}")
-    num = sa[ia].sum(1) / na[ia].sum(1)
-    den = sb[ib].sum(1) / nb[ib].sum(1)
-    ok = den > 0
-    r = num[ok] / den[ok]
-    lo, hi = np.percentile(r, [2.5, 97.5])
-    return point, float(lo), float(hi)
-
-
-# --------------------------------------------------------------------------- verdicts
+HOLDS, FAILS, INCONCLUSIVE, UNMEASURED = "holds", "does not hold", "inconclusive", "not measured at this scale"
+VERDICTS = (HOLDS, FAILS, INCONCLUSIVE, UNMEASURED)
 
 
 @dataclasses.dataclass
@@ -140,12 +54,12 @@ class Claim:
 
 def above(lo: float, hi: float, bound: float) -> str:
     """The verdict for a claim "value > bound" with the interval ``[lo, hi]``."""
-    return HOLDS if lo > bound else FAILS if hi <= bound else UNMEASURED
+    return HOLDS if lo > bound else FAILS if hi <= bound else INCONCLUSIVE
 
 
 def below(lo: float, hi: float, bound: float) -> str:
     """The verdict for a claim "value < bound" with the interval ``[lo, hi]``."""
-    return HOLDS if hi < bound else FAILS if lo >= bound else UNMEASURED
+    return HOLDS if hi < bound else FAILS if lo >= bound else INCONCLUSIVE
 
 
 def _f(v, nd=3) -> str:
@@ -156,90 +70,181 @@ def _ci(lo, hi, nd=3) -> str:
     return f"[{_f(lo, nd)}, {_f(hi, nd)}]"
 
 
-def unmeasured(claim: str, paper: str, why: str, ours: str = "–") -> Claim:
-    return Claim(claim, paper, ours, "–", UNMEASURED, why)
+def unmeasured(claim: str, paper: str, why: str, ours: str = "–", interval: str = "–") -> Claim:
+    return Claim(claim, paper, ours, interval, UNMEASURED, why)
+
+
+# --------------------------------------------------------------------------- the replication rule
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}{'' if n == 1 else 's'}"
+
+
+def seed_gap(counts: Mapping[str, int]) -> str | None:
+    """Why seeds per method ``{label: VAE seeds}`` are too few for a verdict, or None."""
+    short = {label: n for label, n in counts.items() if n < MIN_VAE_SEEDS}
+    if not short:
+        return None
+    if len(set(counts.values())) == 1:
+        return f"{_plural(next(iter(counts.values())), 'VAE seed')} per method; needs {MIN_VAE_SEEDS}"
+    return "; ".join(f"{label}: {_plural(n, 'VAE seed')}" for label, n in short.items()) + f"; needs {MIN_VAE_SEEDS}"
+
+
+def replication_gap(policies: Mapping[str, Nested]) -> str | None:
+    """Why a closed-loop claim over ``{label: outcomes}`` is not measured at this scale (too few
+    VAE seeds per method, or a VAE seed with too few world models), or None."""
+    gap = seed_gap({label: x.vae_seeds for label, x in policies.items()})
+    if gap:
+        return gap
+    for label, x in policies.items():
+        thin = sorted(s for s, n in x.world_counts().items() if n < MIN_WORLD_MODELS)
+        if thin:
+            n = x.world_counts()[thin[0]]
+            return (f"{label}: VAE seed{'s' if len(thin) > 1 else ''} {', '.join(map(str, thin))} "
+                    f"{'have' if len(thin) > 1 else 'has'} {_plural(n, 'world model')}; needs {MIN_WORLD_MODELS}")
+    return None
+
+
+def _design(x: Nested) -> str:
+    counts = sorted(set(x.world_counts().values()))
+    worlds = "/".join(map(str, counts))
+    return f"{_plural(x.vae_seeds, 'VAE seed')} x {worlds} world model{'s' if counts != [1] else ''}, {x.trials()} trials"
+
+
+def _how(method: str, what: str) -> str:
+    if method == "hierarchical_bootstrap":
+        return f"hierarchical bootstrap 95 % interval (VAE seeds, then world models, then trials resampled){what}"
+    return f"95 % t interval over the VAE seeds' means{what}"
+
+
+def _clip(iv, lo: float, hi: float):
+    """``(point, lo, hi)`` with the bounds clipped to the values the quantity can take (a t
+    interval of a rate can reach past 0 or 1 with few units)."""
+    return iv if iv is None else (iv[0], max(lo, iv[1]), min(hi, iv[2]))
+
+
+def _verdict(gap: str | None, lo: float, hi: float, bound: float, direction: str) -> str:
+    if gap:
+        return UNMEASURED
+    return above(lo, hi, bound) if direction == "above" else below(lo, hi, bound)
+
+
+# --------------------------------------------------------------------------- closed-loop claims
+
+
+def rate_claim(name: str, paper: str, x: Nested, bound: float, label: str, method: str = "cluster_t",
+               gap: str | None = None) -> Claim:
+    """A success rate above ``bound``; ``gap`` (e.g. the paper's protocol) forces ``not measured``."""
+    if x.trials() < 1:
+        return unmeasured(name, paper, "no trials")
+    iv = _clip(ST.interval(x, method), 0.0, 1.0)
+    k, n = int(x.pooled().sum()), x.trials()
+    ours = f"{k}/{n} = {k / n:.2f} ({_design(x)})"
+    if iv is None:
+        return unmeasured(name, paper, gap or "needs >= 2 VAE seeds or world models for an interval", ours)
+    gap = gap or replication_gap({label: x})
+    _, lo, hi = iv
+    return Claim(name, paper, ours, _ci(lo, hi, 2), _verdict(gap, lo, hi, bound, "above"),
+                 gap or _how(method, f"; holds when it lies above {bound:g}"))
+
+
+def rate_difference_claim(name: str, paper: str, a: Nested, b: Nested, labels: tuple[str, str],
+                          method: str = "cluster_t", gap: str | None = None) -> Claim:
+    """Policy a succeeds more often than policy b (difference of rates over VAE seeds)."""
+    if a.trials() < 1 or b.trials() < 1:
+        return unmeasured(name, paper, "no trials for one of the policies")
+    ka, na, kb, nb = int(a.pooled().sum()), a.trials(), int(b.pooled().sum()), b.trials()
+    ours = f"{labels[0]} {ka}/{na}, {labels[1]} {kb}/{nb} (difference {a.mean() - b.mean():+.2f})"
+    iv = _clip(ST.difference(a, b, method), -1.0, 1.0)
+    gap = gap or replication_gap(dict(zip(labels, (a, b))))
+    if iv is None:
+        return unmeasured(name, paper, gap or "needs >= 2 VAE seeds or world models per policy for an interval", ours)
+    _, lo, hi = iv
+    return Claim(name, paper, ours, _ci(lo, hi, 2), _verdict(gap, lo, hi, 0.0, "above"),
+                 gap or _how(method, " of the difference; holds when it lies above 0"))
+
+
+def ratio_claim(name: str, paper: str, a: Nested, b: Nested, labels: tuple[str, str], bound: float, direction: str,
+                what: str, method: str = "cluster_t", gap: str | None = None) -> Claim:
+    """mean(a) / mean(b) above (``direction="above"``) or below ``bound``."""
+    if a.trials() < 1 or b.trials() < 1:
+        return unmeasured(name, paper, "no values for one of the policies")
+    point = a.pooled().mean() / b.pooled().mean() if b.pooled().mean() else float("nan")
+    ours = f"{what} {_f(point)} ({labels[0]}: {_design(a)}; {labels[1]}: {_design(b)})"
+    iv = ST.ratio(a, b, method)
+    gap = gap or replication_gap(dict(zip(labels, (a, b))))
+    if iv is None:
+        return unmeasured(name, paper, gap or "needs >= 2 VAE seeds or world models per policy for an interval", ours)
+    _, lo, hi = iv
+    return Claim(name, paper, ours, _ci(lo, hi), _verdict(gap, lo, hi, bound, direction),
+                 gap or _how(method, f" of the ratio; holds when it lies {direction} {bound:g}"))
+
+
+def mean_claim(name: str, paper: str, x: Nested, bound: float, what: str, label: str, method: str = "cluster_t",
+               gap: str | None = None) -> Claim:
+    """A mean above ``bound``."""
+    if x.trials() < 1:
+        return unmeasured(name, paper, "no episodes")
+    iv = ST.interval(x, method)
+    ours = f"{what} {_f(x.mean())} ({_design(x)})"
+    if iv is None:
+        return unmeasured(name, paper, gap or "needs >= 2 VAE seeds or world models for an interval", ours)
+    gap = gap or replication_gap({label: x})
+    _, lo, hi = iv
+    return Claim(name, paper, ours, _ci(lo, hi), _verdict(gap, lo, hi, bound, "above"),
+                 gap or _how(method, f"; holds when it lies above {bound:g}"))
+
+
+def difference_claim(name: str, paper: str, a: Nested, b: Nested, labels: tuple[str, str], what: str,
+                     method: str = "cluster_t", gap: str | None = None) -> Claim:
+    """mean(a) < mean(b)."""
+    if a.trials() < 1 or b.trials() < 1:
+        return unmeasured(name, paper, "no episodes for one of the policies")
+    ours = f"{what} {a.mean() - b.mean():+.3g} ({labels[0]}: {_design(a)}; {labels[1]}: {_design(b)})"
+    iv = ST.difference(a, b, method)
+    gap = gap or replication_gap(dict(zip(labels, (a, b))))
+    if iv is None:
+        return unmeasured(name, paper, gap or "needs >= 2 VAE seeds or world models per policy for an interval", ours)
+    _, lo, hi = iv
+    return Claim(name, paper, ours, _ci(lo, hi), _verdict(gap, lo, hi, 0.0, "below"),
+                 gap or _how(method, " of the difference; holds when it lies below 0"))
+
+
+# --------------------------------------------------------------------------- per-VAE-seed claims
 
 
 def sparsity_claim(per_seed_active: Mapping[str, Sequence[int]], latent_dim: int, paper: str, labels: Mapping) -> Claim:
-    """q-VAE: fewer active dims than every other method (t intervals over seeds)."""
+    """q-VAE: fewer active dims than every other method (Welch over seeds, each seed one unit)."""
     name = "sparsity: the q-VAE keeps fewer active latent dims than " + " and ".join(
         labels[m] for m in per_seed_active if m != "qvae")
     if "qvae" not in per_seed_active or len(per_seed_active) < 2:
         return unmeasured(name, paper, "needs the q-VAE and another method trained")
-    # a count lies in [0, latent_dim]: the t interval is clipped to it
-    iv = {m: None if (i := t_interval(v)) is None else (i[0], max(0.0, i[1]), min(float(latent_dim), i[2]))
-          for m, v in per_seed_active.items()}
-    # the validation split at the end of training, every seed (the latent table is the median
-    # model's on the train split, so the two can differ by a dim)
-    ours = "; ".join(f"{labels[m]} {np.mean(v):.3g} of {latent_dim}" for m, v in per_seed_active.items()) \
+    ours = "; ".join(f"{labels[m]} {np.mean(v):.3g} of {latent_dim}" for m, v in per_seed_active.items() if len(v)) \
         + " (validation split, mean over seeds)"
-    if any(i is None for i in iv.values()):
-        return unmeasured(name, paper, "needs >= 2 seeds per method for an interval", ours)
-    q = iv["qvae"]
-    # fewer: the q-VAE's interval below the other's; not fewer: at or above it; else unresolved
-    verdicts = [HOLDS if q[2] < iv[m][1] else FAILS if q[1] >= iv[m][2] else UNMEASURED for m in iv if m != "qvae"]
-    verdict = FAILS if FAILS in verdicts else UNMEASURED if UNMEASURED in verdicts else HOLDS
-    interval = "; ".join(f"{labels[m]} {_ci(i[1], i[2])}" for m, i in iv.items())
+    diffs = {m: ST.welch(per_seed_active["qvae"], v) for m, v in per_seed_active.items() if m != "qvae"}
+    gap = seed_gap({labels[m]: len(v) for m, v in per_seed_active.items()})
+    if any(d is None for d in diffs.values()):
+        return unmeasured(name, paper, gap or "needs >= 2 seeds per method for an interval", ours)
+    verdicts = [below(d[1], d[2], 0.0) for d in diffs.values()]
+    verdict = UNMEASURED if gap else FAILS if FAILS in verdicts else INCONCLUSIVE if INCONCLUSIVE in verdicts else HOLDS
+    interval = "; ".join(f"q-VAE − {labels[m]} {_ci(d[1], d[2])}" for m, d in diffs.items())
     n = {len(v) for v in per_seed_active.values()}
     return Claim(name, paper, ours, interval, verdict,
-                 f"mean over seeds (validation split, std > threshold), t interval, n = {'/'.join(map(str, sorted(n)))} "
-                 "seeds; holds when the q-VAE's interval lies below every other's")
+                 gap or f"Welch 95 % interval of the difference of mean active dims over seeds (validation split, std > "
+                        f"threshold), n = {'/'.join(map(str, sorted(n)))} seeds per method; holds when every "
+                        "difference lies below 0")
 
 
-def parity_claim(name: str, paper: str, ratio: tuple | None, what: str, n_desc: str) -> Claim:
-    """"No worse than ``PARITY_FACTOR`` times": ``ratio = (r, lo, hi)`` of q-VAE error / other's."""
+def parity_claim(name: str, paper: str, a: Sequence[float], b: Sequence[float], what: str, n_desc: str,
+                 paired: bool = False) -> Claim:
+    """"No worse than ``PARITY_FACTOR`` times": ``a`` the q-VAE's per-seed errors, ``b`` the other's
+    (``paired``: the same seeds, e.g. two world models on one VAE each)."""
+    gap = seed_gap({"q-VAE": len(a), "the other": len(b)})
+    ratio = (ST.paired_ratio(a, b) if paired else ST.geometric_ratio(a, b)) if min(len(a), len(b)) >= 2 else None
     if ratio is None:
-        return unmeasured(name, paper, f"needs >= 2 {n_desc} on both sides")
+        return unmeasured(name, paper, gap or f"needs >= 2 {n_desc} on both sides")
     r, lo, hi = ratio
-    return Claim(name, paper, f"{what} ratio {_f(r)}", _ci(lo, hi), below(lo, hi, PARITY_FACTOR),
-                 f"holds when the ratio's upper bound < {PARITY_FACTOR:g} (our reading of 'the same level'); {n_desc}")
-
-
-def rate_claim(name: str, paper: str, k: int, n: int, bound: float) -> Claim:
-    """A success rate above ``bound`` (Wilson interval)."""
-    if n < 1:
-        return unmeasured(name, paper, "no trials")
-    lo, hi = wilson(k, n)
-    return Claim(name, paper, f"{k}/{n} = {k / n:.2f}", _ci(lo, hi, 2), above(lo, hi, bound),
-                 f"Wilson 95 % interval; holds when it lies above {bound:g}")
-
-
-def rate_difference_claim(name: str, paper: str, a: tuple[int, int], b: tuple[int, int], labels: tuple[str, str]) -> Claim:
-    """Policy a succeeds more often than policy b (Newcombe interval of the difference)."""
-    (ka, na), (kb, nb) = a, b
-    if na < 1 or nb < 1:
-        return unmeasured(name, paper, "no trials for one of the policies")
-    d, lo, hi = newcombe(ka, na, kb, nb)
-    return Claim(name, paper, f"{labels[0]} {ka}/{na}, {labels[1]} {kb}/{nb} (difference {d:+.2f})", _ci(lo, hi, 2),
-                 above(lo, hi, 0.0), "Newcombe 95 % interval of the difference; holds when it lies above 0")
-
-
-def ratio_claim(name: str, paper: str, ratio: tuple | None, bound: float, direction: str, what: str,
-                why_missing: str, n_desc: str) -> Claim:
-    """A ratio above (``direction="above"``) or below ``bound``."""
-    if ratio is None:
-        return unmeasured(name, paper, why_missing)
-    r, lo, hi = ratio
-    verdict = above(lo, hi, bound) if direction == "above" else below(lo, hi, bound)
-    return Claim(name, paper, f"{what} {_f(r)}", _ci(lo, hi), verdict,
-                 f"bootstrap 95 % interval; holds when it lies {direction} {bound:g}; {n_desc}")
-
-
-def mean_claim(name: str, paper: str, values: Sequence[float], bound: float, what: str, n_desc: str) -> Claim:
-    """A mean above ``bound`` (t interval)."""
-    iv = t_interval(values)
-    if iv is None:
-        return unmeasured(name, paper, f"needs >= 2 {n_desc}")
-    m, lo, hi = iv
-    return Claim(name, paper, f"{what} {_f(m)}", _ci(lo, hi), above(lo, hi, bound),
-                 f"t 95 % interval; holds when it lies above {bound:g}; n = {len(values)} {n_desc}")
-
-
-def difference_claim(name: str, paper: str, a: Sequence[float], b: Sequence[float], what: str, n_desc: str) -> Claim:
-    """mean(a) < mean(b) (Welch interval of the difference)."""
-    iv = welch(a, b)
-    if iv is None:
-        return unmeasured(name, paper, f"needs >= 2 {n_desc} per policy")
-    d, lo, hi = iv
-    return Claim(name, paper, f"{what} {d:+.3g}", _ci(lo, hi), below(lo, hi, 0.0),
-                 f"Welch 95 % interval of the difference; holds when it lies below 0; {n_desc}")
+    return Claim(name, paper, f"{what} ratio {_f(r)}", _ci(lo, hi), UNMEASURED if gap else below(lo, hi, PARITY_FACTOR),
+                 gap or f"geometric means, t 95 % interval on logs; holds when the ratio's upper bound < "
+                        f"{PARITY_FACTOR:g} (our reading of 'the same level'); {n_desc}")

@@ -5,7 +5,7 @@ argparse, so a stage can be run alone (``mqvae train-vae --help``) or from the p
 Modules are imported lazily so ``mqvae --help`` stays fast.
 
 The six pipeline stages (``collect`` .. ``report``) share one interface:
-``mqvae STAGE [TASK] [--preset P] --out DIR [--set key=value] [--force]``; ``mqvae run``
+``mqvae STAGE [TASK] [--preset P] --out DIR [--set key=value] [--force [STAGE]]``; ``mqvae run``
 chains them (see :mod:`mqvae_jax.experiment.pipeline` and docs/pipeline.md).
 """
 
@@ -13,6 +13,9 @@ from __future__ import annotations
 
 import importlib
 import sys
+
+from mqvae_jax import __version__
+from mqvae_jax.experiment.suggest import did_you_mean
 
 # subcommand -> (module, function, one-line help)
 COMMANDS: dict[str, tuple[str, str, str]] = {
@@ -23,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "train-world": ("mqvae_jax.experiment.pipeline", "train_world_main", "world models on masked and unmasked latents"),
     "evaluate": ("mqvae_jax.experiment.pipeline", "evaluate_main", "closed-loop control with the real-time CEM"),
     "report": ("mqvae_jax.experiment.pipeline", "report_main", "report.md and figures"),
+    "export": ("mqvae_jax.experiment.export", "export_main", "copy a finished run's report inputs without its datasets and models"),
     # Low-level tools outside the pipeline's run folder.
     "train": ("mqvae_jax.experiment.train_cli", "cli_main", "train one method on a dataset folder (no pipeline bookkeeping)"),
     "plot": ("mqvae_jax.experiment.learning_curves", "plot_main", "learning-curve PNGs from a training run's metrics.jsonl"),
@@ -45,13 +49,11 @@ def main(argv=None) -> int:
         print(_usage())
         return 0
     if argv[0] in ("-V", "--version"):
-        from mqvae_jax import __version__
-
         print(__version__)
         return 0
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
-        print(f"mqvae: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        print(f"mqvae: error: unknown command {name!r}{did_you_mean(name, COMMANDS)}\n\n{_usage()}", file=sys.stderr)
         return 2
     module, func, _ = COMMANDS[name]
     fn = getattr(importlib.import_module(module), func)

@@ -1,18 +1,16 @@
-"""The typed configuration of one pipeline run (``mqvae run TASK --preset P``).
+"""The run config's machinery: the one ``--set`` parser, reading and writing ``config.json``,
+validation, stage hashes and the seeds of every random stream.
 
-A :class:`RunConfig` holds one dataclass per stage (``collect``, ``train``, ``analyze``,
-``world``, ``evaluate``, ``report``) plus the q-VAE hyperparameters of every method
-(``methods.<method>``, Tables comp_highway / comp_stretch). :func:`mqvae_jax.experiment.presets.make_config` builds the
-preset for a task (``tiny`` for tests, ``quick`` for a 2-core CPU in minutes, ``paper`` for
-the paper's settings); :func:`apply_overrides` applies ``--set a.b=value`` strings with type
-checking; :func:`validate` rejects a bad config before any work starts, naming the key.
+A :class:`~mqvae_jax.experiment.schema.RunConfig` holds one section per stage, each the owning
+layer's config (:mod:`mqvae_jax.experiment.schema`); :func:`mqvae_jax.experiment.presets.make_config`
+builds a task's preset; :func:`apply_overrides` applies ``--set a.b=value`` strings, coerced by the
+field's type; :func:`validate` rejects a bad config before any work starts, naming the key.
 
-Each stage is skipped on rerun when :func:`stage_hash` (a hash of the config sections that
-stage reads) and the fingerprints of its inputs are unchanged.
+Each stage is skipped on rerun when :func:`stage_hash` (a hash of the config sections that stage
+reads) and the fingerprints of its inputs are unchanged.
 
-Override values: ``int``, ``float``, ``bool`` (true/false/1/0/yes/no), ``str``, and tuples
-written as comma lists (``evaluate.target_heights=0.2,0.3``) or JSON lists. An empty tuple is
-``[]``.
+Override values: ``int``, ``float``, ``bool`` (true/false/1/0/yes/no), ``str``, and tuples written
+as comma lists (``evaluate.target_heights=0.2,0.3``) or JSON lists. An empty tuple is ``[]``.
 """
 
 from __future__ import annotations
@@ -26,11 +24,14 @@ import typing
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-TASKS = ("stretch-reach", "highway")
-PRESET_NAMES = ("tiny", "quick", "paper", "paper-exact")
-METHODS = ("vae", "beta_vae", "qvae")
-MASKINGS = ("masked", "unmasked")
-STAGES = ("collect", "train-vae", "analyze", "train-world", "evaluate", "report")
+from mqvae_jax.core.data import atomic_write_text
+from mqvae_jax.experiment.errors import ConfigError, field_error
+from mqvae_jax.experiment.schema import (  # noqa: F401  (the schema, re-exported: config.RunConfig etc.)
+    ITERATIONS_MODES, MASKINGS, METHODS, PRESET_NAMES, SECTIONS, STAGES, AnalyzeConfig, EvalConfig, MethodsConfig,
+    ReportConfig, RunConfig, TrainStageConfig, WorldStageConfig, run_config, section_classes, task_of,
+)
+from mqvae_jax.experiment.validation import validate_run
+
 #: Which config sections each stage reads (its hash covers these and the task / seed).
 STAGE_SECTIONS = {
     "collect": ("collect",),
@@ -42,20 +43,6 @@ STAGE_SECTIONS = {
 }
 
 
-class ConfigError(ValueError):
-    """An invalid run config; ``key`` is the dotted name of the offending field."""
-
-    def __init__(self, key: str, message: str):
-        self.key = key
-        super().__init__(f"{key}: {message}")
-
-
-from mqvae_jax.experiment.schema import (  # noqa: E402,F401  (the schema, re-exported: config.RunConfig etc.)
-    ITERATIONS_MODES, AnalyzeConfig, CollectConfig, EvalConfig, MethodConfig, MethodsConfig, ReportConfig, RunConfig,
-    TrainStageConfig, WorldStageConfig,
-)
-
-
 # --------------------------------------------------------------------------- seeds
 
 #: Every random stream of a run, by purpose, offset from the run's ``seed``: the one place seeds
@@ -63,16 +50,18 @@ from mqvae_jax.experiment.schema import (  # noqa: E402,F401  (the schema, re-ex
 SEED_OFFSETS = {
     "collect": 0,  # + collect.seed: the dataset (collect.seed moves only the dataset, seed moves everything)
     "subsample": 0,  # the training subsample of train.max_train
-    "vae": 0,  # + 1000 * method index: the base seed of a method's train.num_seeds VAE seeds
-    "analyze": 7,  # which test tuples are reconstructed (Fig. sim_recon)
-    "world": 100,  # + combination index + 1000 * world-model seed index: world-model init and data order
-    "windows": 11,  # which test windows the H-step predictions show (Fig. exp_pred)
+    "vae": 0,  # + 1000 * method index + train.seed: the base seed of a method's train.num_seeds VAE seeds
+    "analyze": 7,  # which test tuples are reconstructed (Fig. 7)
+    # + combination index + 1000 * world-model seed index + 100000 * the VAE seed's place in the
+    # closed loop (0: the median model) + world.seed: world-model init and data order
+    "world": 100,
+    "windows": 11,  # which test windows the H-step predictions show (Fig. 14)
     "evaluate": 500,  # targets / scenes of the closed-loop trials, the same for every policy
 }
 
 
-def run_seed(cfg: "RunConfig", purpose: str, *, method_index: int = 0, combo_index: int = 0,
-             world_seed: int = 0) -> int:
+def run_seed(cfg: RunConfig, purpose: str, *, method_index: int = 0, combo_index: int = 0,
+             world_seed: int = 0, vae_unit: int = 0) -> int:
     """The integer seed of ``purpose`` (a key of :data:`SEED_OFFSETS`) in run ``cfg``."""
     if purpose not in SEED_OFFSETS:
         raise KeyError(f"purpose: unknown seed purpose {purpose!r}; expected one of {sorted(SEED_OFFSETS)}")
@@ -80,13 +69,13 @@ def run_seed(cfg: "RunConfig", purpose: str, *, method_index: int = 0, combo_ind
     if purpose == "collect":
         return base + cfg.collect.seed
     if purpose == "vae":
-        return base + 1000 * method_index
+        return base + 1000 * method_index + cfg.train.seed
     if purpose == "world":
-        return base + combo_index + 1000 * world_seed
+        return base + combo_index + 1000 * world_seed + 100_000 * vae_unit + cfg.world.seed
     return base
 
 
-# --------------------------------------------------------------------------- dict round trip
+# --------------------------------------------------------------------------- coercion
 
 
 def to_dict(obj) -> dict:
@@ -94,32 +83,41 @@ def to_dict(obj) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(obj)))
 
 
-def _type_hints(cls) -> dict:
-    return typing.get_type_hints(cls)
+def _as_list(key: str, value: Any) -> list:
+    if isinstance(value, str):
+        s = value.strip()
+        if s.startswith("["):
+            try:
+                return json.loads(s)
+            except json.JSONDecodeError as e:
+                raise ConfigError(key, f"invalid JSON list {value!r} ({e})") from None
+        return [] if s == "" else [v.strip() for v in s.strip("()").split(",") if v.strip()]
+    if not isinstance(value, (list, tuple)):
+        raise ConfigError(key, f"expected a list, got {value!r}")
+    return list(value)
+
+
+def _coerce_union(key: str, value: Any, tp) -> Any:
+    args = typing.get_args(tp)
+    if type(None) in args and (value is None or (isinstance(value, str) and value.strip().lower() in ("none", "null"))):
+        return None
+    errors = []
+    for alt in (a for a in args if a is not type(None)):
+        try:
+            return _coerce(key, value, alt)
+        except ConfigError as e:
+            errors.append(str(e).split(": ", 1)[1])
+    raise ConfigError(key, " or ".join(errors))
 
 
 def _coerce(key: str, value: Any, tp) -> Any:
     """Convert ``value`` (a Python value or an override string) to ``tp``; ConfigError if not."""
     origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType) and type(None) in typing.get_args(tp):
-        if value is None or (isinstance(value, str) and value.strip().lower() in ("none", "null")):
-            return None
-        (inner,) = [a for a in typing.get_args(tp) if a is not type(None)]
-        return _coerce(key, value, inner)
+    if origin in (typing.Union, types.UnionType):
+        return _coerce_union(key, value, tp)
     if origin is tuple:
         (elem,) = {a for a in typing.get_args(tp) if a is not Ellipsis}
-        if isinstance(value, str):
-            s = value.strip()
-            if s.startswith("["):
-                try:
-                    value = json.loads(s)
-                except json.JSONDecodeError as e:
-                    raise ConfigError(key, f"invalid JSON list {value!r} ({e})") from None
-            else:
-                value = [] if s == "" else [v.strip() for v in s.strip("()").split(",") if v.strip()]
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(key, f"expected a list of {elem.__name__}, got {value!r}")
-        return tuple(_coerce(f"{key}[{i}]", v, elem) for i, v in enumerate(value))
+        return tuple(_coerce(f"{key}[{i}]", v, elem) for i, v in enumerate(_as_list(key, value)))
     if tp is bool:
         if isinstance(value, bool):
             return value
@@ -159,37 +157,70 @@ def _coerce(key: str, value: Any, tp) -> Any:
     raise TypeError(f"{key}: unsupported config field type {tp}")
 
 
-def from_dict(d: Mapping, cls=RunConfig, prefix: str = ""):
-    """Build ``cls`` from a (possibly partial) nested dict; unknown keys raise ConfigError."""
-    hints = _type_hints(cls)
+def _hints(cls) -> dict:
+    return typing.get_type_hints(cls)
+
+
+def _build(cls, kwargs: Mapping, key: str):
+    """``cls(**kwargs)``; a rule its ``__post_init__`` enforces becomes a ConfigError on ``key.field``."""
+    try:
+        return cls(**kwargs)
+    except ValueError as e:
+        raise field_error(key, e, cls) from None
+
+
+def _section_from(cls, d: Mapping, key: str, base=None):
+    """A config dataclass ``cls`` from a (possibly partial) dict, on top of ``base``'s values."""
+    if not isinstance(d, Mapping):
+        raise ConfigError(key, f"expected a section (mapping), got {d!r}")
+    hints = _hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
-    kwargs = {}
+    kwargs = {} if base is None else {n: getattr(base, n) for n in names}
     for k, v in d.items():
-        key = f"{prefix}{k}"
         if k not in names:
-            raise ConfigError(key, f"unknown key; expected one of {sorted(names)}")
-        tp = hints[k]
+            raise ConfigError(f"{key}.{k}" if key else k, f"unknown key; expected one of {sorted(names)}")
+        sub = getattr(base, k, None) if base is not None else None
+        tp = type(sub) if dataclasses.is_dataclass(sub) else hints[k]
         if dataclasses.is_dataclass(tp):
-            if not isinstance(v, Mapping):
-                raise ConfigError(key, f"expected a section (mapping), got {v!r}")
-            kwargs[k] = from_dict(v, tp, prefix=f"{key}.")
+            kwargs[k] = _section_from(tp, v, f"{key}.{k}" if key else k, sub)
         else:
-            kwargs[k] = _coerce(key, v, tp)
-    return cls(**kwargs)
+            kwargs[k] = _coerce(f"{key}.{k}" if key else k, v, tp)
+    return _build(cls, kwargs, key)
+
+
+def from_dict(d: Mapping, base: RunConfig | None = None) -> RunConfig:
+    """A :class:`RunConfig` from a (possibly partial) nested dict, on top of ``base`` (default: the
+    task's defaults, :func:`~mqvae_jax.experiment.schema.run_config`); unknown keys raise
+    :class:`ConfigError` naming them."""
+    if not isinstance(d, Mapping):
+        raise ConfigError("config", f"expected a mapping of sections, got {type(d).__name__}")
+    name = d.get("task", base.task if base is not None else None)
+    if not isinstance(name, str):
+        raise ConfigError("task", f"expected a task name, got {name!r}")
+    if base is None or base.task != name:
+        base = run_config(task_of(name))
+    return _section_from(RunConfig, {k: v for k, v in d.items()}, "", base)
+
+
+def merge(*parts: Mapping) -> dict:
+    """Nested dicts merged left to right (later values win; sections merge key by key)."""
+    out: dict = {}
+    for p in parts:
+        for k, v in p.items():
+            out[k] = merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) else v
+    return out
 
 
 def load_config(path) -> RunConfig:
     """Read a resolved config (``config.json`` of a run, or a file with a ``config`` key)."""
     d = json.loads(Path(path).read_text())
-    if "config" in d and isinstance(d["config"], Mapping):
+    if isinstance(d, Mapping) and isinstance(d.get("config"), Mapping):
         d = d["config"]
     return validate(from_dict(d))
 
 
 def save_config(cfg: RunConfig, path, **extra) -> None:
     """Write the resolved config as JSON (with ``extra`` top-level fields such as overrides)."""
-    from mqvae_jax.core.data import atomic_write_text
-
     payload = {**extra, "config": to_dict(cfg), "stage_hashes": {s: stage_hash(cfg, s) for s in STAGES}}
     atomic_write_text(path, json.dumps(payload, indent=2, sort_keys=True))
 
@@ -199,19 +230,20 @@ def save_config(cfg: RunConfig, path, **extra) -> None:
 
 def apply_overrides(cfg, overrides: Sequence[str], prefix: str = ""):
     """Apply ``a.b=value`` strings in order to a tree of config dataclasses (a :class:`RunConfig`,
-    or a frozen one such as :class:`~mqvae_jax.core.losses.QVAEConfig`); returns a new tree, ``cfg``
-    is not changed. The one ``--set`` parser of the project: ``mqvae run`` and ``mqvae train``
-    both use it.
+    or any frozen one such as :class:`~mqvae_jax.core.losses.QVAEConfig`); returns a new tree. The
+    one ``--set`` parser of the project: ``mqvae run`` and ``mqvae train`` both use it.
 
-    Unknown keys, sections assigned a value and values of the wrong type raise
-    :class:`ConfigError` naming the key (``prefix`` is prepended to it in messages).
+    Unknown keys, sections assigned a value, values of the wrong type and values a section's own
+    rules refuse raise :class:`ConfigError` naming the key (``prefix`` is prepended to it).
     """
-    cfg = copy.deepcopy(cfg)  # sections the overrides do not touch must not be shared with the input
     for item in overrides:
         if "=" not in item:
             raise ConfigError(item, "override must look like section.key=value")
         key, value = item.split("=", 1)
-        cfg = _set_path(cfg, key.strip().split("."), value, prefix)
+        parts = key.strip().split(".")
+        if isinstance(cfg, RunConfig) and parts == ["task"]:
+            raise ConfigError("task", "is the command's TASK argument, not a --set key")
+        cfg = _set_path(cfg, parts, value, prefix)
     return cfg
 
 
@@ -222,34 +254,64 @@ def _set_path(obj, parts: Sequence[str], value: str, prefix: str, done: Sequence
     names = {f.name for f in dataclasses.fields(obj)}
     if p not in names:
         raise ConfigError(here, f"unknown key; expected one of {sorted(names)}")
-    tp = _type_hints(type(obj))[p]
+    cur = getattr(obj, p)
+    tp = type(cur) if dataclasses.is_dataclass(cur) else _hints(type(obj))[p]
+    section = prefix + ".".join(done)
     if len(parts) == 1:
         if dataclasses.is_dataclass(tp):
             sub = sorted(f.name for f in dataclasses.fields(tp))
             raise ConfigError(here, f"is a section; set one of its keys {sub}")
-        return dataclasses.replace(obj, **{p: _coerce(here, value, tp)})
-    if not dataclasses.is_dataclass(tp):
+        new = _coerce(here, value, tp)
+    elif not dataclasses.is_dataclass(tp):
         raise ConfigError(here, f"is a value, not a section (cannot set {'.'.join(parts)})")
-    return dataclasses.replace(obj, **{p: _set_path(getattr(obj, p), parts[1:], value, prefix, [*done, p])})
+    else:
+        new = _set_path(cur, parts[1:], value, prefix, [*done, p])
+    try:
+        return dataclasses.replace(obj, **{p: new})
+    except ValueError as e:
+        raise field_error(section, e, type(obj)) from None
 
 
 def copy_config(cfg: RunConfig) -> RunConfig:
-    return from_dict(to_dict(cfg))
+    return copy.deepcopy(cfg)
 
 
 # --------------------------------------------------------------------------- validation
 
 
 def validate(cfg: RunConfig) -> RunConfig:
-    """Check every rule (:mod:`mqvae_jax.experiment.validation`); raise :class:`ConfigError`
-    naming the first bad key. Returns ``cfg``."""
-    from mqvae_jax.experiment.validation import validate_config
-
-    return validate_config(cfg)
+    """Every section's own rules, then the rules across sections
+    (:mod:`mqvae_jax.experiment.validation`); raise :class:`ConfigError` naming the first bad key.
+    Returns ``cfg``."""
+    return validate_run(cfg)
 
 
 # --------------------------------------------------------------------------- hashing
 
+#: The keys each section had before the sections became the layers' own configs: a stage's hash
+#: covers these (with these values where a task's section no longer has them) and, of the keys
+#: added since, the ones set away from their default, so the runs made before keep their hashes.
+LEGACY_KEYS = {
+    "collect": {"preset": "quick", "sizes": [], "seed": 0, "explore_prob": 0.0, "random_goal_prob": 0.0,
+                "workers": 0, "camera_exposure": 1.0, "camera_light_jitter": 0.0, "camera_sensor_noise": 0.0},
+    "train": dict.fromkeys(("methods", "num_seeds", "epochs", "batch_size", "learning_rate", "latent_dim", "k_dof",
+                            "checkpoint_every", "keep_checkpoints", "max_train", "compute_dtype", "vec_standardize",
+                            "workers")),
+    "analyze": dict.fromkeys(("threshold", "num_recon", "split", "batch_size", "probe", "probe_mlp_steps",
+                              "probe_seeds", "minimal_max_loss", "minimal_steps")),
+    "world": dict.fromkeys(("maskings", "dyn_hidden", "rew_hidden", "dyn_lr", "rew_lr", "batch_size", "epochs",
+                            "predict_delta", "horizon", "num_pred", "num_seeds", "ensemble_size", "standardize_input",
+                            "nll_beta", "workers")),
+    "evaluate": {**dict.fromkeys(("combos", "budget_s", "budget_scale", "cpu_constrained", "num_candidates",
+                                  "horizon", "max_iterations", "elite_ratio", "smoothing", "init_std", "max_steps",
+                                  "iterations_mode", "fixed_iterations", "replay_from", "propagation",
+                                  "disagreement_penalty", "parallel_episodes", "env_workers", "calibration_episodes",
+                                  "plan_devices")),
+                 "target_heights": [0.2, 0.3, 0.4], "trials": 5, "episodes": 300},
+    "methods": dict.fromkeys(("q", "q_c", "zeta", "beta", "gamma")),
+    "report": dict.fromkeys(("dpi",)),
+}
+#: Of those, the ones that were left out of the hash at these defaults already.
 _LATER_FIELDS = {
     "train": {"compute_dtype": "float32", "vec_standardize": False, "workers": 0},
     "analyze": {"probe": True, "probe_mlp_steps": 1500, "probe_seeds": 0, "minimal_max_loss": 0.005,
@@ -274,23 +336,58 @@ def _digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:16]
 
 
+def _legacy_value(v):
+    """A value as the legacy schema held it: a per-component tuple of equal values (the CEM's
+    ``init_std`` broadcast over the action) is the scalar it was written as."""
+    if isinstance(v, list) and v and all(isinstance(x, float) for x in v) and len(set(v)) == 1:
+        return v[0]
+    return v
+
+
+def _section_view(sec: str, values: dict, defaults: dict) -> dict:
+    """A section as its stage hash sees it (see :data:`LEGACY_KEYS`)."""
+    legacy = LEGACY_KEYS.get(sec)
+    if legacy is None:
+        return values
+    out = {}
+    for k, old in legacy.items():
+        if k in values:
+            out[k] = _legacy_value(values[k]) if sec == "evaluate" and k == "init_std" else values[k]
+        elif old is not None:
+            out[k] = old  # a key the task's section no longer has, at the value every run had
+    out.update({k: v for k, v in values.items() if k not in legacy and v != defaults.get(k)})
+    return out
+
+
+def _hash_view(cfg: RunConfig) -> dict:
+    """The config dict every stage hash is taken from."""
+    d = to_dict(cfg)
+    defaults = to_dict(run_config(task_of(cfg.task)))
+    out = {k: d[k] for k in ("task", "preset", "seed", "label")}
+    for sec in SECTIONS:
+        if sec == "methods":
+            out[sec] = {m: _section_view("methods", d[sec][m], defaults[sec][m]) for m in d[sec]}
+        else:
+            out[sec] = _section_view(sec, d[sec], defaults[sec])
+    return out
+
+
 def stage_config(cfg: RunConfig, stage: str) -> dict:
     """The part of ``cfg`` that ``stage`` reads (what its hash covers)."""
     if stage not in STAGE_SECTIONS:
         raise ConfigError("stage", f"unknown stage {stage!r}; expected one of {list(STAGES)}")
-    d = to_dict(cfg)
+    d = _hash_view(cfg)
     out = {"task": d["task"], "seed": d["seed"]}
     for sec in STAGE_SECTIONS[stage]:
         out[sec] = d[sec]
     for sec, defaults in _LATER_FIELDS.items():
-        # fields added after runs were made: at their default they stay out of the hash, so
-        # those runs keep their hashes
+        # fields added after runs were made: at their default they stay out of the hash
         if isinstance(out.get(sec), dict):
             out[sec] = {k: v for k, v in out[sec].items() if not (k in defaults and v == defaults[k])}
     if isinstance(out.get("collect"), dict):
-        # how many processes collect does not change the data (tested), so a collection
-        # resumes across calls with any value
-        out["collect"] = {k: v for k, v in out["collect"].items() if k != "workers"}
+        # what does not change the data (how many processes collect, tested) is left out, so a
+        # collection resumes across calls with any value
+        out["collect"] = {k: v for k, v in out["collect"].items() if k not in ("workers", *cfg.collect.NOT_HASHED)}
     if isinstance(out.get("evaluate"), dict):
         # nor how many processes step the evaluation's simulators
         out["evaluate"] = {k: v for k, v in out["evaluate"].items() if k != "env_workers"}
@@ -298,6 +395,9 @@ def stage_config(cfg: RunConfig, stage: str) -> dict:
         # nor how many processes train the methods / combinations (mqvae_jax.experiment.parallel)
         if isinstance(out.get(sec), dict):
             out[sec] = {k: v for k, v in out[sec].items() if k != "workers"}
+    if stage in ("analyze", "train-world") and cfg.evaluate.vae_seeds != 1:
+        # how many VAE seeds get a mask and world models (at the default 1, out of the hash)
+        out["vae_seeds"] = cfg.evaluate.vae_seeds
     if stage == "train-vae":
         # Only the trained methods' hyperparameters matter.
         out["methods"] = {m: d["methods"][m] for m in cfg.train.methods}
@@ -306,7 +406,7 @@ def stage_config(cfg: RunConfig, stage: str) -> dict:
         full = copy.deepcopy(d)
         for sec, names in _LATER_REPORT_FIELDS.items():
             for k in names:
-                if full[sec].get(k) == _LATER_FIELDS[sec][k]:
+                if k in full[sec] and full[sec][k] == _LATER_FIELDS[sec][k]:
                     del full[sec][k]
         out["label"], out["preset"], out["all"] = d["label"], d["preset"], full
     return out

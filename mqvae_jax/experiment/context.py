@@ -1,18 +1,14 @@
-"""What every stage function gets (:class:`StageContext`), the error a stage raises, and the task
-modules the stages drive (``envs.stretch_reach``, ``envs.highway``)."""
+"""What every stage function gets (:class:`StageContext`): the config, the run folder, the stage's
+own folder and the task (:class:`envs.task.Task`) the run is about."""
 
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import sys
 from pathlib import Path
 
-from mqvae_jax.experiment.config import TASKS, ConfigError, RunConfig
-
-
-class StageError(RuntimeError):
-    """A stage cannot run (a missing upstream stage, a bad artifact)."""
+from mqvae_jax.experiment.schema import RunConfig, task_of
+from mqvae_jax.experiment.errors import StageError  # noqa: F401  (stages raise it; re-exported)
 
 
 @dataclasses.dataclass
@@ -36,6 +32,11 @@ class StageContext:
     def dir(self) -> Path:
         return self.workdir if self.workdir is not None else self.root / self.stage
 
+    @property
+    def task(self):
+        """The run's :class:`envs.task.Task`."""
+        return task_of(self.cfg.task)
+
     def path(self, stage: str) -> Path:
         return self.root / stage
 
@@ -44,19 +45,11 @@ class StageContext:
             print(f"[{self.stage}] {msg}", file=sys.stderr, flush=True)
 
 
-def task_module(task: str):
-    """``envs.stretch_reach`` or ``envs.highway`` (imported lazily: mujoco / highway-env)."""
-    name = {"stretch-reach": "envs.stretch_reach", "highway": "envs.highway"}.get(task)
-    if name is None:
-        raise ConfigError("task", f"unknown task {task!r}; expected one of {list(TASKS)}")
-    return importlib.import_module(name)
-
-
 def progress_items(items, progress: bool, desc: str):
     """``items`` as a list, behind a transient tqdm bar when ``progress``."""
+    from tqdm.auto import tqdm  # a bar only when asked: worker processes import this module too
+
     items = list(items)
     if not progress:
         return items
-    from tqdm.auto import tqdm
-
     return tqdm(items, desc=desc, unit="item", leave=False)

@@ -1,10 +1,9 @@
 """The report's figures, one function per figure of the paper.
 
 Each takes plain arrays / dicts and an output path, so notebooks can call them on their own
-data. Paper labels: ``learn`` (sim_learn), ``recon_img`` / ``recon_vec`` (sim_recon),
-``sparse`` (sim_sparse), ``latent`` (sim_latent / exp_latent), ``world_nll`` (sim_world),
-``pred_img`` / ``pred_vec`` (exp_pred), ``reward`` (exp_reward), ``ctrl`` (sim_ctrl) and
-``result`` (exp_result). The learning curves of training runs (Fig. sim_learn, ``mqvae plot``)
+data. The paper's figures: ``learn`` (Fig. 6), ``recon_img`` / ``recon_vec`` (Fig. 7),
+``sparse`` (Fig. 8), ``latent`` (Figs. 9, 13), ``world_nll`` (Fig. 11), ``pred_img`` /
+``pred_vec`` (Fig. 14), ``reward`` (Fig. 15), ``ctrl`` (Fig. 10) and ``result`` (Fig. 16). The learning curves of training runs (Fig. 6, ``mqvae plot``)
 are :mod:`mqvae_jax.experiment.learning_curves`.
 """
 
@@ -19,15 +18,18 @@ from mqvae_jax.experiment.learning_curves import (  # noqa: F401 - the `mqvae pl
     YLABELS, build_plot_parser, plot_learning_curves, plot_main,
 )
 
-METHOD_LABEL = {"vae": "VAE", "beta_vae": "β-VAE", "qvae": "q-VAE"}
+from mqvae_jax.experiment.schema import METHOD_LABEL  # noqa: F401  (one owner of the labels)
+from mqvae_jax.experiment.stats import mean_interval as t_interval
+from mqvae_jax.experiment.stats import wilson
+
 MASK_LABEL = {"masked": "w/ mask", "unmasked": "w/o mask"}
 
 
 def _plt():
-    import matplotlib
+    import matplotlib  # matplotlib (~0.4 s with pyplot) loads on the first figure, not with the report's imports
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # the slow part (~0.3 s); after use("Agg"), so no GUI backend is tried
 
     return plt
 
@@ -51,7 +53,7 @@ def combo_label(name: str) -> str:
 
 
 def plot_latent_std(stds: Mapping[str, Sequence[float]], threshold: float, path, dpi: int = 110, title: str = ""):
-    """Fig. sim_latent / exp_latent: per method, the per-dimension std of the encoder means
+    """Figs. 9 and 13: per method, the per-dimension std of the encoder means
     sorted in decreasing order, on one y-scale shared by the methods, with the ``threshold``
     line; the count above it in each title. A last panel overlays every method's spectrum on a
     log scale, so a spectrum that declines smoothly (no clear cut) is told from one that
@@ -86,7 +88,7 @@ def plot_latent_std(stds: Mapping[str, Sequence[float]], threshold: float, path,
 
 
 def plot_sparsity(per_seed: Mapping[str, Sequence[float]], median_model: Mapping[str, float], path, dpi: int = 110):
-    """Fig. sim_sparse: Hoyer sparsity per method, one dot per seed (validation split, from
+    """Fig. 8: Hoyer sparsity per method, one dot per seed (validation split, from
     training) with their mean, and the median model's value (analysis split) as a red diamond.
     Dots, not boxes: the quick presets train two seeds."""
     plt = _plt()
@@ -115,7 +117,7 @@ def _jitter(n: int, width: float = 0.18) -> np.ndarray:
 
 
 def plot_recon_images(originals, recons: Mapping[str, np.ndarray], path, dpi: int = 110):
-    """Fig. sim_recon (a): first row the observed images, then one row per method."""
+    """Fig. 7 (a): first row the observed images, then one row per method."""
     plt = _plt()
     n = originals.shape[0]
     rows = 1 + len(recons)
@@ -134,7 +136,7 @@ def plot_recon_images(originals, recons: Mapping[str, np.ndarray], path, dpi: in
 
 
 def plot_recon_vectors(vec, recons: Mapping[str, np.ndarray], path, dpi: int = 110, names: Sequence[str] | None = None):
-    """Fig. sim_recon (b): per sample, the observed vector and each method's reconstruction."""
+    """Fig. 7 (b): per sample, the observed vector and each method's reconstruction."""
     plt = _plt()
     n, d = vec.shape
     names = list(names) if names else [f"x{j}" for j in range(d)]
@@ -153,7 +155,7 @@ def plot_recon_vectors(vec, recons: Mapping[str, np.ndarray], path, dpi: int = 1
 
 
 def plot_learning(run_dirs: Mapping[str, Path], path, dpi: int = 110):
-    """Fig. sim_learn via :func:`mqvae_jax.experiment.learning_curves.plot_learning_curves`
+    """Fig. 6 via :func:`mqvae_jax.experiment.learning_curves.plot_learning_curves`
     (median and 25-75 % band over seeds of the validation reconstruction errors)."""
 
     return plot_learning_curves([run_dirs[m] for m in run_dirs], path, metrics=("img_mse", "vec_mse"),
@@ -161,7 +163,7 @@ def plot_learning(run_dirs: Mapping[str, Path], path, dpi: int = 110):
 
 
 def plot_world_nll(nll: Mapping[str, Mapping[str, np.ndarray]], path, dpi: int = 110):
-    """Fig. sim_world: test-set NLL of dynamics and reward, one box per method x masking (over
+    """Fig. 11: test-set NLL of dynamics and reward, one box per method x masking (over
     hundreds of test tuples). The dynamics NLL sums over the state's dimensions, so a masked
     model (fewer dims) and an unmasked one are not on the same footing; the reward NLL is."""
     plt = _plt()
@@ -177,7 +179,7 @@ def plot_world_nll(nll: Mapping[str, Mapping[str, np.ndarray]], path, dpi: int =
 
 
 def plot_predictions_images(preds: Mapping[str, Mapping[str, np.ndarray]], path, dpi: int = 110, sample: int = 0):
-    """Fig. exp_pred (a): for one test window, true frames ``x_t .. x_{t+H}`` and each
+    """Fig. 14 (a): for one test window, true frames ``x_t .. x_{t+H}`` and each
     combo's decoded open-loop predictions."""
     plt = _plt()
     names = [n for n in preds if preds[n].get("pred_img") is not None and len(preds[n]["pred_img"]) > sample]
@@ -203,7 +205,7 @@ def plot_predictions_images(preds: Mapping[str, Mapping[str, np.ndarray]], path,
 
 def plot_predictions_vectors(preds: Mapping[str, Mapping[str, np.ndarray]], path, dpi: int = 110, sample: int = 0,
                              names_vec: Sequence[str] | None = None):
-    """Fig. exp_pred (b): the vector observation over the horizon, true vs predicted."""
+    """Fig. 14 (b): the vector observation over the horizon, true vs predicted."""
     plt = _plt()
     names = [n for n in preds if preds[n].get("pred_vec") is not None and len(preds[n]["pred_vec"]) > sample]
     if not names:
@@ -225,7 +227,7 @@ def plot_predictions_vectors(preds: Mapping[str, Mapping[str, np.ndarray]], path
 
 
 def plot_reward_pred(rewards: Mapping[str, tuple], path, dpi: int = 110):
-    """Fig. exp_reward: one-step predicted vs true reward on the test split, per combo."""
+    """Fig. 15: one-step predicted vs true reward on the test split, per combo."""
     plt = _plt()
     names = list(rewards)
     fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names), 3.2), squeeze=False)
@@ -244,8 +246,6 @@ def plot_reward_pred(rewards: Mapping[str, tuple], path, dpi: int = 110):
 def _mean_ci(ax, x, values, color, label=None):
     """The mean of ``values`` at ``x`` with its t 95 % interval as an error bar (a dot alone
     for a single value)."""
-    from mqvae_jax.experiment.claims import t_interval
-
     v = np.asarray(values, float)
     if v.size == 0:
         return
@@ -256,8 +256,6 @@ def _mean_ci(ax, x, values, color, label=None):
 
 def _rate_ci(ax, x, k, n, color, label=None):
     """A success rate ``k / n`` at ``x`` with its Wilson 95 % interval."""
-    from mqvae_jax.experiment.claims import wilson
-
     if n < 1:
         return
     lo, hi = wilson(k, n)
@@ -276,7 +274,7 @@ def _flat_note(ax, data, value, what):
 
 def plot_ctrl(episodes: Mapping[str, Sequence[Mapping]], path, dpi: int = 110, max_steps: int | None = None,
               max_iterations: int | None = None, calibration_only: bool = False):
-    """Fig. sim_ctrl: per policy, the rate of episodes that survived every step (Wilson 95 %
+    """Fig. 10: per policy, the rate of episodes that survived every step (Wilson 95 %
     interval), the steps survived per episode (one dot per episode, mean and t interval; the
     axis spans 0 .. ``max_steps``) and the CEM iterations per control step (mean of each
     episode, t interval; the axis spans 0 .. ``max_iterations``, the most a step may run).
@@ -314,7 +312,7 @@ def plot_ctrl(episodes: Mapping[str, Sequence[Mapping]], path, dpi: int = 110, m
 
 def plot_result(episodes: Mapping[str, Sequence[Mapping]], heights: Sequence[float], path, dpi: int = 110,
                 max_steps: int | None = None, max_iterations: int | None = None, success_distance: float | None = None):
-    """Fig. exp_result, per target height (x axis) and policy (colour): the success rate with its
+    """Fig. 16, per target height (x axis) and policy (colour): the success rate with its
     Wilson 95 % interval; the final tip-target distance of every trial [m]; the steps until
     success or the ``max_steps`` limit of every trial; the mean reward per step of every trial;
     the CEM iterations per step (each trial's mean, and their mean with a t 95 % interval; the

@@ -1,4 +1,4 @@
-"""Learning curves of VAE training runs (Fig. sim_learn) and ``mqvae plot``, which draws them.
+"""Learning curves of VAE training runs (Fig. 6) and ``mqvae plot``, which draws them.
 
 :func:`plot_learning_curves` reads each run folder's ``metrics.jsonl`` and draws, per metric,
 the median over seeds and the 25-75 % band against the epoch; :func:`plot_main` is the
@@ -15,6 +15,7 @@ from typing import Sequence
 
 import numpy as np
 
+from mqvae_jax.experiment.errors import CLIExit, ConfigError, Parser, cli_errors
 from mqvae_jax.vae.config import TrainingError
 from mqvae_jax.vae.records import read_metrics
 
@@ -25,12 +26,12 @@ YLABELS = {"img_mse": "validation MSE per pixel (intensity in [0, 1])", "vec_mse
 
 def plot_learning_curves(run_dirs: Sequence, out_png, metrics: Sequence[str] = ("img_mse", "vec_mse"),
                          labels: Sequence[str] | None = None):
-    """Fig. ``sim_learn``: validation reconstruction error vs epoch, median over seeds and
+    """Fig. 6: validation reconstruction error vs epoch, median over seeds and
     the 25-75 % band, one line per run (method). Returns the output path."""
-    import matplotlib
+    import matplotlib  # matplotlib (~0.4 s with pyplot) loads when curves are drawn, not with `mqvae plot --help`
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # the slow part (~0.3 s); after use("Agg"), so no GUI backend is tried
 
     titles = {"img_mse": "Image $x_{img}$: MSE", "vec_mse": "Vector $x_{vec}$: MSE",
               "img_nll": "Image $x_{img}$: CB NLL", "vec_nll": "Vector $x_{vec}$: NLL"}
@@ -72,11 +73,12 @@ def plot_learning_curves(run_dirs: Sequence, out_png, metrics: Sequence[str] = (
 
 def build_plot_parser() -> argparse.ArgumentParser:
     """The argument parser of ``mqvae plot`` (also read by the docs-command test)."""
-    p = argparse.ArgumentParser(prog="mqvae plot", description="learning curves (Fig. sim_learn) of training runs")
-    p.add_argument("runs", nargs="+", help="run folders written by train-vae")
+    p = Parser(prog="mqvae plot", description="learning curves (Fig. 6) of training runs")
+    p.add_argument("runs", nargs="+", help="training run folders: train-vae/<method> of a run folder, or mqvae train's --out")
     p.add_argument("--out", required=True, help="output PNG")
     p.add_argument("--metrics", default="img_mse,vec_mse", help="comma-separated metric names (metrics.jsonl keys)")
     p.add_argument("--labels", default=None, help="comma-separated legend names, one per run")
+    p.add_argument("--debug", action="store_true", help="show the traceback of an error instead of one line")
     return p
 
 
@@ -87,6 +89,16 @@ def plot_main(argv=None) -> int:
     labels = a.labels.split(",") if a.labels else None
     if labels is not None and len(labels) != len(a.runs):
         p.error(f"--labels: {len(labels)} names for {len(a.runs)} runs")
-    out = plot_learning_curves(a.runs, a.out, tuple(a.metrics.split(",")), labels)
+    try:
+        with cli_errors("mqvae plot", debug=a.debug):
+            for rd in a.runs:
+                if not Path(rd).is_dir():
+                    raise ConfigError("runs", f"{rd} is not a folder (give a training run: train-vae/<method> of "
+                                              "a run folder, or the --out of mqvae train)")
+                if not (Path(rd) / "metrics.jsonl").is_file():
+                    raise ConfigError("runs", f"{rd} holds no metrics.jsonl: not a training run folder")
+            out = plot_learning_curves(a.runs, a.out, tuple(a.metrics.split(",")), labels)
+    except CLIExit as e:
+        return e.code
     print(out)
     return 0

@@ -21,8 +21,12 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import pickle
+import threading
+import time
 from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from typing import Callable, Sequence
+
+import jax
 
 from mqvae_jax.core.processes import compile_cache_env, cores, environ
 
@@ -36,8 +40,6 @@ def job_workers(requested: int, n_jobs: int, log: Callable[[str], None] | None =
     ``log`` is told when a request for more is overridden."""
     if n_jobs <= 1:
         return 1
-    import jax
-
     if jax.default_backend() != "cpu":
         if requested > 1 and log is not None:
             log(f"{requested} worker processes requested, 1 used: workers run on the CPU, the jobs stay on "
@@ -55,9 +57,6 @@ def _worker_env() -> dict:
 def _exit_with_parent(parent_pid: int) -> None:
     """Worker initializer: end this process when the parent is gone (killed, not only
     interrupted), so no orphan goes on writing a run folder whose lock has been released."""
-    import threading
-    import time
-
     def watch():
         while os.getppid() == parent_pid:
             time.sleep(1.0)

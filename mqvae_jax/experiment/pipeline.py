@@ -19,6 +19,16 @@ outputs are still there; ``--force`` (all stages) or ``--force STAGE`` reruns. A
 config changed starts from an empty folder; one that was interrupted with the same config
 keeps its folder (VAE training resumes from its checkpoints).
 
+Before a stage runs or is skipped, every upstream stage it reads must be up to date under the
+config in use: its recorded config hash, inputs and output files
+(:func:`mqvae_jax.experiment.records.check_inputs`). Otherwise the command stops with one line
+naming the stage, the changed key or file and the command that reruns it, before anything is
+written; the report is thus only made from stages built with the config it prints. A stage
+command without TASK reads ``DIR/config.json`` through
+:func:`mqvae_jax.experiment.artifacts.load_run_config`, which refuses a file whose config is
+not its preset + overrides. A command refused before it wrote anything leaves no ``--out``
+folder behind.
+
 Python API: :func:`run_pipeline`, :func:`run_stage`, :func:`stage_status`.
 """
 
@@ -34,27 +44,30 @@ import shutil
 import sys
 import time
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Collection, Mapping, Sequence
 
+import jax
 
 from mqvae_jax.experiment.presets import make_config
-from mqvae_jax.experiment.errors import CLIExit, cli_errors
+from mqvae_jax.experiment.artifacts import CONFIG_FILE, EXPORT_FILE, load_run_config, read_record
+from mqvae_jax.experiment.errors import CLIExit, Parser, cli_errors, quiet_library_warnings
 from mqvae_jax.experiment.lock import run_folder_lock
-from mqvae_jax.experiment.records import (  # noqa: F401  (P.content_manifest etc.)
-    ATTEMPT_FILE, BOOKKEEPING, TENSORBOARD_PREFIX, VOLATILE_KEYS, _orbax_dirs, _sha256_file, command_line,
-    content_manifest, output_manifest,
+from mqvae_jax.experiment.records import (  # noqa: F401  (P.content_manifest, P.STAGE_DEPS etc.)
+    ATTEMPT_FILE, BOOKKEEPING, OPTIONAL_DEPS, STAGE_DEPS, TENSORBOARD_PREFIX, VOLATILE_KEYS, _orbax_dirs,
+    _sha256_file, check_inputs, command_line, content_manifest, output_manifest, outputs_intact, stage_status,
 )
 from mqvae_jax.experiment.stages import (  # noqa: F401
-    STAGE_CHECKS, STAGE_FUNCS, StageContext, StageError, preflight, task_module,
+    STAGE_CHECKS, STAGE_FUNCS, StageContext, StageError, preflight,
 )
-from mqvae_jax.experiment.layout import (
-    STAGE_FILE, read_json, read_stage, write_json,
+from mqvae_jax.experiment.layout import (  # noqa: F401  (P.read_stage)
+    STAGE_FILE, read_stage, write_json,
 )
+from envs.registry import task_names
+from mqvae_jax.experiment.errors import ConfigError
+from mqvae_jax.experiment.schema import task_stages
 from mqvae_jax.experiment.config import (
     PRESET_NAMES,
     STAGES,
-    TASKS,
-    ConfigError,
     RunConfig,
     apply_overrides,
     save_config,
@@ -63,19 +76,6 @@ from mqvae_jax.experiment.config import (
     to_dict,
     validate,
 )
-
-CONFIG_FILE = "config.json"
-
-#: Upstream stages each stage reads (its inputs). ``report`` reads whichever are complete.
-STAGE_DEPS: dict[str, tuple[str, ...]] = {
-    "collect": (),
-    "train-vae": ("collect",),
-    "analyze": ("collect", "train-vae"),
-    "train-world": ("collect", "train-vae", "analyze"),
-    "evaluate": ("train-vae", "analyze", "train-world"),
-    "report": (),
-}
-OPTIONAL_DEPS = {"report": ("collect", "train-vae", "analyze", "train-world", "evaluate")}
 
 
 @dataclasses.dataclass
@@ -98,8 +98,6 @@ def enable_compilation_cache(path=None) -> str | None:
     ``MQVAE_JAX_CACHE=DIR`` moves it (default ``~/.cache/mqvae-jax/xla``); a cache dir
     already configured in JAX is left alone. Returns the dir in use, or ``None``.
     """
-    import jax
-
     env = os.environ.get("MQVAE_JAX_CACHE")
     if env == "0":
         return None
@@ -128,56 +126,14 @@ def _fingerprint(config_hash: str, inputs: Mapping, content: Mapping) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def _outputs_intact(folder: Path, manifest: Mapping) -> str | None:
-    """``None`` when every recorded output is there with its size and (outside orbax folders,
-    which are verified by their own checksums when read) its sha256; else what is wrong."""
-    orbax = {d.relative_to(folder).as_posix() + "/" for d in _orbax_dirs(folder)} if folder.is_dir() else set()
-    for rel, info in manifest.items():
-        p = folder / rel
-        if not p.is_file():
-            return f"{p} is missing"
-        if p.stat().st_size != info["size"]:
-            return f"{p} changed size"
-        if not any(rel.startswith(o) for o in orbax) and _sha256_file(p) != info["sha256"]:
-            return f"{p} changed content (sha256)"
-    return None
+#: The old private name of :func:`mqvae_jax.experiment.records.outputs_intact`.
+_outputs_intact = outputs_intact
 
 
 def _environment() -> dict:
-    import jax
-
     return {"python": platform.python_version(), "jax": jax.__version__, "backend": jax.default_backend(),
             "devices": [str(d) for d in jax.devices()], "machine": platform.machine(),
             "node": platform.node(), "cpus": os.cpu_count()}
-
-
-def stage_status(root, cfg: RunConfig, stage: str) -> tuple[str, dict]:
-    """``(status, inputs)``: status ``"done"`` (skippable), ``"stale"`` (config or an input
-    changed, or an output is missing or altered), ``"new"`` (never completed) or ``"blocked"``
-    (an upstream stage is not complete). ``inputs`` maps upstream stage -> fingerprint; a
-    ``"stale"`` status carries the reason under ``"why"``."""
-    root = Path(root)
-    inputs = {}
-    for dep in STAGE_DEPS[stage]:
-        rec = read_stage(root, dep)
-        if rec is None:
-            return "blocked", {"missing": dep}
-        inputs[dep] = rec["fingerprint"]
-    for dep in OPTIONAL_DEPS.get(stage, ()):
-        rec = read_stage(root, dep)
-        if rec is not None:
-            inputs[dep] = rec["fingerprint"]
-    rec = read_stage(root, stage)
-    if rec is None:
-        return "new", inputs
-    if rec.get("config_hash") != stage_hash(cfg, stage):
-        return "stale", {**inputs, "why": "its config changed"}
-    if rec.get("inputs") != inputs:
-        return "stale", {**inputs, "why": "an upstream stage changed"}
-    why = _outputs_intact(root / stage, rec.get("outputs", {}))
-    if why:
-        return "stale", {**inputs, "why": why}
-    return "done", inputs
 
 
 def partial_dir(root, stage: str) -> Path:
@@ -223,23 +179,30 @@ def run_stage(name: str, cfg: RunConfig, root, force: bool = False, progress: bo
     invalid or interrupted attempt never deletes or alters the last complete outputs. An
     interrupted attempt with the same config and inputs is resumed in its partial folder.
 
-    Raises :class:`StageError` when an upstream stage is missing or the outputs are invalid,
+    Raises :class:`StageError` when an upstream stage is missing, out of date under ``cfg``
+    (:func:`mqvae_jax.experiment.records.check_inputs`) or the outputs are invalid,
     :class:`ConfigError` when the config breaks a rule that depends on upstream outputs.
     """
-    if name not in STAGE_FUNCS:
-        raise ConfigError("stage", f"unknown stage {name!r}; expected one of {list(STAGES)}")
+    _stage_list(cfg, [name], "stage")
     root = Path(root)
     with run_folder_lock(root):
         return _run_stage_locked(name, cfg, root, force, progress)
 
 
-def _run_stage_locked(name: str, cfg: RunConfig, root: Path, force: bool, progress: bool) -> StageResult:
+def _run_stage_locked(name: str, cfg: RunConfig, root: Path, force: bool, progress: bool,
+                      verified: Collection[str] = ()) -> StageResult:
+    """:func:`run_stage` under the lock; the upstream stages in ``verified`` were checked (or run)
+    under ``cfg`` by the caller already."""
     _recover(root, name)
-    status, inputs = stage_status(root, cfg, name)
+    export = check_inputs(root, cfg, name, skip=verified)
+    status, inputs = stage_status(root, cfg, name, force=force)
     if status == "blocked":
         dep = inputs["missing"]
         raise StageError(f"stage {name!r} needs stage {dep!r} first: run `mqvae {dep} --out {root}` "
                          f"(or `mqvae run {cfg.task} --preset {cfg.preset} --out {root}`)")
+    if export is not None and progress:
+        print(f"[{name}] {root} is an exported run folder: {len(export['left_out'])} files of its stages were "
+              f"exported without them ({EXPORT_FILE}); the report reads none of them", file=sys.stderr, flush=True)
     if status == "done" and not force:
         rec = read_stage(root, name)
         if progress:
@@ -248,7 +211,13 @@ def _run_stage_locked(name: str, cfg: RunConfig, root: Path, force: bool, progre
         return StageResult(name, True, rec)
     why = inputs.pop("why", None)
     preflight(cfg, root, name)  # before anything is written
+    return _attempt(name, cfg, root, force, progress, inputs, why)
 
+
+def _attempt(name: str, cfg: RunConfig, root: Path, force: bool, progress: bool, inputs: dict,
+             why: str | None) -> StageResult:
+    """Run stage ``name`` in its partial folder (resumed when the last attempt had this config and
+    these inputs), check its outputs, record ``stage.json`` and swap the folder in."""
     enable_compilation_cache()
     folder = partial_dir(root, name)
     h = stage_hash(cfg, name)
@@ -274,22 +243,12 @@ def _run_stage_locked(name: str, cfg: RunConfig, root: Path, force: bool, progre
         write_json(attempt, {"config_hash": h, "inputs": inputs, "started": t0, "failed": problems})
         raise StageError(f"stage {name!r} failed, not marked done: " + "; ".join(problems)
                          + (f" (the previous complete outputs in {root / name} are kept)" if (root / name).exists() else ""))
-    outputs = output_manifest(folder)
     content = content_manifest(folder)
     rec = {
-        "stage": name,
-        "config_hash": h,
-        "config": stage_config(cfg, name),
-        "inputs": inputs,
-        "outputs": outputs,
-        "content": content,
-        "fingerprint": _fingerprint(h, inputs, content),
-        "started": t0,
-        "finished": time.time(),
-        "wall_s": wall,
-        "summary": summary,
-        "environment": _environment(),
-        "command": command_line(),
+        "stage": name, "config_hash": h, "config": stage_config(cfg, name), "inputs": inputs,
+        "outputs": output_manifest(folder), "content": content, "fingerprint": _fingerprint(h, inputs, content),
+        "started": t0, "finished": time.time(), "wall_s": wall, "summary": summary,
+        "environment": _environment(), "command": command_line(),
     }
     attempt.unlink(missing_ok=True)
     write_json(folder / STAGE_FILE, rec)
@@ -300,9 +259,30 @@ def _run_stage_locked(name: str, cfg: RunConfig, root: Path, force: bool, progre
 
 def _read_attempt(path: Path) -> dict | None:
     try:
-        return read_json(path)
-    except (OSError, json.JSONDecodeError):
-        return None
+        return read_record(path, optional=True)
+    except StageError:
+        return None  # an attempt record cut by a kill: the attempt starts afresh
+
+
+def _stage_list(cfg: RunConfig, stages: Sequence[str] | None, key: str = "stages") -> list[str]:
+    """``stages`` (default: all of the task's) checked and in pipeline order; :class:`ConfigError`
+    naming an unknown stage or one the task does not have."""
+    own = task_stages(cfg)
+    stages = list(own) if stages is None else list(stages)
+    for s in stages:
+        if s not in STAGES:
+            raise ConfigError(key, f"unknown stage {s!r}; expected some of {list(STAGES)}")
+        if s not in own:
+            raise ConfigError(key, f"{s!r}: task {cfg.task} has no closed loop; its stages are {list(own)}")
+    return [s for s in STAGES if s in stages]
+
+
+def _forced(force: Sequence[str] | bool) -> set[str]:
+    forced = set(STAGES) if force is True else set(force or ())
+    for s in forced:
+        if s not in STAGES:
+            raise ConfigError("force", f"unknown stage {s!r}; expected some of {list(STAGES)}")
+    return forced
 
 
 def run_pipeline(cfg: RunConfig, root, stages: Sequence[str] | None = None, force: Sequence[str] | bool = (),
@@ -310,29 +290,31 @@ def run_pipeline(cfg: RunConfig, root, stages: Sequence[str] | None = None, forc
     """Run ``stages`` (default: all six) in order, skipping those that are up to date.
 
     ``force``: ``True`` reruns every stage; a list reruns the named ones (their downstream
-    stages rerun when the forced stage's outputs change). Returns ``{stage: StageResult}``.
+    stages rerun when the forced stage's outputs change). Every upstream stage a listed stage
+    reads that is not listed itself must be up to date under ``cfg``, checked before anything
+    is written (``config.json`` included). Returns ``{stage: StageResult}``.
     """
     cfg = validate(cfg)
-    root = Path(root)
-    stages = list(STAGES) if stages is None else list(stages)
+    stages, forced = _stage_list(cfg, stages), _forced(force)
+    with run_folder_lock(Path(root)):
+        return _run_stages(cfg, Path(root), stages, forced, progress, overrides, banners=progress)
+
+
+def _run_stages(cfg: RunConfig, root: Path, stages: Sequence[str], forced: Collection[str], progress: bool,
+                overrides: Sequence[str], banners: bool) -> dict[str, StageResult]:
+    """The stages in order under the held lock: the upstream stages outside ``stages`` checked,
+    then ``config.json`` saved, then each stage run or skipped."""
     for s in stages:
-        if s not in STAGES:
-            raise ConfigError("stages", f"unknown stage {s!r}; expected some of {list(STAGES)}")
-    stages = [s for s in STAGES if s in stages]  # pipeline order
-    forced = set(STAGES) if force is True else set(force or ())
-    for s in forced:
-        if s not in STAGES:
-            raise ConfigError("force", f"unknown stage {s!r}; expected some of {list(STAGES)}")
-    with run_folder_lock(root):
-        save_config(cfg, root / CONFIG_FILE, task=cfg.task, preset=cfg.preset, overrides=list(overrides))
-        results = {}
-        t0 = time.time()
-        for i, s in enumerate(stages):
-            if progress:
-                print(f"== stage {i + 1}/{len(stages)}: {s} ({time.time() - t0:.0f} s elapsed)", file=sys.stderr,
-                      flush=True)
-            results[s] = run_stage(s, cfg, root, force=s in forced, progress=progress)
-    if progress:
+        check_inputs(root, cfg, s, skip=stages)
+    save_config(cfg, root / CONFIG_FILE, task=cfg.task, preset=cfg.preset, overrides=list(overrides))
+    results, verified = {}, {d for s in stages for d in (*STAGE_DEPS[s], *OPTIONAL_DEPS.get(s, ()))}
+    t0 = time.time()
+    for i, s in enumerate(stages):
+        if banners:
+            print(f"== stage {i + 1}/{len(stages)}: {s} ({time.time() - t0:.0f} s elapsed)", file=sys.stderr,
+                  flush=True)
+        results[s] = _run_stage_locked(s, cfg, root, s in forced, progress, verified=verified)
+    if banners:
         print(f"== pipeline finished in {time.time() - t0:.0f} s; report: {root / 'report' / 'report.md'}",
               file=sys.stderr, flush=True)
     return results
@@ -343,8 +325,8 @@ def run_pipeline(cfg: RunConfig, root, stages: Sequence[str] | None = None, forc
 
 def _parser(prog: str, stage: str | None) -> argparse.ArgumentParser:
     what = "the whole pipeline" if stage is None else f"stage {stage!r} of the pipeline"
-    p = argparse.ArgumentParser(prog=prog, description=f"Run {what}. Layout of --out: docs/pipeline.md.")
-    p.add_argument("task", nargs="?" if stage else None, choices=TASKS,
+    p = Parser(prog=prog, description=f"Run {what}. Layout of --out: docs/pipeline.md.")
+    p.add_argument("task", nargs="?" if stage else None, choices=task_names(),
                    help="task; a stage run may omit it to reuse the task/preset/overrides saved in OUT/config.json")
     p.add_argument("--preset", choices=PRESET_NAMES, default=None,
                    help="settings preset (default quick; tiny is for tests)")
@@ -355,8 +337,9 @@ def _parser(prog: str, stage: str | None) -> argparse.ArgumentParser:
         p.add_argument("--force", action="append", nargs="?", const="all", default=[], metavar="STAGE",
                        help="rerun even if up to date: all stages, or the named one (repeatable)")
         p.add_argument("--stages", default=None, help="comma list of stages to run (default all)")
-    else:
-        p.add_argument("--force", action="store_true", help="rerun even if up to date")
+    else:  # the same form as mqvae run's, so that the skip message's "--force STAGE" works for both
+        p.add_argument("--force", nargs="?", const=stage, default=None, choices=[stage], metavar="STAGE",
+                       help=f"rerun even if up to date (STAGE, if given, is {stage})")
     p.add_argument("--no-progress", action="store_true", help="no progress bars / stage messages")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     p.add_argument("--debug", action="store_true", help="show the traceback of an error instead of one line")
@@ -365,7 +348,7 @@ def _parser(prog: str, stage: str | None) -> argparse.ArgumentParser:
 
 def resolve_config(task: str | None, preset: str | None, overrides: Sequence[str], out: str | None):
     """``(cfg, out_dir, overrides)`` from CLI arguments; a stage run without ``task`` reuses
-    ``OUT/config.json``."""
+    ``OUT/config.json``, checked (:func:`mqvae_jax.experiment.artifacts.load_run_config`)."""
     if task is None:
         if out is None:
             raise ConfigError("task", "give TASK, or --out of an existing run to reuse its config")
@@ -374,13 +357,9 @@ def resolve_config(task: str | None, preset: str | None, overrides: Sequence[str
             raise ConfigError("--out", f"{out} is a file, not a run folder")
         if not saved.exists():
             raise ConfigError("task", f"no TASK given and {saved} does not exist")
-        try:
-            d = read_json(saved)
-        except json.JSONDecodeError as e:
-            raise ConfigError("--out", f"{saved}: not valid JSON ({e})") from None
-        task, preset = d["task"], preset or d["preset"]
-        base_overrides = list(d.get("overrides", []))
-        overrides = base_overrides + list(overrides) if preset == d["preset"] else list(overrides)
+        _, task, saved_preset, base_overrides = load_run_config(out)
+        preset = preset or saved_preset
+        overrides = base_overrides + list(overrides) if preset == saved_preset else list(overrides)
     preset = preset or "quick"
     cfg = validate(apply_overrides(make_config(task, preset), overrides))
     out_dir = Path(out) if out else Path("runs") / f"{task}-{preset}"
@@ -393,20 +372,19 @@ def _main(argv, stage: str | None) -> int:
     prog = "mqvae run" if stage is None else f"mqvae {stage}"
     args = _parser(prog, stage).parse_args(argv)
     try:
-        with cli_errors(prog, debug=args.debug):
+        with cli_errors(prog, debug=args.debug), quiet_library_warnings(args.debug):
             cfg, out, overrides = resolve_config(args.task, args.preset, args.overrides, args.out)
             if args.print_config:
                 print(json.dumps(to_dict(cfg), indent=2))
                 return 0
-            progress = not args.no_progress
+            if stage is None:  # checked before the lock creates --out: a refused command leaves nothing
+                listed = None if args.stages is None else [s.strip() for s in args.stages.split(",") if s.strip()]
+                stages, forced = _stage_list(cfg, listed), _forced(True if "all" in args.force else args.force)
+            else:
+                stages, forced = _stage_list(cfg, [stage], "stage"), {stage} if args.force else set()
             with run_folder_lock(out, command=" ".join([prog, *argv])):  # before anything is written
-                if stage is None:
-                    stages = None if args.stages is None else [s.strip() for s in args.stages.split(",") if s.strip()]
-                    force = True if "all" in args.force else list(args.force)
-                    run_pipeline(cfg, out, stages=stages, force=force, progress=progress, overrides=overrides)
-                else:
-                    save_config(cfg, out / CONFIG_FILE, task=cfg.task, preset=cfg.preset, overrides=overrides)
-                    run_stage(stage, cfg, out, force=args.force, progress=progress)
+                _run_stages(cfg, out, stages, forced, not args.no_progress, overrides,
+                            banners=stage is None and not args.no_progress)
     except CLIExit as e:
         return e.code
     return 0

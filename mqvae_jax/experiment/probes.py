@@ -13,6 +13,10 @@ from typing import Mapping
 
 import numpy as np
 
+from mqvae_jax import vae
+from mqvae_jax.core import latent
+from mqvae_jax.experiment.layout import read_json
+
 HOLDOUT = 0.2  # fraction of the training split's rows (its last episodes) the probes are scored on
 
 
@@ -25,8 +29,6 @@ def holdout(arr):
 def seed_probe(z_train, state_train, threshold: float, mlp_steps: int, seed: int = 0) -> dict:
     """One VAE seed: its std spectrum, active dims and the linear / MLP probe R^2 of each true
     factor from the active dims and from all dims (scored on the held-out episodes)."""
-    from mqvae_jax.core import latent
-
     std = np.asarray(latent.dimension_std(z_train))
     mask = std > threshold
     (zf, zs), (sf, ss) = holdout(z_train), holdout(state_train)
@@ -60,10 +62,6 @@ def carries_minimum(rec: Mapping, names, minimal, r2_min: float = 0.9) -> bool:
 def method_probes(ctx, method: str, mdir, splits, names, median_z, split: str) -> dict:
     """``probe`` record of one method: the median model's probes, threshold sweep and ``|corr|``
     map, and the probes of every (or ``analyze.probe_seeds``) non-diverged seed."""
-    from mqvae_jax import vae
-    from mqvae_jax.core import latent
-    from mqvae_jax.experiment.layout import read_json
-
     a = ctx.cfg.analyze
     st = splits[split]["state"]
     summary = read_json(mdir / "summary.json")
@@ -86,8 +84,6 @@ def method_probes(ctx, method: str, mdir, splits, names, median_z, split: str) -
 
 def minimal_realization(ctx, splits, names) -> dict:
     """The simulator's measured minimal realization from the true state (``minimal.json``)."""
-    from mqvae_jax.core import latent
-
     a = ctx.cfg.analyze
     fit, score = {}, {}
     for k in ("state", "action", "next_state", "reward"):
@@ -97,40 +93,3 @@ def minimal_realization(ctx, splits, names) -> dict:
     ctx.log(f"the simulator's minimal realization: {rec['dimension']} factors {rec['minimal']} "
             f"(R^2 loss <= {a.minimal_max_loss} per target)")
     return rec
-
-
-def rest_arm_heights(n: int = 10) -> np.ndarray:
-    """``n`` tip heights over the stretch-reach arm's range (2 cm / 3 cm inside its ends), where
-    the posed-frame scripts put the tip at rest."""
-    from envs.stretch_reach.env import Z_RANGE
-
-    return np.linspace(Z_RANGE[0] + 0.02, Z_RANGE[1] - 0.03, n)
-
-
-def posed_encoder(root, method: str):
-    """A stretch-reach run's VAE looking at frames the data need not hold: ``(env, at_rest)``
-    with ``env`` the run's environment (its camera) and the jitted ``at_rest(yz, target_z) ->
-    (encoder mean [|Z|], state)`` of the tip at rest at ``yz`` with the object at ``target_z``
-    (``scripts/latent_grid_probe.py``, ``scripts/reward_landscape.py``)."""
-    from pathlib import Path
-
-    import jax
-    import jax.numpy as jnp
-
-    from envs.stretch_reach.env import StretchReach
-    from mqvae_jax.core.networks import image_to_unit
-    from mqvae_jax.experiment.config import load_config
-    from mqvae_jax.vae.io import load_vae
-
-    root = Path(root)
-    cfg = load_config(root / "config.json")
-    model, params = load_vae(root / "train-vae" / method)
-    env = StretchReach(**cfg.collect.env_options())
-
-    @jax.jit
-    def at_rest(yz, target_z):
-        st = env._reset_at(yz, target_z, jnp.float32(env._object_x))
-        mean, _ = model.apply(params, image_to_unit(st.obs["img"])[None], st.obs["vec"][None], method=model.encode)
-        return mean[0], st
-
-    return env, at_rest

@@ -1,7 +1,14 @@
-"""The rows of the report's Claims table, each computed from the run's numbers with the
-intervals of :mod:`mqvae_jax.experiment.claims`."""
+"""The rows of the report's Claims table, each computed from the run's numbers with the intervals
+and the replication rule of :mod:`mqvae_jax.experiment.claims`.
+
+Every closed-loop claim is computed over all the VAE seeds the evaluation ran on
+(``evaluate.vae_seeds``), the method's randomness; when there are several, a second row gives the
+paper's protocol (the median VAE alone), whose verdict is never more than "not measured at this
+scale" (one VAE seed says nothing about the method's randomness)."""
 
 from __future__ import annotations
+
+from typing import Callable
 
 import numpy as np
 
@@ -10,6 +17,10 @@ from mqvae_jax.experiment.evaluation import planner_budget_s
 from mqvae_jax.experiment.figures import METHOD_LABEL, combo_label
 from mqvae_jax.experiment.report_data import Run
 from mqvae_jax.experiment.report_realization import read_minimal, realization_claim
+from mqvae_jax.experiment.stats import Nested
+
+PROTOCOL_GAP = (f"the paper's protocol: the median VAE only; a verdict needs {CL.MIN_VAE_SEEDS} VAE seeds per method "
+                "(the rows above)")
 
 
 def _active_per_seed(run: Run) -> dict:
@@ -28,9 +39,9 @@ def _recon_claims(run: Run, paper_note: str) -> list[CL.Claim]:
             out.append(CL.unmeasured(name, paper_note, "needs the q-VAE and another method trained"))
             continue
         best = min(others, key=lambda m: float(np.mean(others[m])))
-        ratio = CL.geometric_ratio(per["qvae"], others[best]) if min(len(per["qvae"]), len(others[best])) >= 2 else None
-        out.append(CL.parity_claim(name, paper_note, ratio, f"q-VAE / {METHOD_LABEL[best]} validation MSE",
-                                   f"per seed (n = {len(per['qvae'])} / {len(others[best])}), geometric means, Welch on logs"))
+        out.append(CL.parity_claim(name, paper_note, per["qvae"], others[best],
+                                   f"q-VAE / {METHOD_LABEL[best]} validation MSE",
+                                   f"per seed (n = {len(per['qvae'])} / {len(others[best])})"))
     return out
 
 
@@ -46,109 +57,149 @@ def _empty_mask(run: Run) -> str | None:
             f"so there is no masked q-VAE world model (train-world: {why})")
 
 
+def _unit_reward_mse(run: Run, combo: str) -> dict:
+    """``{vae_seed: mean over its world models of the test reward MSE}`` of ``combo``."""
+    out = {}
+    for u in (run.worlds.get(combo) or {}).get("vae_units") or []:
+        vals = [w["test_reward_mse"] for w in u.get("world_seeds") or [] if "test_reward_mse" in w]
+        if vals:
+            out[u["vae_seed"]] = float(np.mean(vals))
+    return out
+
+
 def _prediction_claim(run: Run) -> CL.Claim:
-    """Prediction parity: masked vs unmasked q-VAE world model, one-step reward error, paired."""
+    """Prediction parity: masked vs unmasked q-VAE world models' one-step test reward error, paired
+    by VAE seed (the mean over each VAE seed's world models)."""
     name = "prediction parity: the masked q-VAE world model predicts the reward as well as the unmasked one"
-    paper_note = "the minimal world model keeps the prediction (Figs. sim_world, exp_pred, exp_reward)"
-    a, b = run.test_eval.get("qvae_masked"), run.test_eval.get("qvae_unmasked")
-    if a is None or b is None:
+    paper_note = "the minimal world model keeps the prediction (Figs. 11, 14, 15)"
+    a, b = _unit_reward_mse(run, "qvae_masked"), _unit_reward_mse(run, "qvae_unmasked")
+    both = sorted(set(a) & set(b))
+    if len(both) >= 2:
+        return CL.parity_claim(name, paper_note, [a[s] for s in both], [b[s] for s in both], "reward MSE w/ / w/o mask",
+                               f"paired by VAE seed (n = {len(both)}), each the mean over its world models "
+                               "(the dynamics NLL is left out: it sums over a different number of state dims)",
+                               paired=True)
+    ta, tb = run.test_eval.get("qvae_masked"), run.test_eval.get("qvae_unmasked")
+    if ta is None or tb is None:
         return CL.unmeasured(name, paper_note, _empty_mask(run) or "needs both q-VAE world models (world.maskings)")
-    ea = (np.asarray(a["reward_pred"]) - np.asarray(a["reward_true"])) ** 2
-    eb = (np.asarray(b["reward_pred"]) - np.asarray(b["reward_true"])) ** 2
-    ratio = CL.bootstrap_ratio(list(ea), list(eb), paired=True)
-    return CL.parity_claim(name, paper_note, ratio, "reward MSE w/ / w/o mask",
-                           f"paired over {ea.size} test tuples, bootstrap (the dynamics NLL is left out: it sums over "
-                           "a different number of state dims)")
+    ea = float(np.mean((np.asarray(ta["reward_pred"]) - np.asarray(ta["reward_true"])) ** 2))
+    eb = float(np.mean((np.asarray(tb["reward_pred"]) - np.asarray(tb["reward_true"])) ** 2))
+    return CL.unmeasured(name, paper_note, CL.seed_gap({"q-VAE": 1}) or "", f"reward MSE w/ / w/o mask ratio "
+                         f"{ea / eb:.3g} (the median VAE's first world models)")
 
 
-def _iters(run: Run, combo: str) -> list[list[int]]:
-    return [r.get("iterations") or [r["mean_iterations"]] for r in run.budgeted_episodes(combo)
-            if r.get("iterations") or r.get("mean_iterations") is not None]
+def _rows(run: Run, combos, build: Callable[..., CL.Claim]) -> list[CL.Claim]:
+    """``build(gap, episodes)`` over every VAE seed, and, when the run has several, again for the
+    median VAE alone (the paper's protocol) with its verdict held at not measured."""
+    rows = [build(None, lambda c: run.episodes.get(c, []))]
+    if any(len(run.vae_seeds(c)) > 1 for c in combos):
+        r = build(PROTOCOL_GAP, run.median_episodes)
+        r.claim += " — paper's protocol (median VAE)"
+        rows.append(r)
+    return rows
 
 
-def _iteration_claim(run: Run, a: str, b: str, bound: float, paper_note: str) -> CL.Claim:
+def _nested(records, value) -> Nested:
+    return Nested.from_records(records, value)
+
+
+def _iteration_claim(run: Run, a: str, b: str, bound: float, paper_note: str) -> list[CL.Claim]:
     """Iterations per step of combo ``a`` over combo ``b`` above ``bound``."""
     cfg = run.cfg
     name = f"iterations gained by masking: {combo_label(a)} runs more than {bound:g}x the CEM iterations of {combo_label(b)}"
     mode = (run.ev or {}).get("iterations_mode", "budget")
-    ia, ib = _iters(run, a), _iters(run, b)
-    if not ia or not ib:
+    if not run.episodes.get(a) or not run.episodes.get(b):
         why = _empty_mask(run) if "qvae_masked" in (a, b) else None
-        return CL.unmeasured(name, paper_note, why or f"needs {combo_label(a)} and {combo_label(b)} evaluated")
+        return [CL.unmeasured(name, paper_note, why or f"needs {combo_label(a)} and {combo_label(b)} evaluated")]
     if mode == "fixed":
-        return CL.unmeasured(name, paper_note, "evaluate.iterations_mode = fixed: the count is set, not measured")
-    flat = [n for e in ia + ib for n in e]
-    if min(flat) >= cfg.evaluate.max_iterations:
-        return CL.unmeasured(name, paper_note, f"every step ran all {cfg.evaluate.max_iterations} iterations: the "
-                             f"{planner_budget_s(cfg):.4g} s budget never bound on this machine", "ratio 1 (capped)")
-    note = f"episodes resampled, n = {len(ia)} / {len(ib)} episodes" + {
-        "replay": " (counts replayed from a budgeted run)", "calibrate": " (the budgeted calibration episodes)"}.get(mode, "")
-    return CL.ratio_claim(name, paper_note, CL.bootstrap_ratio(ia, ib), bound, "above", "iterations ratio",
-                          "needs >= 2 episodes per policy", note)
+        return [CL.unmeasured(name, paper_note, "evaluate.iterations_mode = fixed: the count is set, not measured")]
+    budgeted = {c: run.budgeted_episodes(c) for c in (a, b)}
+    flat = [n for c in (a, b) for r in budgeted[c] for n in (r.get("iterations") or [r.get("mean_iterations") or 0])]
+    if flat and min(flat) >= cfg.evaluate.max_iterations:
+        return [CL.unmeasured(name, paper_note, f"every step ran all {cfg.evaluate.max_iterations} iterations: the "
+                              f"{planner_budget_s(cfg):.4g} s budget never bound on this machine", "ratio 1 (capped)")]
+    note = {"replay": " (counts replayed from a budgeted run)", "calibrate": " (the budgeted calibration episodes)"}.get(mode, "")
+    budget_ok = {id(r) for c in (a, b) for r in budgeted[c]}
+
+    def build(gap, episodes):
+        x = {c: _nested([r for r in episodes(c) if id(r) in budget_ok], lambda r: r.get("mean_iterations"))
+             for c in (a, b)}
+        c = CL.ratio_claim(name, paper_note, x[a], x[b], (combo_label(a), combo_label(b)), bound, "above",
+                           "iterations ratio", run.cfg.report.interval, gap)
+        c.why += note
+        return c
+
+    return _rows(run, (a, b), build)
 
 
-def _outcomes(run: Run, combo: str, height: float | None = None) -> tuple[int, int]:
-    rs = [r for r in run.episodes.get(combo, []) if height is None or abs(float(r["target_z"]) - height) < 1e-6]
-    return sum(bool(r["success"]) for r in rs), len(rs)
+def _success(r) -> float:
+    return float(bool(r["success"]))
 
 
-def _stretch_control_claims(run: Run, paper) -> list[CL.Claim]:
-    q, b = "qvae_masked", "beta_vae_unmasked"
-    lq, lb = combo_label(q), combo_label(b)
-    if q not in run.episodes or b not in run.episodes:
-        return [CL.unmeasured(f"control: {lq} vs {lb}", paper["success"],
-                              _empty_mask(run) or "needs both policies evaluated")]
-    out = [CL.rate_claim(f"control: {lq} reaches the target in most trials", paper["success"], *_outcomes(run, q), 0.5),
-           CL.rate_difference_claim(f"control: {lq} succeeds more often than {lb}", paper["success"],
-                                    _outcomes(run, q), _outcomes(run, b), (lq, lb))]
-    top = max(run.cfg.evaluate.target_heights)
-    out.append(CL.rate_difference_claim(f"control at {top:.2f} m: {lq} succeeds more often than {lb}",
-                                        f"at 0.4 m: {paper['success']}", _outcomes(run, q, top), _outcomes(run, b, top),
-                                        (lq, lb)))
-    steps = {c: [r["steps"] for r in run.episodes[c] if r["success"]] for c in (q, b)}
-    ratio = CL.bootstrap_ratio(steps[q], steps[b]) if min(map(len, steps.values())) >= 2 else None
-    out.append(CL.ratio_claim(f"speed: {lq} reaches the target in fewer steps than {lb}", "q-VAE ≈20 % sooner",
-                              ratio, 1.0, "below", "steps ratio (successful trials)",
-                              f"needs >= 2 successful trials per policy (have {len(steps[q])} / {len(steps[b])})",
-                              f"n = {len(steps[q])} / {len(steps[b])} successful trials"))
-    return out
+def _value(claim, top: float | None, key: str | None):
+    """The per-episode outcome a :class:`envs.task.ControlClaim` reads (None leaves the episode out)."""
+    keep = (lambda r: abs(float(r[key]) - top) < 1e-6) if claim.top_group else (lambda r: True)
+    if claim.value == "success":
+        return lambda r: _success(r) if keep(r) else None
+    if claim.value == "steps":
+        return lambda r: float(r["steps"]) if keep(r) else None
+    if claim.value == "success_steps":
+        return lambda r: float(r["steps"]) if keep(r) and r["success"] else None
+    raise ValueError(f"value: unknown claim value {claim.value!r}")
 
 
-def _highway_control_claims(run: Run, paper) -> list[CL.Claim]:
-    max_steps = run.cfg.evaluate.max_steps
-    steps = {c: [float(r["steps"]) for r in rs] for c, rs in run.episodes.items()}
-    out = []
-    survives = f"control: {combo_label('qvae_masked')} survives most of the {max_steps} steps"
-    if "qvae_masked" in steps:
-        out.append(CL.mean_claim(survives, paper["success"], steps["qvae_masked"], max_steps / 2, "mean steps", "episodes"))
-    elif why := _empty_mask(run):
-        out.append(CL.unmeasured(survives, paper["success"], why))
-    if "beta_vae_masked" in steps and "beta_vae_unmasked" in steps:
-        out.append(CL.difference_claim("control: the mask makes the β-VAE policy worse (fewer steps survived)",
-                                       paper["success"], steps["beta_vae_masked"], steps["beta_vae_unmasked"],
-                                       "steps w/ − w/o mask", "episodes"))
-    return out or [CL.unmeasured("control", paper["success"], "no evaluated policy")]
+def _control_claim(run: Run, claim) -> list[CL.Claim]:
+    """One of the task's paper control claims, over every VAE seed (and the paper's protocol)."""
+    method = run.cfg.report.interval
+    combos = [c.replace(":", "_") for c in claim.combos]
+    labels = [combo_label(c) for c in combos]
+    key, groups = run.groups()
+    top = max(groups) if groups else None
+    name = claim.name.format(a=labels[0], b=labels[-1], top=f"{top:.2f}" if top is not None else "",
+                             max_steps=run.cfg.evaluate.max_steps)
+    missing = [c for c in combos if c not in run.episodes]
+    if missing:
+        why = _empty_mask(run) if "qvae_masked" in missing else None
+        return [CL.unmeasured(name, claim.paper, why or f"needs {' and '.join(map(combo_label, missing))} evaluated")]
+    value = _value(claim, top, key)
+    bound = claim.bound if claim.bound is not None else run.cfg.evaluate.max_steps / 2
+
+    def build(gap, episodes):
+        x = [_nested(episodes(c), value) for c in combos]
+        if claim.kind == "rate_above":
+            return CL.rate_claim(name, claim.paper, x[0], bound, labels[0], method, gap)
+        if claim.kind == "rate_difference":
+            return CL.rate_difference_claim(name, claim.paper, x[0], x[1], tuple(labels), method, gap)
+        if claim.kind == "mean_above":
+            return CL.mean_claim(name, claim.paper, x[0], bound, claim.what or claim.value, labels[0], method, gap)
+        if claim.kind == "difference_below":
+            return CL.difference_claim(name, claim.paper, x[0], x[1], tuple(labels), claim.what or claim.value, method, gap)
+        if claim.kind == "ratio_below":
+            return CL.ratio_claim(name, claim.paper, x[0], x[1], tuple(labels), bound, "below", claim.what or claim.value,
+                                  method, gap)
+        raise ValueError(f"kind: unknown control claim kind {claim.kind!r}")
+
+    return _rows(run, combos, build)
 
 
 def claims(run: Run) -> list[CL.Claim]:
-    """The Claims table's rows, in the paper's order: sparsity, reconstruction, prediction,
-    iterations, control success and speed."""
-    from mqvae_jax.experiment.presets import PAPER
-
-    task, paper = run.cfg.task, PAPER[run.cfg.task]
+    """The Claims table's rows, in the paper's order: sparsity, (the minimal realization where the
+    paper states one), reconstruction, prediction, iterations, then the task's control claims."""
+    spec = run.task.report
+    paper = dict(spec.paper)
     labels = {m: METHOD_LABEL[m] for m in run.trained}
-    ad = paper["active_dims"]
+    ad = paper.get("active_dims") or {}
     rows = [CL.sparsity_claim(_active_per_seed(run), run.cfg.train.latent_dim,
                               "; ".join(f"{METHOD_LABEL[m]} {v}" for m, v in ad.items()) + f" (of {paper['latent_dim']})",
                               labels)]
-    if task == "stretch-reach":
-        rows.append(realization_claim(run.analyses, read_minimal(run.root)))
-    rows += _recon_claims(run, "the q-VAE reconstructs at the same level as the others (Fig. sim_recon)")
-    rows.append(_prediction_claim(run))
-    if task == "stretch-reach":
-        rows.append(_iteration_claim(run, "qvae_masked", "beta_vae_unmasked", 2.0, paper["iterations"]))
-        rows += _stretch_control_claims(run, paper)
-    else:
-        rows.append(_iteration_claim(run, "qvae_masked", "qvae_unmasked", 1.0, paper["iterations"]))
-        rows += _highway_control_claims(run, paper)
+    if paper.get("minimal_realization"):
+        rows.append(realization_claim(run.analyses, read_minimal(run.root), paper.get("realization_claim", "")))
+    rows += _recon_claims(run, "the q-VAE reconstructs at the same level as the others (Fig. 7)")
+    if run.task.control:
+        rows.append(_prediction_claim(run))
+    if spec.iterations is not None:
+        a, b, bound = spec.iterations
+        rows += _iteration_claim(run, a.replace(":", "_"), b.replace(":", "_"), bound, paper["iterations"])
+    for claim in spec.claims:
+        rows += _control_claim(run, claim)
     return rows

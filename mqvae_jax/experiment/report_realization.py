@@ -9,23 +9,24 @@ from pathlib import Path
 import numpy as np
 
 from mqvae_jax.experiment import claims as CL
+from mqvae_jax.experiment.schema import task_of
 from mqvae_jax.experiment.figures import METHOD_LABEL, plot_factor_corr, plot_seed_spectra
+from mqvae_jax.experiment.layout import read_json
 from mqvae_jax.experiment.probes import carries_minimum
 from mqvae_jax.experiment.report_data import _table
+from mqvae_jax.experiment.stats import wilson
 
 R2_MIN = 0.9  # the issue's bar: every factor of the minimum with MLP-probe R^2 >= 0.9
 
 
 def read_minimal(root) -> dict | None:
-    from mqvae_jax.experiment.layout import read_json
-
     p = Path(root) / "analyze" / "minimal.json"
     return read_json(p) if p.is_file() else None
 
 
-def realization_claim(analyses: dict, minimal: dict | None) -> CL.Claim:
-    """"The q-VAE's active dims are the task's minimal realization", over its seeds."""
-    paper = "q-VAE keeps 6 dims: the 5 of the minimal realization and 1 for noise"
+def realization_claim(analyses: dict, minimal: dict | None, paper: str = "") -> CL.Claim:
+    """"The q-VAE's active dims are the task's minimal realization", over its seeds; ``paper`` is
+    what the paper says of the task's minimum."""
     probe = (analyses.get("qvae") or {}).get("probe")
     if not probe or not minimal:
         return CL.Claim("q-VAE's active dims are a minimal realization", paper, "–", "–", CL.UNMEASURED,
@@ -33,14 +34,15 @@ def realization_claim(analyses: dict, minimal: dict | None) -> CL.Claim:
     names, need = probe["names"], minimal["minimal"]
     seeds = probe["seeds"] or [probe["median"]]
     k = sum(carries_minimum(r, names, need, R2_MIN) for r in seeds)
-    lo, hi = CL.wilson(k, len(seeds))
-    verdict = CL.HOLDS if lo >= 0.8 else CL.FAILS if hi < 0.8 else CL.UNMEASURED
+    lo, hi = wilson(k, len(seeds))
+    gap = CL.seed_gap({"q-VAE": len(seeds)})
+    verdict = CL.UNMEASURED if gap else CL.HOLDS if lo >= 0.8 else CL.FAILS if hi < 0.8 else CL.INCONCLUSIVE
     return CL.Claim("q-VAE's active dims are a minimal realization", paper,
                     f"{k} of {len(seeds)} seeds (minimum {minimal['dimension']}: {', '.join(need)})",
                     f"[{lo:.2f}, {hi:.2f}]", verdict,
-                    f"a seed counts when its active dims carry every factor of the measured minimum with MLP-probe "
-                    f"R^2 >= {R2_MIN} and number at most the minimum + 1; holds when the Wilson interval of the "
-                    f"share is above 0.8")
+                    gap or f"a seed counts when its active dims carry every factor of the measured minimum with "
+                           f"MLP-probe R^2 >= {R2_MIN} and number at most the minimum + 1; holds when the Wilson "
+                           f"interval of the share (seeds are the units) is above 0.8")
 
 
 def _r2_row(label, names, rec) -> list:
@@ -80,9 +82,7 @@ def _uninformative(minimal: dict) -> str:
 
 def paper_minimal(run) -> str:
     """The paper's own count of the task's minimal realization, or that it gives none."""
-    from mqvae_jax.experiment.presets import PAPER
-
-    return PAPER[run.cfg.task].get("minimal_realization") or "none given for this task"
+    return task_of(run.cfg.task).report.paper.get("minimal_realization") or "none given for this task"
 
 
 def realization_section(run, fig) -> str:
@@ -92,7 +92,11 @@ def realization_section(run, fig) -> str:
         return ""
     names = next(iter(probed.values()))["names"]
     md = ["## What the latent dims hold\n"]
-    if minimal:
+    if minimal and minimal.get("known"):
+        md.append(f"The task's minimal realization, by construction: **{minimal['dimension']} factors** "
+                  f"({', '.join(minimal['minimal'])}), every factor drawn independently. The paper's count: "
+                  f"{paper_minimal(run)}.\n")
+    elif minimal:
         drops = ", ".join(f"{f} {min(v for v in r if v == v):.3f}" for f, r in minimal["drop_one"].items())
         md.append(f"The simulator's measured minimal realization: **{minimal['dimension']} factors** "
                   f"({', '.join(minimal['minimal'])}) of the {len(names)} recorded ({', '.join(names)}): a factor is "

@@ -9,39 +9,39 @@ stage writes only inside its own folder (docs/pipeline.md lists the artifacts).
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
-from typing import Callable, Mapping
+from typing import Callable
 
 import numpy as np
+from tqdm.auto import tqdm
 
-from mqvae_jax.experiment.config import ConfigError, RunConfig, run_seed
-from mqvae_jax.experiment.layout import (
-    dataset_dir, method_dirs, read_json, world_name, write_json,
+from mqvae_jax.core.data import load_dataset, save_dataset
+from mqvae_jax.experiment import report
+from mqvae_jax.experiment.analysis import load_analysis, stage_analyze  # noqa: F401  (stage 3)
+from mqvae_jax.experiment.artifacts import load_dataset_meta, load_train_summary, load_world_summary
+from mqvae_jax.experiment.config import RunConfig, run_seed
+from mqvae_jax.experiment.context import StageContext, StageError, progress_items  # noqa: F401
+from mqvae_jax.experiment.errors import ConfigError
+from mqvae_jax.experiment.evaluation import (  # noqa: F401  (stage 5 and its helpers)
+    episode_summary, iteration_stats, make_policy, planner_budget_s, replay_counts, stage_evaluate, world_seeds,
 )
-
-
-from mqvae_jax.experiment.context import StageContext, StageError, progress_items, task_module  # noqa: E402,F401
+from mqvae_jax.experiment.layout import dataset_dir, world_name
+from mqvae_jax.experiment.parallel import job_workers, run_jobs
+from mqvae_jax.experiment.world_stage import (  # noqa: F401  (stage 4 and its helpers)
+    stage_train_world, train_world_job, window_starts, world_model_config,
+)
+from mqvae_jax import vae
+from mqvae_jax.vae import read_metrics
 
 
 # --------------------------------------------------------------------------- stage 1: collect
 
 
 def stage_collect(ctx: StageContext) -> dict:
-    env = task_module(ctx.cfg.task)
+    """The task's dataset (:meth:`envs.task.Task.collect`), with the true state beside each tuple."""
     out = ctx.dir / "dataset"
-    c = ctx.cfg.collect
-    kw = {"sizes": dict(zip(("train", "val", "test"), (int(n) for n in c.sizes)))} if c.sizes else {}
-    if ctx.cfg.task == "stretch-reach":
-        kw["explore_prob"] = float(c.explore_prob)
-        kw["random_goal_prob"] = float(c.random_goal_prob)
-        kw["env_options"] = c.env_options()
-    else:
-        kw["workers"] = int(c.workers)
-    env.collect(out, preset=c.preset, seed=run_seed(ctx.cfg, "collect"), progress=ctx.progress, **kw)
-    from mqvae_jax.core.data import load_meta
-
-    meta = load_meta(out)
+    ctx.task.collect(out, ctx.cfg.collect, seed=run_seed(ctx.cfg, "collect"), progress=ctx.progress)
+    meta = load_dataset_meta(out)
     return {"sizes": meta.get("sizes"), "env_version": meta.get("env_version"), "preset": meta.get("preset")}
 
 
@@ -51,8 +51,6 @@ def stage_collect(ctx: StageContext) -> dict:
 def _train_dataset(ctx: StageContext) -> Path:
     """The dataset the VAEs train on: the collected one, or a seeded subsample of its
     training split when ``train.max_train`` is set (CPU presets)."""
-    from mqvae_jax.core.data import load_dataset, save_dataset
-
     src = dataset_dir(ctx.root)
     n_max = ctx.cfg.train.max_train
     if n_max <= 0:
@@ -72,23 +70,15 @@ def _train_dataset(ctx: StageContext) -> Path:
 
 
 def train_config_for(cfg: RunConfig, method_index: int = 0):
-    """The :class:`mqvae_jax.vae.train.TrainConfig` of the run (one per method, seeds offset)."""
-    from mqvae_jax import vae as train_mod
-
-    t = cfg.train
-    fields = {f.name for f in dataclasses.fields(train_mod.TrainConfig)}
-    kw = dict(epochs=t.epochs, batch_size=t.batch_size, learning_rate=t.learning_rate, num_seeds=t.num_seeds,
-              seed=run_seed(cfg, "vae", method_index=method_index), latent_dim=t.latent_dim, k_dof=t.k_dof,
-              checkpoint_every=t.checkpoint_every, keep_checkpoints=t.keep_checkpoints,
-              compute_dtype=t.compute_dtype, vec_standardize=t.vec_standardize)
-    return train_mod.TrainConfig(**{k: v for k, v in kw.items() if k in fields})
+    """The :class:`mqvae_jax.vae.config.TrainConfig` the engine runs for the ``method_index``-th
+    method: the run's train section, that method's base seed, the run's mask threshold."""
+    return cfg.train.layer(seed=run_seed(cfg, "vae", method_index=method_index),
+                           active_threshold=cfg.analyze.threshold)
 
 
 def stage_train_vae(ctx: StageContext) -> dict:
     """Every method's seeds trained (resumed from their checkpoints), the methods in
     ``train.workers`` processes side by side (:mod:`mqvae_jax.experiment.parallel`)."""
-    from mqvae_jax.experiment.parallel import job_workers, run_jobs
-
     data = _train_dataset(ctx)
     t = ctx.cfg.train
     jobs = [(data, ctx.dir / m, ctx.cfg.qvae_config(m), train_config_for(ctx.cfg, i)) for i, m in enumerate(t.methods)]
@@ -110,9 +100,7 @@ def stage_train_vae(ctx: StageContext) -> dict:
 def train_vae_job(dataset, out_dir, qvae_config, train_config, progress: bool = False) -> dict:
     """One method's :func:`mqvae_jax.vae.train_vae` (resumed), its entry of the stage summary
     (module level: a worker process runs it)."""
-    from mqvae_jax import vae as train_mod
-
-    summary = train_mod.train_vae(dataset, out_dir, qvae_config, train_config, resume=True, progress=progress)
+    summary = vae.train_vae(dataset, out_dir, qvae_config, train_config, resume=True, progress=progress)
     return {k: summary.get(k) for k in ("median_seed", "diverged", "seeds") if k in summary}
 
 
@@ -125,16 +113,12 @@ class _epoch_bar:
 
     def __enter__(self):
         if self.ctx.progress:
-            from tqdm.auto import tqdm
-
             self.bar = tqdm(total=self.epochs * len(self.dirs), desc=f"train-vae ({len(self.dirs)} methods)",
                             unit="epoch", dynamic_ncols=True)
         return self.poll
 
     def poll(self) -> None:
-        if self.bar is not None:
-            from mqvae_jax.vae import read_metrics  # a line still being written is dropped
-
+        if self.bar is not None:  # read_metrics drops a line still being written
             self.bar.n = sum(max((r["epoch"] for r in read_metrics(d)), default=0) for d in self.dirs)
             self.bar.refresh()
 
@@ -142,86 +126,6 @@ class _epoch_bar:
         if self.bar is not None:
             self.poll()
             self.bar.close()
-
-
-# --------------------------------------------------------------------------- stage 3: analyze
-
-
-def _encode_split(model, params, split: Mapping, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
-    from mqvae_jax import vae as train_mod
-
-    z, _ = train_mod.encode_dataset(model, params, split["img"], split["vec"], batch_size=batch_size)
-    zn, _ = train_mod.encode_dataset(model, params, split["next_img"], split["next_vec"], batch_size=batch_size)
-    return np.asarray(z, np.float32), np.asarray(zn, np.float32)
-
-
-def stage_analyze(ctx: StageContext) -> dict:
-    from mqvae_jax.core import latent
-    from mqvae_jax import vae as train_mod
-    from mqvae_jax.core.data import SPLITS, load_dataset
-
-    a = ctx.cfg.analyze
-    splits, meta = load_dataset(dataset_dir(ctx.root))
-    rng = np.random.default_rng(run_seed(ctx.cfg, "analyze"))
-    test = splits["test"]
-    recon_idx = np.sort(rng.choice(test["img"].shape[0], size=min(a.num_recon, test["img"].shape[0]), replace=False))
-    from mqvae_jax.core.data import state_names
-    from mqvae_jax.experiment import probes
-
-    names = state_names(meta)
-    probing = bool(a.probe and names and "state" in splits[a.split])
-    out = {}
-    if probing and a.minimal_steps:
-        minimal = probes.minimal_realization(ctx, splits, names)
-        write_json(ctx.dir / "minimal.json", minimal)
-        out["minimal"] = {k: minimal[k] for k in ("minimal", "dimension", "max_loss")}
-    for m, mdir in progress_items(method_dirs(ctx.root, ctx.cfg).items(), ctx.progress, "analyze"):
-        model, params = train_mod.load_vae(mdir)
-        lat = {}
-        for s in SPLITS:
-            lat[f"{s}_z_mean"], lat[f"{s}_next_z_mean"] = _encode_split(model, params, splits[s], a.batch_size)
-        z = lat[f"{a.split}_z_mean"]
-        std = np.asarray(latent.dimension_std(z))
-        mask = np.asarray(latent.active_mask(z, a.threshold))
-        order = np.argsort(-std, kind="stable")
-        hoyer = {s: float(latent.hoyer_sparsity(lat[f"{s}_z_mean"])) for s in SPLITS}
-        # Reconstruction error on the whole test split: the paper's "same level of reconstruction".
-        rimg, rvec = train_mod.reconstruct(model, params, test["img"], test["vec"], a.batch_size)
-        img01 = test["img"].astype(np.float32) / 255.0
-        mse_img = float(np.mean((rimg - img01) ** 2))
-        mse_vec = float(np.mean((rvec - test["vec"]) ** 2))
-        folder = ctx.dir / m
-        folder.mkdir(parents=True, exist_ok=True)
-        np.savez(folder / "latents.npz", **lat, z_fill=z.mean(axis=0).astype(np.float32))
-        np.savez(folder / "recon.npz", index=recon_idx, img=test["img"][recon_idx], vec=test["vec"][recon_idx],
-                 recon_img=(np.clip(rimg[recon_idx], 0, 1) * 255).round().astype(np.uint8),
-                 recon_vec=rvec[recon_idx].astype(np.float32))
-        rec = {"method": m, "split": a.split, "threshold": a.threshold, "latent_dim": int(z.shape[1]),
-               "std": std.tolist(), "order": order.tolist(), "mask": mask.tolist(), "n_active": int(mask.sum()),
-               "hoyer": hoyer, "recon_mse_img": mse_img, "recon_mse_vec": mse_vec}
-        if probing:
-            rec["probe"] = probes.method_probes(ctx, m, mdir, splits, names, z, a.split)
-        write_json(folder / "analysis.json", rec)
-        out[m] = {"n_active": rec["n_active"], "hoyer": hoyer[a.split], "recon_mse_img": mse_img,
-                  "recon_mse_vec": mse_vec}
-        ctx.log(f"{m}: {rec['n_active']}/{rec['latent_dim']} active dims (std > {a.threshold}), "
-                f"Hoyer {hoyer[a.split]:.3f}")
-    return out
-
-
-def load_analysis(root, method: str) -> tuple[dict, dict]:
-    """``(analysis.json, latents.npz as dict)`` of ``method``."""
-    folder = Path(root) / "analyze" / method
-    with np.load(folder / "latents.npz") as f:
-        lat = {k: f[k] for k in f.files}
-    return read_json(folder / "analysis.json"), lat
-
-
-# --------------------------------------------------------------------------- stage 4: train-world
-
-from mqvae_jax.experiment.world_stage import (  # noqa: E402,F401  (the train-world stage and its helpers)
-    stage_train_world, train_world_job, window_starts, world_model_config,
-)
 
 
 # --------------------------------------------------------------------------- output checks
@@ -233,8 +137,6 @@ from mqvae_jax.experiment.world_stage import (  # noqa: E402,F401  (the train-wo
 
 def check_train_vae(ctx: StageContext) -> list[str]:
     """Every method has a median model (not every seed diverged) and unique metrics rows."""
-    from mqvae_jax import vae as train_mod
-
     problems = []
     for m in ctx.cfg.train.methods:
         folder = ctx.dir / m
@@ -242,40 +144,51 @@ def check_train_vae(ctx: StageContext) -> list[str]:
         if not summ.exists():
             problems.append(f"{m}: no summary.json")
             continue
-        rec = read_json(summ)
+        rec = load_train_summary(summ)
         if rec.get("median_seed") is None or not (folder / "median" / "model.json").exists():
-            where = "; ".join(d["message"] for d in rec.get("diverged", [])[:3])
-            problems.append(f"{m}: every seed diverged, no median model ({where})")
-        keys = [(r.get("epoch"), r.get("seed")) for r in train_mod.read_metrics(folder)]
+            causes = "; ".join(f"seed {d['seed']}: {d.get('cause') or d.get('message')}" for d in rec["diverged"])
+            problems.append(f"{m}: every seed diverged, no median model ({causes or 'no seed finished'}; "
+                            f"lower train.learning_rate, now {ctx.cfg.train.learning_rate:g})")
+        keys = [(r.get("epoch"), r.get("seed")) for r in read_metrics(folder)]
         if len(set(keys)) != len(keys):
             problems.append(f"{m}: metrics.jsonl has {len(keys) - len(set(keys))} duplicate (epoch, seed) rows")
     return problems
 
 
 def check_train_world(ctx: StageContext) -> list[str]:
-    """Every trained world-model seed finished without diverging, with a finite test NLL below
-    :func:`mqvae_jax.world.divergence_bound`."""
+    """Every trained world-model seed (on every VAE seed of the closed loop) finished without
+    diverging, with a finite test NLL below :func:`mqvae_jax.world.divergence_bound`."""
     problems = []
     for m in ctx.cfg.train.methods:
         for k in ctx.cfg.world.maskings:
-            summ = ctx.dir / world_name(m, k) / "summary.json"
-            if not summ.exists():
+            folder = ctx.dir / world_name(m, k)
+            if not (folder / "summary.json").exists():
                 continue  # skipped (no active latent dimension), recorded in the stage summary
-            for ws in read_json(summ).get("world_seeds", []):
-                name = f"{world_name(m, k)} seed {ws['seed_index']}"
-                if ws.get("diverged_epoch") is not None:
-                    problems.append(f"{name}: diverged at epoch {ws['diverged_epoch']} (non-finite loss, gradient "
-                                    f"or update; lower world.dyn_lr / world.rew_lr)")
-                    continue
-                bound = ws.get("nll_bound") or {}
-                # every member of an ensemble on its own (its mean could hide one member)
-                for where, rec in [(name, ws)] + [(f"{name} member {mb['member']}", mb) for mb in ws.get("members", [])]:
-                    for part in ("dyn", "rew"):
-                        v = rec[f"test_nll_{part}_mean"]
-                        b = bound.get(part, float("inf"))
-                        if not (np.isfinite(v) and v <= b):
-                            problems.append(f"{where}: test NLL ({part}) {v:.4g} is not finite or above the "
-                                            f"divergence bound {b:.4g} (lower world.{part}_lr)")
+            combo = load_world_summary(folder / "summary.json", optional=False)
+            units = combo.get("vae_units") or [{"vae_seed": None, "world_seeds": combo.get("world_seeds", [])}]
+            for u in units:
+                where = world_name(m, k) + (f" VAE seed {u['vae_seed']}" if len(units) > 1 else "")
+                problems += _world_seed_problems(where, u.get("world_seeds") or [])
+    return problems
+
+
+def _world_seed_problems(combo: str, seeds) -> list[str]:
+    problems = []
+    for ws in seeds:
+        name = f"{combo} seed {ws['seed_index']}"
+        if ws.get("diverged_epoch") is not None:
+            problems.append(f"{name}: diverged at epoch {ws['diverged_epoch']} (non-finite loss, gradient "
+                            f"or update; lower world.dyn_lr / world.rew_lr)")
+            continue
+        bound = ws.get("nll_bound") or {}
+        # every member of an ensemble on its own (its mean could hide one member)
+        for where, rec in [(name, ws)] + [(f"{name} member {mb['member']}", mb) for mb in ws.get("members", [])]:
+            for part in ("dyn", "rew"):
+                v = rec[f"test_nll_{part}_mean"]
+                b = bound.get(part, float("inf"))
+                if not (np.isfinite(v) and v <= b):
+                    problems.append(f"{where}: test NLL ({part}) {v:.4g} is not finite or above the "
+                                    f"divergence bound {b:.4g} (lower world.{part}_lr)")
     return problems
 
 
@@ -289,11 +202,9 @@ def preflight(cfg: RunConfig, root, stage: str) -> None:
     """Config rules that depend on upstream outputs, checked before the stage's folder is
     touched: raises :class:`ConfigError` naming the key."""
     if stage == "train-vae":
-        from mqvae_jax.core.data import load_meta
-
         if not (dataset_dir(root) / "meta.json").exists():
             return  # the stage itself reports the missing dataset
-        sizes = load_meta(dataset_dir(root)).get("sizes") or {}
+        sizes = load_dataset_meta(dataset_dir(root)).get("sizes") or {}
         n = sizes.get("train")
         if n is not None:
             if cfg.train.max_train > 0:
@@ -307,15 +218,8 @@ def preflight(cfg: RunConfig, root, stage: str) -> None:
 
 
 def stage_report(ctx: StageContext) -> dict:
-    from mqvae_jax.experiment import report
-
     return report.write_report(ctx.root, ctx.dir, ctx.cfg, progress=ctx.progress)
 
-
-from mqvae_jax.experiment.evaluation import (  # noqa: E402,F401  (the evaluate stage and its helpers)
-    cem_config_for, episode_summary, iteration_stats, make_policy, normalize_record, planner_budget_s, replay_counts,
-    stage_evaluate, world_seeds,
-)
 
 STAGE_FUNCS: dict[str, Callable[[StageContext], dict]] = {
     "collect": stage_collect,
