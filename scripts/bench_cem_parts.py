@@ -43,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iters", type=int, default=10)
     p.add_argument("--reps", type=int, default=100)
     p.add_argument("--net", default="simulation", choices=["simulation", "experiment"],
-                   help="Table net_world sizes: dynamics (50, 50) / reward (20, 10), or (10, 10) / (10, 10)")
+                   help="Table A2 sizes: dynamics (50, 50) / reward (20, 10), or (10, 10) / (10, 10)")
     p.add_argument("--variants", default="kf,pallas")
     p.add_argument("--key-impls", default="threefry2x32,rbg,unsafe_rbg")
     p.add_argument("--pallas-configs", default="", help="comma list of BLOCKxWARPS, e.g. 32x2,128x8")

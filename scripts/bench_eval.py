@@ -3,8 +3,8 @@
 
 The paper evaluates each highway policy on 300 episodes of up to 200 steps. This benchmark runs
 the same episodes twice with the same CEM iteration count every step, on the paper's highway
-networks (|Z| = 50 encoder, a world model on ``--state-dim`` masked dims, Table net_world;
-K = 10,000, H = 10, Table param_highway; weights random, so the work is real and the outcomes
+networks (|Z| = 50 encoder, a world model on ``--state-dim`` masked dims, Table A2;
+K = 10,000, H = 10, Table A4; weights random, so the work is real and the outcomes
 meaningless):
 
 1. the reference, the pipeline's serial path (``envs.highway.evaluate`` with a fixed count per

@@ -43,7 +43,7 @@ def grid_probe(root: Path, method: str, arm_z=None, heights=None, mlp_steps: int
     from mqvae_jax.core.data import load_dataset, state_names
     from mqvae_jax.core.latent import probe_r2
     from mqvae_jax.experiment.layout import dataset_dir
-    from mqvae_jax.experiment.probes import posed_encoder, rest_arm_heights
+    from _posed import posed_encoder, rest_arm_heights
     from mqvae_jax.experiment.stages import load_analysis
 
     analysis, lat = load_analysis(root, method)  # the mask and the splits' encoder means analyze wrote

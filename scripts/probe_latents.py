@@ -8,7 +8,7 @@ of a pipeline run) and a dataset with the true state (mqvae_jax.core.data ``stat
 - linear and MLP probe R^2 of every true factor from the active dims and from all dims
   (fit on train, scored on test; :func:`mqvae_jax.core.latent.probe_r2`) and the threshold sweep;
 - test reconstruction MSE of the image and the vector;
-- the terms of eq. ``mqvae`` on ``--balance-n`` test tuples (:func:`mqvae_jax.core.losses.mqvae_terms`)
+- the terms of Eq. (23) on ``--balance-n`` test tuples (:func:`mqvae_jax.core.losses.mqvae_terms`)
   with the gradient norm of each weighted term over all parameters.
 
     python scripts/probe_latents.py --vae RUN/train-vae/qvae --data RUN/collect/dataset --out probe.json
@@ -25,7 +25,7 @@ import numpy as np
 
 
 def term_balance(model, params, qc, img_u8, vec, seed: int = 0) -> dict:
-    """Batch means of the weighted terms of eq. ``mqvae`` and their gradient norms (all params).
+    """Batch means of the weighted terms of Eq. (23) and their gradient norms (all params).
 
     ``recon`` is ``p(z)^(1-q) sum_c zeta_c p(x_<c|z)^(1-q_<c) ln_qc p(x_c|z)``, ``reg`` is
     ``beta ln_q p(z)``, ``entropy`` is ``-gamma ln_q p(z|x)``; ``log_px_<class>`` the plain
@@ -42,7 +42,7 @@ def term_balance(model, params, qc, img_u8, vec, seed: int = 0) -> dict:
 
     def parts(p):
         out, ll, log_pz, log_pz_x = vae_log_densities(p, img, vec, key, model=model, config=qc)
-        t = mqvae_terms([ll[c] for c in qc.class_names], log_pz, log_pz_x, qc)
+        t = mqvae_terms({c: ll[c] for c in qc.class_names}, log_pz, log_pz_x, qc)
         return {"recon": jnp.mean(t["prior_factor"] * t["recon"]), "reg": qc.beta * jnp.mean(t["reg"]),
                 "entropy": qc.gamma * jnp.mean(t["entropy"]), "log_px_img": jnp.mean(ll["img"]),
                 "log_px_vec": jnp.mean(ll["vec"]), "prior_factor": jnp.mean(t["prior_factor"]),
@@ -67,12 +67,11 @@ def scale_response(model, params, img_u8, vec, factors=(0.5, 0.8, 1.25)) -> dict
     import jax
     import jax.numpy as jnp
 
-    from mqvae_jax.core.distributions import continuous_bernoulli_mean
     from mqvae_jax.core.networks import VAE, image_to_unit
 
     x = image_to_unit(jnp.asarray(img_u8))
     mean, _ = model.apply(params, x, jnp.asarray(vec, jnp.float32), method=VAE.encode)
-    dec = jax.jit(lambda z: continuous_bernoulli_mean(model.apply(params, z, method=VAE.decode)["img_logits"]))
+    dec = jax.jit(lambda z: model.apply(params, z, method=VAE.decode_mean)["img"])  # the likelihood's mean
     base = dec(mean)
     out = {"mse_data": float(jnp.mean((base - x) ** 2))}
     for c in factors:

@@ -30,7 +30,7 @@ def landscape(root: Path, method: str, masking: str, world_seed: int = 0, height
 
     from mqvae_jax.core.latent import mask_indices
     from mqvae_jax.experiment.evaluation import load_run_world_model
-    from mqvae_jax.experiment.probes import posed_encoder, rest_arm_heights
+    from _posed import posed_encoder, rest_arm_heights
     from mqvae_jax.world import model_fn
 
     try:

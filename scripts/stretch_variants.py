@@ -13,7 +13,7 @@ render, G = 1, and the camera model's 0.55). Every variant is the ``paper`` pres
 overrides, so with today's preset (arm state standardised) ``vecstd`` equals ``paper`` and
 ``camera`` equals ``camera_vecstd``. Per variant and method: the std spectrum, active dims, Hoyer, probe
 R^2 of every true factor from the active dims and from all dims (scored on held-out training
-episodes), the terms of eq. ``mqvae`` and their gradient norms (scripts/probe_latents.py).
+episodes), the terms of Eq. (23) and their gradient norms (scripts/probe_latents.py).
 
     python scripts/stretch_variants.py --out variants.json [--seeds 5] [--variants paper,vecstd]
     python scripts/stretch_variants.py --out variants_quick.json --preset quick --seeds 1 --root runs/variants-quick

@@ -4,7 +4,7 @@
 The state is (y, z, vy, vz, object height), standardised with the training split's statistics, in
 place of the VAE's latent. Everything else is the pipeline's: the collector
 (``envs.stretch_reach.collect.make_rollout``), the world model (``train_world_model``, Table
-net_world's experiment networks) and the real-time CEM (Table param_stretch, 0.56 s budget). If
+A2's experiment networks) and the real-time CEM (Table A5, 0.56 s budget). If
 this fails, the fault is in the data or the world model, not in the representation; this is how
 the collector's ``explore_prob`` and the world-model training length were chosen
 (docs/stretch_reach.md).
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     if args.ensemble == 1 and (args.propagation != "expectation" or args.kappa != 0):
         p.error("--propagation / --kappa need --ensemble > 1")
     runs = [run_seed(args, seed) for seed in range(args.seed, args.seed + args.seeds)]
-    from mqvae_jax.experiment.claims import wilson
+    from mqvae_jax.experiment.stats import wilson
 
     n_ok = sum(sum(r["success"] for r in run["episodes"]) for run in runs)
     n = sum(len(run["episodes"]) for run in runs)

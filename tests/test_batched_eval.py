@@ -147,15 +147,15 @@ def test_parallel_evaluation_runs_the_serial_episodes_record_for_record(workers)
 @pytest.mark.parametrize("task, sets, key", [
     ("highway", ["evaluate.parallel_episodes=4"], "evaluate.parallel_episodes"),  # budget mode
     ("stretch-reach", ["evaluate.parallel_episodes=4", "evaluate.iterations_mode=fixed",
-                       "evaluate.fixed_iterations=2"], "evaluate.parallel_episodes"),
+                       "evaluate.fixed_iterations=2", "evaluate.env_workers=2"], "evaluate.env_workers"),  # vmapped
     ("highway", ["evaluate.parallel_episodes=0"], "evaluate.parallel_episodes"),
     ("highway", ["evaluate.env_workers=2"], "evaluate.env_workers"),  # one episode at a time
     ("highway", ["evaluate.iterations_mode=calibrate"], "evaluate.calibration_episodes"),
     ("highway", ["evaluate.iterations_mode=calibrate", "evaluate.calibration_episodes=4"],
      "evaluate.calibration_episodes"),  # more than the quick preset's 3 episodes
     ("highway", ["evaluate.calibration_episodes=2"], "evaluate.calibration_episodes"),  # budget mode
-    ("stretch-reach", ["evaluate.iterations_mode=calibrate", "evaluate.calibration_episodes=1"],
-     "evaluate.iterations_mode"),
+    ("stretch-reach", ["evaluate.iterations_mode=calibrate", "evaluate.calibration_episodes=7"],
+     "evaluate.calibration_episodes"),  # the quick preset's 3 heights x 2 trials
     ("highway", ["evaluate.parallel_episodes=4", "evaluate.iterations_mode=fixed", "evaluate.fixed_iterations=2",
                  "evaluate.env_workers=-1"], "evaluate.env_workers"),
     ("highway", ["evaluate.plan_devices=0"], "evaluate.plan_devices"),
@@ -202,11 +202,14 @@ def _evaluate_with(root, monkeypatch, cfg, task, batched):
     for m, k in cfg.combos():
         (root / "train-world" / world_name(m, k)).mkdir(parents=True)
         (root / "train-world" / world_name(m, k) / "world_model.npz").write_bytes(b"")
-    monkeypatch.setattr(EV, "task_module", lambda t: task)
-    monkeypatch.setattr(EV, "world_seeds", lambda r, m, k: [{"seed_index": 0, "dir": "."}])
-    monkeypatch.setattr(EV, "make_policy", lambda c, r, m, k, world_seed=0: world_name(m, k))
-    monkeypatch.setattr(EV, "make_batched_policy", lambda c, r, m, k, world_seed=0, cpu_constrained=None:
-                        batched(m, k, cpu_constrained))
+    from _fakes import fake_task, use_task
+
+    use_task(monkeypatch, fake_task(task))
+    monkeypatch.setattr(EV, "vae_units", lambda r, m, k: [{"vae_seed": 0, "dir": ".",
+                                                          "world_seeds": [{"seed_index": 0, "dir": "."}]}])
+    monkeypatch.setattr(EV, "make_policy", lambda c, r, m, k, world_seed=0, vae_seed=None: world_name(m, k))
+    monkeypatch.setattr(EV, "make_batched_policy", lambda c, r, m, k, world_seed=0, cpu_constrained=None,
+                        vae_seed=None: batched(m, k, cpu_constrained))
     return EV.stage_evaluate(StageContext(cfg=cfg, root=root, stage="evaluate", progress=False, workdir=root / "ev"))
 
 

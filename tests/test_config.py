@@ -1,15 +1,17 @@
 """The typed run config: presets, --set overrides, validation naming the key, stage hashes."""
 
 import json
+import pickle
 
 import pytest
 
+from envs.registry import task_names
 from mqvae_jax.experiment import config as C
 from mqvae_jax.experiment import presets as PR
-from mqvae_jax.experiment.presets import QVAE_TABLES as PRESETS
+from mqvae_jax.experiment.presets import qvae_preset
 
 
-@pytest.mark.parametrize("task", C.TASKS)
+@pytest.mark.parametrize("task", task_names())
 @pytest.mark.parametrize("preset", C.PRESET_NAMES)
 def test_every_preset_of_every_task_validates(task, preset):
     cfg = C.validate(PR.make_config(task, preset))
@@ -27,13 +29,15 @@ def test_paper_preset_carries_the_paper_settings():
     assert (e.num_candidates, e.horizon, e.max_iterations, e.elite_ratio, e.smoothing, e.budget_s) == \
         (10000, 5, 20, 0.01, 0.4, 0.56)
     assert e.target_heights == (0.2, 0.3, 0.4) and e.trials >= 5 and e.max_steps == 20
-    assert s.qvae_config("qvae") == PRESETS["stretch-reach"]["qvae"]
+    assert s.qvae_config("qvae") == qvae_preset("stretch-reach", "qvae")
+    assert (s.qvae_config("qvae").q, s.qvae_config("qvae").q_c) == (0.95, (0.95, 0.999))  # Table 3
     h = PR.make_config("highway", "paper")
     assert h.train.latent_dim == 50 and set(h.train.methods) == {"vae", "beta_vae", "qvae"}
     assert (h.world.dyn_hidden, h.world.rew_hidden) == ((50, 50), (20, 10))
     assert (h.evaluate.horizon, h.evaluate.max_iterations, h.evaluate.budget_s, h.evaluate.max_steps) == (10, 10, 0.1, 200)
     for m in ("vae", "beta_vae", "qvae"):
-        assert h.qvae_config(m) == PRESETS["highway"][m]
+        assert h.qvae_config(m) == qvae_preset("highway", m)
+    assert (h.qvae_config("qvae").q, h.qvae_config("qvae").zeta, h.qvae_config("qvae").beta) == (0.99, (10.0, 1.0), 10.0)
 
 
 def test_quick_preset_is_smaller_than_paper_and_labelled():
@@ -106,17 +110,17 @@ def test_bad_override_names_the_key(item, key):
     ("task=cartpole", "task"),
 ])
 def test_invalid_value_fails_validation_naming_the_key(item, key):
-    cfg = C.apply_overrides(PR.make_config("stretch-reach", "tiny"), [item])
+    # a section that checks itself on construction refuses at the override already
     with pytest.raises(C.ConfigError) as e:
-        C.validate(cfg)
+        C.validate(C.apply_overrides(PR.make_config("stretch-reach", "tiny"), [item]))
     assert e.value.key == key, str(e.value)
 
 
 def test_random_goals_are_a_stretch_reach_collector_option_only():
-    cfg = C.apply_overrides(PR.make_config("highway", "tiny"), ["collect.random_goal_prob=0.3"])
+    # highway's collection config has no such key: the task's section holds only its own
     with pytest.raises(C.ConfigError) as e:
-        C.validate(cfg)
-    assert e.value.key == "collect.random_goal_prob"
+        C.apply_overrides(PR.make_config("highway", "tiny"), ["collect.random_goal_prob=0.3"])
+    assert e.value.key == "collect.random_goal_prob" and "unknown key" in str(e.value)
     C.validate(C.apply_overrides(PR.make_config("stretch-reach", "tiny"), ["collect.random_goal_prob=0.3"]))
 
 
@@ -194,7 +198,8 @@ def test_paper_exact_preset_undoes_exactly_the_paper_presets_changes_to_paper_se
     s, p = PR.make_config("stretch-reach", "paper-exact"), PR.make_config("stretch-reach", "paper")
     keys = {k: (a, b) for k, a, b in C.diff_from(s, p) if k not in ("preset", "label")}
     assert keys == {"train.vec_standardize": (False, True), "collect.explore_prob": (0.0, 0.3)}
-    assert s.qvae_config("qvae") == PRESETS["stretch-reach"]["qvae"]
+    assert s.qvae_config("qvae") == qvae_preset("stretch-reach", "qvae")
+    assert (s.qvae_config("qvae").q, s.qvae_config("qvae").q_c) == (0.95, (0.95, 0.999))  # Table 3
     h, hp = PR.make_config("highway", "paper-exact"), PR.make_config("highway", "paper")
     assert [k for k, _, _ in C.diff_from(h, hp) if k not in ("preset", "label")] == []
     assert "paper-exact" in s.label and "train.vec_standardize=False" in s.label
@@ -210,5 +215,13 @@ def test_report_of_a_paper_exact_run_compares_with_its_own_preset():
     assert "All settings are the paper-exact preset's" in text
     assert "`train.vec_standardize` = false (paper preset: true)" in text
     assert "`collect.explore_prob` = 0.0 (paper preset: 0.3)" in text
-    cfg.train.epochs = 5
+    cfg = C.apply_overrides(cfg, ["train.epochs=5"])
     assert "| train.epochs | 5 | 300 |" in R.settings_section(R.Run(Path("."), cfg, {}, {}, {}, {}, {}, None, {}))
+
+
+@pytest.mark.parametrize("task", ["stretch-reach", "highway", "shapes"])
+def test_a_run_config_survives_pickling_as_worker_processes_receive_it(task):
+    cfg = PR.make_config(task, "quick")
+    back = pickle.loads(pickle.dumps(cfg))
+    assert back == cfg and type(back.evaluate) is type(cfg.evaluate)
+    assert back.evaluate.episodes_config() == cfg.evaluate.episodes_config()

@@ -11,6 +11,8 @@ import numpy as np
 import optax
 import pytest
 
+from envs.registry import task_names
+from mqvae_jax.experiment.schema import task_of
 from mqvae_jax.experiment import presets
 from mqvae_jax.core import data, distributions as D, latent, losses, networks, optim, tsallis as T
 
@@ -41,7 +43,7 @@ def test_log_q_from_log_is_finite_for_image_scale_log_likelihoods():
     for q in (0.95, 0.99, 0.999):
         out = T.log_q_from_log(log_x, q)
         assert np.all(np.isfinite(out[:2]))
-        # finite lower bound -1/(1-q) for q < 1 (eq. qlog_lbnd)
+        # finite lower bound -1/(1-q) for q < 1 (Eq. (6))
         np.testing.assert_allclose(out[0], -1.0 / (1.0 - q), rtol=1e-4)
         g = jax.grad(lambda v: T.log_q_from_log(v, q).sum())(log_x[:2])
         assert np.all(np.isfinite(g))
@@ -62,7 +64,7 @@ def test_pseudo_additivity_and_reciprocal():
     np.testing.assert_allclose(lhs, rhs, rtol=1e-5)
     # ln_q(x1 x2) = x2^(1-q) ln_q(x1) + ln_q(x2)
     np.testing.assert_allclose(lhs, x2 ** (1 - q) * T.log_q(x1, q) + T.log_q(x2, q), rtol=1e-5)
-    # ln_q(1/x) = -x^(q-1) ln_q(x)  (eq. qlog_reci)
+    # ln_q(1/x) = -x^(q-1) ln_q(x)  (Eq. (10))
     np.testing.assert_allclose(T.log_q(1 / x2, q), -(x2 ** (q - 1)) * T.log_q(x2, q), rtol=1e-5)
 
 
@@ -151,8 +153,8 @@ def test_gaussian_log_prob_sums_event_dims():
 
 # ---------------------------------------------------------------- config + loss
 def test_presets_satisfy_sparsity_condition_on_the_boundary():
-    for task, methods in presets.QVAE_TABLES.items():
-        for name in methods:
+    for task in task_names():
+        for name in task_of(task).paper_settings()["methods"]:
             cfg = presets.qvae_preset(task, name)
             assert cfg.class_names == ("vec", "img")
     hw = presets.qvae_preset("highway", "qvae")
@@ -169,7 +171,8 @@ def test_sparsity_condition_violation_names_rule_and_min_beta():
     bad2 = losses.QVAEConfig(q=0.99, q_c=(0.99, 0.999), zeta=(10.0, 5.0), beta=100.0, gamma=3.0)
     with pytest.raises(losses.SparsityConditionError, match=r"zeta_1 = 10 < \(1-q\)/\(1-q_2\) zeta_2 = 50"):
         bad2.validate()
-    assert isinstance(losses.SparsityConditionError("beta", "x"), ValueError)
+    assert isinstance(losses.SparsityConditionError("beta", "x"), losses.QVAEConfigError)
+    assert isinstance(losses.QVAEConfigError("beta", "x"), ValueError)
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
         bad.replace(allow_unsafe=True).validate()
@@ -177,21 +180,28 @@ def test_sparsity_condition_violation_names_rule_and_min_beta():
 
 
 @pytest.mark.parametrize(
-    "kwargs, match",
+    "kwargs, match, sparsity",
     [
-        (dict(q=0.0, q_c=(0.5, 0.6), zeta=(1, 1), beta=1, gamma=1), r"q: must satisfy 0 < q <= 1"),
-        (dict(q=0.9, q_c=(0.8, 0.95), zeta=(1, 1), beta=1, gamma=1), r"q=0.9 > q_1=0.8"),
-        (dict(q=0.9, q_c=(0.95, 0.93), zeta=(1, 1), beta=1, gamma=1), r"q_1=0.95 > q_2=0.93"),
-        (dict(q=0.9, q_c=(0.95, 1.2), zeta=(1, 1), beta=1, gamma=1), r"q_2=1.2"),
-        (dict(q=1.0, q_c=(1.0, 1.0), zeta=(1, 0), beta=1, gamma=1), r"zeta_2 must be finite and > 0"),
-        (dict(q=1.0, q_c=(1.0, 1.0), zeta=(1, 1), beta=-1, gamma=1), r"beta: must be > 0"),
-        (dict(q=1.0, q_c=(1.0, 1.0), zeta=(1,), beta=1, gamma=1), r"zeta: needs one entry per observation class"),
-        (dict(q=0.95, q_c=(0.95,), zeta=(50, 1), beta=50, gamma=3), r"q_c: needs one entry per observation class \(2: vec, img\), got 1"),
+        (dict(q=0.0, q_c=(0.5, 0.6), zeta=(1, 1), beta=1, gamma=1), r"q: must satisfy 0 < q <= 1", True),
+        (dict(q=0.9, q_c=(0.8, 0.95), zeta=(1, 1), beta=1, gamma=1), r"q=0.9 > q_1=0.8", True),
+        (dict(q=0.9, q_c=(0.95, 0.93), zeta=(1, 1), beta=1, gamma=1), r"q_1=0.95 > q_2=0.93", True),
+        (dict(q=0.9, q_c=(0.95, 1.2), zeta=(1, 1), beta=1, gamma=1), r"q_2=1.2", True),
+        (dict(q=1.0, q_c=(1.0, 1.0), zeta=(1, 0), beta=1, gamma=1), r"zeta_2 must be finite and > 0", False),
+        (dict(q=1.0, q_c=(1.0, 1.0), zeta=(1, 1), beta=-1, gamma=1), r"beta: must be > 0", False),
+        (dict(q=1.0, q_c=(1.0, 1.0), zeta=(1,), beta=1, gamma=1), r"zeta: needs one entry per observation class", False),
+        (dict(q=0.95, q_c=(0.95,), zeta=(50, 1), beta=50, gamma=3), r"q_c: needs one entry per observation class \(2: vec, img\), got 1", False),
+        (dict(q=1.0, q_c=(1.0, 1.0), zeta=(1, 1), beta=1, gamma=1, temperature="on"), r"temperature: must be '' .* or 'auto'", False),
+        (dict(q=1.0, q_c=(1.0, 1.0), zeta=(1, 1), beta=1, gamma=1, s_target=0.0), r"s_target: must be finite and > 0", False),
+        (dict(q=1.0, q_c=(1.0, 1.0), zeta=(1, 1), beta=1, gamma=1, temperature_epochs=0), r"temperature_epochs: must be an integer >= 1", False),
+        (dict(q=1.0, q_c=(1.0, 1.0), zeta=(50, 1), beta=10, gamma=1, temperature="auto"), r"beta: temperature='auto' .*beta=10 < zeta_1=50", True),
     ],
 )
-def test_config_validation_rules(kwargs, match):
-    with pytest.raises(losses.SparsityConditionError, match=match) as err:
+def test_config_validation_rules_name_the_field_and_the_real_cause(kwargs, match, sparsity):
+    """Index order and the condition are SparsityConditionErrors; lengths, ranges, names and the
+    temperature fields are plain QVAEConfigErrors (the base class of both)."""
+    with pytest.raises(losses.QVAEConfigError, match=match) as err:
         losses.QVAEConfig(**kwargs).validate()
+    assert isinstance(err.value, losses.SparsityConditionError) == sparsity, type(err.value)
     assert str(err.value).startswith(err.value.field + ": ")  # the field to change comes first, as an attribute
 
 
@@ -207,14 +217,16 @@ def test_sparsity_condition_error_names_the_field_to_change():
 
 def test_mqvae_loss_equals_beta_vae_objective_at_q_one():
     rng = np.random.default_rng(0)
-    log_px = [jnp.asarray(rng.normal(-3, 2, 8), jnp.float32), jnp.asarray(rng.normal(-4000, 300, 8), jnp.float32)]
+    log_px = {"vec": jnp.asarray(rng.normal(-3, 2, 8), jnp.float32),
+              "img": jnp.asarray(rng.normal(-4000, 300, 8), jnp.float32)}
     log_pz = jnp.asarray(rng.normal(-40, 5, 8), jnp.float32)
     log_pz_x = jnp.asarray(rng.normal(-10, 5, 8), jnp.float32)
     for m in ("vae", "beta_vae"):
         cfg = presets.qvae_preset("highway", m)
         got = losses.mqvae_loss(log_px, log_pz, log_pz_x, cfg)
-        ref = losses.beta_vae_loss(log_px, log_pz, log_pz_x, cfg.zeta, cfg.beta, cfg.gamma)
+        ref = losses.beta_vae_loss(log_px, log_pz, log_pz_x, cfg)
         np.testing.assert_allclose(got, ref, rtol=1e-6)
+        np.testing.assert_allclose(losses.mqvae_terms(log_px, log_pz, log_pz_x, cfg)["S"], 0.0)  # S = 0 at q = 1
 
 
 def test_mqvae_loss_hand_computed_case():
@@ -228,7 +240,7 @@ def test_mqvae_loss_hand_computed_case():
         - 0.5 * lnq(pzx, 0.5)
     )
     got = losses.mqvae_loss(
-        [jnp.log(jnp.float32(p1))[None], jnp.log(jnp.float32(p2))[None]],
+        {"img": jnp.log(jnp.float32(p2))[None], "vec": jnp.log(jnp.float32(p1))[None]},  # by name, any order
         jnp.log(jnp.float32(pz))[None], jnp.log(jnp.float32(pzx))[None], cfg,
     )
     np.testing.assert_allclose(got[0], expected, rtol=1e-5)
@@ -236,16 +248,16 @@ def test_mqvae_loss_hand_computed_case():
 
 def test_mqvae_loss_finite_with_image_scale_likelihood():
     cfg = presets.qvae_preset("highway", "qvae")
-    log_px = [jnp.array([2.0, -50.0]), jnp.array([-12000.0, 9000.0])]
+    log_px = {"vec": jnp.array([2.0, -50.0]), "img": jnp.array([-12000.0, 9000.0])}
     args = (jnp.array([-80.0, -30.0]), jnp.array([20.0, -5.0]))
     out = losses.mqvae_loss(log_px, *args, cfg)
     assert np.all(np.isfinite(out))
-    g = jax.grad(lambda lp: losses.mqvae_loss([log_px[0], lp], *args, cfg).sum())(log_px[1])
+    g = jax.grad(lambda lp: losses.mqvae_loss({"vec": log_px["vec"], "img": lp}, *args, cfg).sum())(log_px["img"])
     assert np.all(np.isfinite(g))
 
 
 def test_bracket_nonnegative_under_sparsity_condition():
-    # eq. mqvae_anl1: zeta_1 ln_{q_1} p + beta/(1-q) >= 0 for any p when beta >= (1-q)/(1-q_1) zeta_1
+    # Eq. (24): zeta_1 ln_{q_1} p + beta/(1-q) >= 0 for any p when beta >= (1-q)/(1-q_1) zeta_1
     cfg = presets.qvae_preset("stretch-reach", "qvae")
     log_p = jnp.linspace(-1e5, 10.0, 1001)
     bracket = cfg.zeta[0] * T.log_q_from_log(log_p, cfg.q_c[0]) + cfg.beta / (1 - cfg.q)

@@ -1,5 +1,6 @@
 """Every ``mqvae ...`` command in README.md and docs/*.md parses with the real argument parsers
-(nothing runs), its ``--set`` keys exist in the config with values of their type, and the README's Python API snippet runs.
+(nothing runs), its ``--set`` keys exist in the config with values of their type, and the training
+example of docs/pipeline.md runs.
 
 Synopsis lines are expanded: ``[...]`` kept, ``a|b`` tried one alternative at a time, ``...``
 dropped, placeholders (TASK, N, E, STAGE) given a value. Removing a documented flag from a
@@ -15,7 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from mqvae_jax.experiment import cli, config as C, figures, pipeline as P, presets as PR, train_cli
+from mqvae_jax.experiment import cli, config as C, export, figures, pipeline as P, presets as PR, train_cli
+
+from _examples import example
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT / "docs").glob("*/*.md"))]
@@ -31,6 +34,8 @@ def parser_for(command: str):
         return train_cli.build_parser()
     if func == "plot_main":
         return figures.build_plot_parser()
+    if command == "export":
+        return export.build_parser()
     stage = None if command == "run" else command
     return P._parser("mqvae run" if stage is None else f"mqvae {stage}", stage)
 
@@ -110,16 +115,10 @@ def test_one_seed_moves_every_stream_and_collect_seed_only_the_dataset():
     assert all(C.run_seed(data_only, p) == C.run_seed(cfg, p) for p in C.SEED_OFFSETS if p != "collect")
 
 
-def readme_snippet() -> str:
-    text = (ROOT / "README.md").read_text()
-    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
-    assert blocks, "README.md has no Python snippet"
-    return blocks[0]
-
-
 @pytest.mark.slow
-def test_readme_python_snippet_runs_on_tiny_data(tmp_path, monkeypatch):
-    """The snippet as written, in a folder where ``runs/quick/collect/dataset`` is a tiny dataset."""
+def test_the_documented_training_example_runs_on_tiny_data(tmp_path, monkeypatch):
+    """docs/pipeline.md's example as written, in a folder where ``runs/quick/collect/dataset`` is a
+    tiny dataset."""
     from mqvae_jax.core.data import save_dataset, synthetic_dataset
 
     monkeypatch.chdir(tmp_path)
@@ -127,6 +126,6 @@ def test_readme_python_snippet_runs_on_tiny_data(tmp_path, monkeypatch):
                                                                   enumerate((("train", 64), ("val", 16), ("test", 16)))},
                  {"task": "stretch-reach", "vec_names": ["y", "z", "vy", "vz"]})
     namespace: dict = {}
-    exec(compile(readme_snippet(), "README.md", "exec"), namespace)
+    exec(compile(example("train-vae", "docs/pipeline.md"), "docs/pipeline.md", "exec"), namespace)
     assert (tmp_path / "runs/my_qvae/median").is_dir()
     assert namespace["z_mean"].shape == (16, 30)

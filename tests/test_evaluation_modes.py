@@ -1,5 +1,5 @@
-"""Reproducible evaluation (fixed / replayed CEM iteration counts), the report's intervals and
-verdicts, and the TensorBoard event files: fast unit tests, no training."""
+"""Reproducible evaluation (fixed / replayed CEM iteration counts) and the TensorBoard event
+files: fast unit tests, no training (the intervals and verdicts: tests/test_stats.py)."""
 
 import math
 
@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from mqvae_jax.core.events import ScalarLog, read_scalars, write_curves
-from mqvae_jax.experiment import claims as CL
 from mqvae_jax.experiment import config as C
 from mqvae_jax.experiment import presets as PR
 from mqvae_jax.plan import cem as P
@@ -76,55 +75,6 @@ def test_the_budget_mode_keeps_the_evaluate_hash_and_the_others_change_it():
     assert C.stage_hash(cfg, "evaluate") != C.stage_hash(fixed, "evaluate")
 
 
-# --------------------------------------------------------------------------- intervals
-
-
-def test_wilson_interval_matches_the_closed_form_values():
-    lo, hi = CL.wilson(0, 6)
-    assert lo == 0.0 and hi == pytest.approx(3.8415 / (6 + 3.8415), abs=1e-4)  # z^2 / (n + z^2) at k = 0
-    lo, hi = CL.wilson(81, 263)  # Wilson (1927) / Newcombe (1998) example: 0.2553 .. 0.3662
-    assert (lo, hi) == (pytest.approx(0.2553, abs=1e-4), pytest.approx(0.3662, abs=1e-4))
-
-
-def test_newcombe_difference_matches_the_published_example():
-    d, lo, hi = CL.newcombe(56, 70, 48, 80)  # Newcombe (1998), table II, example (a)
-    assert d == pytest.approx(0.2)
-    assert (lo, hi) == (pytest.approx(0.0524, abs=1e-4), pytest.approx(0.3339, abs=1e-4))
-
-
-def test_t_and_welch_intervals_use_student_quantiles():
-    m, lo, hi = CL.t_interval([1.0, 3.0])
-    assert m == 2.0 and hi - m == pytest.approx(12.706205 * 1.0, rel=1e-6)  # t_{0.975, 1} * s / sqrt(2)
-    d, lo, hi = CL.welch([1.0, 2.0, 3.0], [1.0, 2.0, 3.0])
-    assert d == 0.0 and lo < 0 < hi
-    r, lo, hi = CL.geometric_ratio([2.0, 2.0], [1.0, 1.0])
-    assert (r, lo, hi) == (2.0, 2.0, 2.0)
-
-
-def test_bootstrap_ratio_resamples_groups_and_brackets_the_ratio():
-    a = [[10, 10], [8, 12], [9, 11, 10]]
-    b = [[5, 5], [4, 6], [5]]
-    r, lo, hi = CL.bootstrap_ratio(a, b)
-    assert r == pytest.approx(70 / 7 / (25 / 5))
-    assert lo <= r <= hi
-    assert CL.bootstrap_ratio(a, b) == CL.bootstrap_ratio(a, b)  # seeded: a report is reproducible
-    assert CL.bootstrap_ratio([[1]], b) is None
-
-
-def test_verdicts_follow_the_interval_and_the_bound():
-    assert CL.rate_claim("c", "p", 6, 6, 0.5).verdict == CL.HOLDS  # Wilson lower 0.61 > 0.5
-    assert CL.rate_claim("c", "p", 0, 6, 0.5).verdict == CL.FAILS  # upper 0.39 < 0.5
-    assert CL.rate_claim("c", "p", 3, 6, 0.5).verdict == CL.UNMEASURED
-    assert CL.rate_difference_claim("c", "p", (10, 10), (0, 10), ("a", "b")).verdict == CL.HOLDS
-    assert CL.rate_difference_claim("c", "p", (0, 6), (0, 6), ("a", "b")).verdict == CL.UNMEASURED
-    assert CL.parity_claim("c", "p", (1.0, 0.8, 1.3), "r", "n").verdict == CL.HOLDS
-    assert CL.parity_claim("c", "p", (3.0, 2.5, 4.0), "r", "n").verdict == CL.FAILS
-    labels = {"qvae": "q-VAE", "beta_vae": "β-VAE"}
-    assert CL.sparsity_claim({"qvae": [4, 5, 4], "beta_vae": [30, 29, 30]}, 30, "p", labels).verdict == CL.HOLDS
-    assert CL.sparsity_claim({"qvae": [30, 29, 30], "beta_vae": [4, 5, 4]}, 30, "p", labels).verdict == CL.FAILS
-    assert CL.sparsity_claim({"qvae": [4], "beta_vae": [30]}, 30, "p", labels).verdict == CL.UNMEASURED
-
-
 # --------------------------------------------------------------------------- event files
 
 
@@ -163,12 +113,15 @@ def test_an_interrupted_evaluate_keeps_its_finished_combos_and_ends_as_an_uninte
                 fail_at["combo"] = None
                 raise KeyboardInterrupt  # the call's time limit
             calls.append(policy)
-            return [{"steps": 3 + len(policy) + i, "total_reward": float(i), "survived": i % 2 == 0,
+            return [{"steps": 3 + len(policy) + i, "reward": float(i), "survived": i % 2 == 0, "seed": i,
                      "iterations": [2, 3, 4]} for i in range(episodes)]
 
-    monkeypatch.setattr(EV, "task_module", lambda task: FakeTask)
-    monkeypatch.setattr(EV, "world_seeds", lambda root, m, k: [{"seed_index": 0, "dir": "."}])
-    monkeypatch.setattr(EV, "make_policy", lambda cfg, root, m, k, world_seed=0: world_name(m, k))
+    from _fakes import fake_task, use_task
+
+    use_task(monkeypatch, fake_task(FakeTask))
+    monkeypatch.setattr(EV, "vae_units", lambda root, m, k: [{"vae_seed": 0, "dir": ".",
+                                                             "world_seeds": [{"seed_index": 0, "dir": "."}]}])
+    monkeypatch.setattr(EV, "make_policy", lambda cfg, root, m, k, world_seed=0, vae_seed=None: world_name(m, k))
 
     def ctx(work):
         return StageContext(cfg=cfg, root=tmp_path, stage="evaluate", progress=False, workdir=work)

@@ -192,5 +192,6 @@ def test_collect_workers_option_is_not_in_the_stage_hash():
         C.apply_overrides(PR.make_config("highway", "paper"), ["collect.seed=3"]), "collect")
     with pytest.raises(C.ConfigError, match="collect.workers"):
         C.validate(C.apply_overrides(PR.make_config("highway", "paper"), ["collect.workers=-1"]))
-    with pytest.raises(C.ConfigError, match="collect.workers: applies to highway only"):
+    # stretch-reach's collect section is its own and has no workers
+    with pytest.raises(C.ConfigError, match="collect.workers: unknown key; expected one of"):
         C.validate(C.apply_overrides(PR.make_config("stretch-reach", "quick"), ["collect.workers=2"]))

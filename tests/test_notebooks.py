@@ -1,4 +1,4 @@
-"""Both notebooks execute top to bottom (their cells assert what they show)."""
+"""The notebooks execute top to bottom (their cells assert what they show)."""
 
 from pathlib import Path
 
@@ -7,8 +7,9 @@ import pytest
 NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
 
 
-def test_the_two_notebooks_exist():
-    assert [p.name for p in NOTEBOOKS] == ["01_tsallis_and_sparsity.ipynb", "02_stretch_reach_walkthrough.ipynb"]
+def test_the_three_notebooks_exist():
+    assert [p.name for p in NOTEBOOKS] == ["01_tsallis_and_sparsity.ipynb", "02_stretch_reach_walkthrough.ipynb",
+                                           "03_the_pieces_in_your_project.ipynb"]
 
 
 @pytest.mark.slow

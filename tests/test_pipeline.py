@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from mqvae_jax.experiment import config as C
+from mqvae_jax.experiment import claims as CL, config as C
 from mqvae_jax.experiment import presets as PR
 from mqvae_jax.experiment import layout as L, pipeline as P, stages as S
 
@@ -162,19 +162,22 @@ def test_window_starts_stay_inside_one_episode():
     assert S.window_starts(split, 3).tolist() == [0, 3, 4]
 
 
-def test_normalize_record_fills_the_pipeline_vocabulary():
-    hw = S.normalize_record({"steps": 4, "reward": 2.0, "survived": False, "iterations": [3, 5]})
+def test_a_highway_record_is_put_in_the_pipelines_vocabulary_by_its_task():
+    from envs.highway.task import normalize
+
+    hw = normalize({"steps": 4, "reward": 2.0, "survived": False, "iterations": [3, 5]})
     assert (hw["total_reward"], hw["mean_reward"], hw["mean_iterations"], hw["success"]) == (2.0, 0.5, 4.0, False)
-    sr = S.normalize_record({"steps": 2, "rewards": [-0.5, -0.1], "success": True, "target_z": 0.2})
-    assert sr["total_reward"] == pytest.approx(-0.6) and sr["success"] is True
+    assert normalize({"steps": 200, "reward": 9.0, "survived": True, "iterations": []})["mean_iterations"] is None
 
 
 def test_budget_scale_sets_the_planners_budget_and_iterations_per_step_are_summarised():
     cfg = C.apply_overrides(PR.make_config("stretch-reach", "tiny"), ["evaluate.budget_s=0.56",
                                                                       "evaluate.budget_scale=0.25"])
     assert S.planner_budget_s(cfg) == pytest.approx(0.14)
-    recs = [S.normalize_record({"steps": 2, "rewards": [0.0, 0.0], "success": True, "iterations": [3, 5]}),
-            S.normalize_record({"steps": 1, "rewards": [0.0], "success": False, "iterations": [2]})]
+    recs = [{"steps": 2, "total_reward": 0.0, "mean_reward": 0.0, "success": True, "iterations": [3, 5],
+             "mean_iterations": 4.0},
+            {"steps": 1, "total_reward": 0.0, "mean_reward": 0.0, "success": False, "iterations": [2],
+             "mean_iterations": 2.0}]
     summ = S.episode_summary(recs)
     # per step over all episodes (mean of 3, 5, 2), not the mean of the per-episode means
     it = summ["iterations_per_step"]
@@ -249,14 +252,14 @@ def test_tiny_pipeline_produces_every_artifact_and_figure(tiny_run):
     for name in EXPECTED_FIGURES:
         assert f"figures/{name}.png" in md
     assert "not** at the paper's scale" in md and "This run beside the paper" in md
-    assert "success rate per world-model seed" in md
+    assert "success rate per VAE seed (one VAE: per world model)" in md
     assert "Not produced" not in md
     # The report opens with the Claims table, one verdict per claim; final distances are shown.
     assert md.index("## Claims") < md.index("## Stages") < md.index("## Latent space")
     summary = json.loads((tiny_run / "report" / "summary.json").read_text())
     assert [c["claim"].split(":")[0] for c in summary["claims"]][:3] == [
         "sparsity", "q-VAE's active dims are a minimal realization", "reconstruction parity (image)"]
-    assert all(c["verdict"] in ("holds", "does not hold", "not measured at this scale") for c in summary["claims"])
+    assert all(c["verdict"] in CL.VERDICTS for c in summary["claims"])
     assert "final distance per trial [m]" in md and "as many as fit the 5.0 s budget" in md
     assert "| evaluate.episodes |" not in md, "stretch-reach does not read evaluate.episodes"
 
@@ -328,13 +331,14 @@ def test_tiny_pipeline_rerun_skips_and_forced_report_reruns(tiny_run):
                       "evaluate": "done", "report": "stale"}
 
 
-def test_reward_landscape_reports_the_true_reward_at_rest_and_the_world_models_prediction(tiny_run):
+def test_reward_landscape_reports_the_true_reward_at_rest_and_the_world_models_prediction(tiny_run, monkeypatch):
     """scripts/reward_landscape.py on a finished run: the true column is -(e + 0.3 v) of the tip at
     rest (v = 0, y on the target's line, so e = |z - (h + 0.02)|), the predicted one is finite."""
     import importlib.util
     from pathlib import Path
 
     path = Path(__file__).resolve().parents[1] / "scripts" / "reward_landscape.py"
+    monkeypatch.syspath_prepend(str(path.parent))  # as when it runs as a script: its helpers beside it
     spec = importlib.util.spec_from_file_location("reward_landscape", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
@@ -382,13 +386,14 @@ def test_planning_gap_replays_the_evaluations_episodes_and_splits_steps_by_outco
     assert ref["reward_rmse"] >= abs(ref["reward_bias"]) and ref["latent_err"] >= 0
 
 
-def test_latent_grid_probe_pairs_every_arm_height_with_every_object_height(tiny_run):
+def test_latent_grid_probe_pairs_every_arm_height_with_every_object_height(tiny_run, monkeypatch):
     """scripts/latent_grid_probe.py: row i * H + j of the grid is arm height i with object height j,
     and on a finished run every probe score and both variances are finite."""
     import importlib.util
     from pathlib import Path
 
     path = Path(__file__).resolve().parents[1] / "scripts" / "latent_grid_probe.py"
+    monkeypatch.syspath_prepend(str(path.parent))  # as when it runs as a script: its helpers beside it
     spec = importlib.util.spec_from_file_location("latent_grid_probe", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
@@ -459,3 +464,47 @@ def test_recorded_command_names_the_program_not_a_local_path():
     assert P.command_line(["/home/u/.venv/bin/mqvae", "train-vae", "--out", "r"]) == "mqvae train-vae --out r"
     assert P.command_line(["/home/u/src/scripts/bench_cem.py", "--quick"]) == "bench_cem.py --quick"
     assert P.command_line(["/usr/lib/python3/pytest/__main__.py"]) == "__main__.py"
+
+
+@pytest.mark.slow
+def test_several_vae_seeds_get_their_own_mask_world_models_and_closed_loop(tiny_run, tmp_path):
+    """``evaluate.vae_seeds = 2``: analyze gives the second VAE seed its own latents and mask,
+    train-world its own world models, every policy runs on both, each record names its VAE seed
+    and world-model seed, and the report calls a comparison from 2 VAE seeds unmeasured. The trials
+    run 2 at a time (stretch-reach's batched evaluation) with fixed counts, and equal the same
+    trials run one at a time."""
+    import shutil
+
+    dst = tmp_path / "seeds"
+    shutil.copytree(tiny_run, dst)
+    sets = ("evaluate.vae_seeds=2", "evaluate.iterations_mode=fixed", "evaluate.fixed_iterations=1")
+    P.run_pipeline(_cfg(*sets, "evaluate.parallel_episodes=2"), dst, stages=["analyze", "train-world", "evaluate",
+                                                                            "report"], progress=False)
+    cfg = _cfg(*sets)
+    for m in cfg.train.methods:
+        summ = json.loads((dst / "train-vae" / m / "summary.json").read_text())
+        units = json.loads((dst / "analyze" / m / "analysis.json").read_text())["closed_loop_seeds"]
+        assert units[0] == summ["median_seed"] and sorted(units) == sorted(summ["seeds"])
+        other = json.loads((L.vae_seed_dir(dst / "analyze" / m, units[1], units[0]) / "analysis.json").read_text())
+        assert other["vae_seed"] == units[1] and len(other["mask"]) == cfg.train.latent_dim
+    for m, k in cfg.combos():
+        listing = json.loads((dst / "train-world" / L.world_name(m, k) / "summary.json").read_text())["vae_units"]
+        assert [u["vae_seed"] for u in listing][0] == json.loads(
+            (dst / "train-vae" / m / "summary.json").read_text())["median_seed"]
+        ep = json.loads((dst / "evaluate" / L.world_name(m, k) / "episodes.json").read_text())["records"]
+        per_unit = len(cfg.evaluate.target_heights) * cfg.evaluate.trials
+        assert sorted({(r["vae_seed"], r["world_seed"]) for r in ep}) == sorted(
+            (u["vae_seed"], w["seed_index"]) for u in listing for w in u["world_seeds"])
+        assert len(ep) == per_unit * sum(len(u["world_seeds"]) for u in listing)
+    md = (dst / "report" / "report.md").read_text()
+    assert "2 VAE seeds per method; needs 3" in md and "paper's protocol (median VAE)" in md
+    # the batched trials are the serial ones (same reset keys, same plans per slot)
+    serial = tmp_path / "serial"
+    shutil.copytree(dst, serial)
+    P.run_stage("evaluate", cfg, serial, force=True, progress=False)
+    for m, k in cfg.combos():
+        a = json.loads((dst / "evaluate" / L.world_name(m, k) / "episodes.json").read_text())["records"]
+        b = json.loads((serial / "evaluate" / L.world_name(m, k) / "episodes.json").read_text())["records"]
+        assert [(r["vae_seed"], r["world_seed"], r["target_z"], r["trial"], r["steps"], r["success"]) for r in a] == \
+            [(r["vae_seed"], r["world_seed"], r["target_z"], r["trial"], r["steps"], r["success"]) for r in b]
+        np.testing.assert_allclose([r["final_distance"] for r in a], [r["final_distance"] for r in b], atol=1e-4)

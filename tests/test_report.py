@@ -4,6 +4,7 @@ follow the numbers, the settings table leaves out keys the task does not read.""
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from mqvae_jax.experiment import claims as CL
 from mqvae_jax.experiment import config as C
@@ -17,7 +18,14 @@ def _trained(active: dict, mse: dict) -> dict:
                               for i, a in enumerate(active[m])}} for m in active}
 
 
-def _stretch_episodes(successes: int, n: int, iters: int, steps_ok: int = 5) -> list[dict]:
+def _units(per_unit: list[dict], seeds: int, worlds: int) -> list[dict]:
+    """``per_unit`` repeated for every VAE seed x world model (the evaluation's design)."""
+    return [{**r, "vae_seed": s, "world_seed": w} for s in range(seeds) for w in range(worlds) for r in per_unit]
+
+
+def _stretch_episodes(successes: int, n: int, iters: int, steps_ok: int = 5, seeds: int = 3,
+                      worlds: int = 2) -> list[dict]:
+    """``n`` trials of which ``successes`` succeed, on each of ``seeds`` VAE seeds x ``worlds`` world models."""
     out = []
     for i in range(n):
         ok = i < successes
@@ -25,7 +33,7 @@ def _stretch_episodes(successes: int, n: int, iters: int, steps_ok: int = 5) -> 
         out.append({"target_z": (0.2, 0.3, 0.4)[i % 3], "trial": i // 3, "success": ok, "steps": steps,
                     "iterations": [iters] * steps, "mean_iterations": float(iters), "mean_reward": -0.1,
                     "final_distance": 0.01 if ok else 0.2})
-    return out
+    return _units(out, seeds, worlds)
 
 
 NAMES = ["y", "z", "vy", "vz", "target_z", "object_dx"]
@@ -52,8 +60,14 @@ def _run(task: str, episodes: dict, root: Path = Path("."), analyses: dict | Non
                  "qvae_unmasked": {"reward_true": r, "reward_pred": r + 0.1 * rng.normal(size=200)}}
     trained = _trained({"qvae": [5, 6, 5], "beta_vae": [30, 29, 30]},
                        {"qvae": [0.010, 0.011, 0.012], "beta_vae": [0.010, 0.012, 0.011]})
+    for m, t in trained.items():
+        t["median_seed"] = 0
+    # the one-step test reward error of each VAE seed's world models, masked and unmasked alike
+    worlds = {c: {"vae_units": [{"vae_seed": s, "world_seeds": [{"test_reward_mse": 0.01 + 0.001 * (s + w)}
+                                                                for w in range(2)]} for s in range(3)]}
+              for c in ("qvae_masked", "qvae_unmasked")}
     ev = {"iterations_mode": kw.get("mode", "budget"), "budget_s": cfg.evaluate.budget_s, "combos": {}}
-    return R.Run(root, cfg, {}, analyses or {}, trained, {}, test_eval, ev, episodes)
+    return R.Run(root, cfg, {}, analyses or {}, trained, worlds, test_eval, ev, episodes)
 
 
 def _verdicts(run) -> dict:
@@ -66,7 +80,9 @@ def test_a_run_that_reproduces_the_paper_gets_holds_everywhere(tmp_path):
                root=tmp_path, analyses=_realizing_probes(tmp_path))
     rows = R.claims(run)
     got = {c.claim: c.verdict for c in rows}
-    assert all(v == CL.HOLDS for k, v in got.items() if not k.startswith(("speed", "control at"))), got
+    assert all(v == CL.HOLDS for k, v in got.items() if "paper's protocol" not in k), got
+    # the median VAE alone (the paper's protocol) never gets a verdict
+    assert all(v == CL.UNMEASURED for k, v in got.items() if "paper's protocol" in k), got
     assert [c.claim.split(":")[0] for c in rows][:5] == ["sparsity", "q-VAE's active dims are a minimal realization",
                                                          "reconstruction parity (image)",
                                                          "reconstruction parity (vector)", "prediction parity"]
@@ -77,7 +93,7 @@ def test_a_run_where_nothing_works_gets_does_not_hold_or_not_measured():
                                  "beta_vae_unmasked": _stretch_episodes(0, 6, 20)})
     got = {c.claim: c for c in R.claims(run)}
     most = next(c for k, c in got.items() if "in most trials" in k)
-    assert most.verdict == CL.FAILS and most.ours == "0/6 = 0.00"
+    assert most.verdict == CL.FAILS and most.ours.startswith("0/36 = 0.00 (3 VAE seeds x 2 world models")
     its = next(c for k, c in got.items() if k.startswith("iterations gained"))
     assert its.verdict == CL.UNMEASURED and "never bound" in its.why  # every step ran all 20
     speed = next(c for k, c in got.items() if k.startswith("speed"))
@@ -94,14 +110,18 @@ def test_claims_that_need_the_masked_q_vae_say_when_its_mask_kept_no_dim():
         run = _run("stretch-reach", episodes)
         run.stages = stages
         run.test_eval.pop("qvae_masked")
+        run.worlds.pop("qvae_masked")
         rows = {c.claim.split(":")[0]: c for c in R.claims(run)}
         for name in ("prediction parity", "iterations gained by masking", "control"):
             assert rows[name].verdict == CL.UNMEASURED and want in rows[name].why, (name, rows[name].why)
         assert ("no masked q-VAE world model" in rows["control"].why) == bool(stages)
     hw = _run("highway", {"qvae_unmasked": _highway_episodes([50, 40], 2)})
     hw.stages = empty
-    control = [c for c in R.claims(hw) if c.claim.startswith("control")]
-    assert len(control) == 1 and control[0].verdict == CL.UNMEASURED and "no masked q-VAE" in control[0].why
+    control = {c.claim: c for c in R.claims(hw) if c.claim.startswith("control")}
+    assert all(c.verdict == CL.UNMEASURED for c in control.values())
+    assert "no masked q-VAE" in control["control: q-VAE w/ mask survives most of the 50 steps"].why
+    assert "needs β-VAE w/ mask and β-VAE w/o mask evaluated" in \
+        control["control: the mask makes the β-VAE policy worse (fewer steps survived)"].why
 
 
 def test_fixed_iterations_are_not_a_measurement_of_what_masking_buys():
@@ -111,9 +131,9 @@ def test_fixed_iterations_are_not_a_measurement_of_what_masking_buys():
     assert its.verdict == CL.UNMEASURED and "fixed" in its.why
 
 
-def _highway_episodes(steps: list[int], iters: int) -> list[dict]:
-    return [{"seed": i, "steps": s, "success": s >= 50, "iterations": [iters] * s, "mean_iterations": float(iters)}
-            for i, s in enumerate(steps)]
+def _highway_episodes(steps: list[int], iters: int, seeds: int = 3, worlds: int = 2) -> list[dict]:
+    return _units([{"seed": i, "steps": s, "success": s >= 50, "iterations": [iters] * s, "mean_iterations": float(iters)}
+                   for i, s in enumerate(steps)], seeds, worlds)
 
 
 def test_highway_claims_compare_survival_and_iterations_with_and_without_the_mask(tmp_path):
@@ -128,13 +148,17 @@ def test_highway_claims_compare_survival_and_iterations_with_and_without_the_mas
     assert p.stat().st_size > 0
 
 
-def test_settings_table_lists_only_keys_the_task_reads():
-    sr = C.apply_overrides(PR.make_config("stretch-reach", "quick"), ["evaluate.episodes=7"])
-    assert "evaluate.episodes" not in R.settings_section(R.Run(Path("."), sr, {}, {}, {}, {}, {}, None, {}))
+def test_a_tasks_sections_hold_only_its_own_keys_and_the_table_leaves_out_unread_ones():
+    """stretch-reach has no episode count, highway no target heights: the key does not exist for the
+    other task (so the settings table cannot list it), and the keys a mode does not read are left out."""
+    for task, foreign in (("stretch-reach", "evaluate.episodes=7"), ("highway", "evaluate.trials=9")):
+        with pytest.raises(C.ConfigError, match="unknown key"):
+            C.apply_overrides(PR.make_config(task, "quick"), [foreign])
+    sr = C.apply_overrides(PR.make_config("stretch-reach", "quick"), ["methods.vae.beta=2"])
     assert "methods.vae" in R.unused_keys(sr) and "evaluate.fixed_iterations" in R.unused_keys(sr)
-    hw = C.apply_overrides(PR.make_config("highway", "quick"), ["evaluate.trials=9"])
-    text = R.settings_section(R.Run(Path("."), hw, {}, {}, {}, {}, {}, None, {}))
-    assert "evaluate.trials" not in text and "evaluate.max_steps" in text
+    assert "methods.vae" not in R.settings_section(R.Run(Path("."), sr, {}, {}, {}, {}, {}, None, {}))
+    hw = C.apply_overrides(PR.make_config("highway", "quick"), ["evaluate.max_steps=40"])
+    assert "evaluate.max_steps" in R.settings_section(R.Run(Path("."), hw, {}, {}, {}, {}, {}, None, {}))
 
 
 def test_result_figure_draws_few_trials_as_dots_with_intervals(tmp_path):
@@ -179,9 +203,9 @@ def test_with_calibrate_the_iteration_claim_reads_the_budgeted_calibration_episo
     episodes = {"qvae_masked": eps(4, 3), "qvae_unmasked": eps(2, 3)}
     c = next(c for c in R.claims(_run("highway", episodes, mode="calibrate"))
              if c.claim.startswith("iterations gained"))
-    assert c.verdict == CL.HOLDS and "calibration" in c.why and "n = 3 / 3" in c.why
+    assert c.verdict == CL.HOLDS and "calibration" in c.why and c.ours.count("18 trials") == 2, c.ours  # 3 x 2 x 3
     budget = next(c for c in R.claims(_run("highway", episodes)) if c.claim.startswith("iterations gained"))
-    assert "n = 23 / 23" in budget.why
+    assert budget.ours.count("138 trials") == 2 and budget.verdict == CL.HOLDS  # 3 x 2 x 23
 
 
 def test_the_report_names_the_command_of_each_stage_when_they_differ():
@@ -249,25 +273,31 @@ def test_the_papers_minimal_realization_count_is_quoted_only_for_the_task_it_was
     assert "5" not in highway and highway == "none given for this task"
 
 
-def test_the_control_table_gives_t_intervals_of_steps_reward_and_budgeted_iterations(tmp_path):
+def test_the_control_table_gives_intervals_over_vae_seeds_of_steps_reward_and_budgeted_iterations(tmp_path):
     """Steps and reward over every episode; iterations, with calibrate, over the budgeted
-    calibration episodes only (the others ran a given count)."""
-    eps = [{**e, "total_reward": float(r), "calibration": i < 3}
-           for i, (e, r) in enumerate(zip(_highway_episodes([50, 30, 40, 20], 0), [10, 20, 30, 40]))]
-    for e, it in zip(eps, [4.0, 3.0, 5.0, 9.0]):
-        e["mean_iterations"] = it
+    calibration episodes only (the others ran a given count); each interval is the t interval over
+    the VAE seeds' means (each the mean of its world models' means), not over the episodes."""
+    from mqvae_jax.experiment import stats as ST
+
+    eps = []
+    for s, (steps, reward, its) in enumerate([(50, 10, 4.0), (30, 20, 3.0), (40, 30, 5.0)]):
+        for w in range(2):
+            eps += [{"seed": 0, "steps": steps + w, "success": steps >= 50, "total_reward": reward + w,
+                     "mean_iterations": its + w, "calibration": True, "vae_seed": s, "world_seed": w},
+                    {"seed": 1, "steps": steps + w, "success": False, "total_reward": reward + w,
+                     "mean_iterations": 9.0, "calibration": False, "vae_seed": s, "world_seed": w}]
     run = _run("highway", {"qvae_masked": eps}, mode="calibrate")
     run.ev.update(mode="native (cpu)", backend="cpu")
-    run.ev["combos"] = {"qvae_masked": {"episodes": 4, "successes": 1, "mean_steps": 35.0, "mean_total_reward": 25.0,
-                                        "mean_iterations": 5.25}}
+    run.ev["combos"] = {"qvae_masked": {"episodes": 12, "successes": 4, "mean_steps": 40.5, "mean_total_reward": 20.5,
+                                        "mean_iterations": 6.0}}
     text = R.control_section(run, R.Figures(tmp_path, 40), {})
     row = next(ln for ln in text.splitlines() if ln.startswith("| q-VAE w/ mask"))
-    steps, reward, its = (CL.t_interval(x) for x in ([50, 30, 40, 20], [10, 20, 30, 40], [4, 3, 5]))
-    for m, lo, hi in (steps, reward, its):
+    for seed_means in ([50.5, 30.5, 40.5], [10.5, 20.5, 30.5], [4.5, 3.5, 5.5]):
+        m, lo, hi = ST.mean_interval(seed_means)
         assert f"{R._fmt(m)} [{R._fmt(lo)}, {R._fmt(hi)}]" in row, row
-    assert "5.25" not in row and "budgeted calibration episodes" in text
+    assert "| 3 x 2 |" in row and "budgeted calibration episodes" in text
     # records without the value: the summary's mean alone
     run.episodes = {"qvae_masked": [{k: v for k, v in e.items() if k != "total_reward"} for e in eps]}
     row = next(ln for ln in R.control_section(run, R.Figures(tmp_path, 40), {}).splitlines()
                if ln.startswith("| q-VAE w/ mask"))
-    assert "| 25 |" in row
+    assert "| 20.5 |" in row

@@ -1,5 +1,6 @@
-"""Run folders that cannot be corrupted: the folder lock, atomic and verified outputs, stages that
-are complete only when their outputs are valid, and one-line errors with an exit code per kind.
+"""Run folders that cannot be corrupted: a busy folder refused (the lock itself: tests/test_lock.py),
+atomic and verified outputs, stages that are complete only when their outputs are valid, and
+one-line errors with an exit code per kind.
 
 The fast tests use stub stages or no training at all; the module fixture ``vae_run`` trains the
 tiny preset's q-VAE once (real train-vae stage on a synthetic dataset) and the tests around it
@@ -9,7 +10,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import stat
 import subprocess
 import sys
@@ -24,6 +24,7 @@ from mqvae_jax import vae
 from mqvae_jax.core import data
 from mqvae_jax.experiment import config as C
 from mqvae_jax.experiment import errors as E
+from mqvae_jax.experiment import layout as L
 from mqvae_jax.experiment import lock as LK
 from mqvae_jax.experiment import pipeline as P
 from mqvae_jax.experiment import presets as PR
@@ -61,43 +62,6 @@ def _tree_state(folder: Path) -> dict:
     """``{relative path: (size, sha256)}`` of every file under ``folder``."""
     return {p.relative_to(folder).as_posix(): (p.stat().st_size, P._sha256_file(p))
             for p in sorted(folder.rglob("*")) if p.is_file()}
-
-
-# --------------------------------------------------------------------------- the lock
-
-
-def test_lock_refuses_a_second_holder_naming_it_and_takes_over_a_dead_one(tmp_path):
-    with LK.run_folder_lock(tmp_path, command="mqvae run test"):
-        rec = LK.holder(tmp_path)
-        assert rec["pid"] == os.getpid() and rec["host"] == socket.gethostname()
-        with LK.run_folder_lock(tmp_path):  # re-entrant in the holding process
-            pass
-        assert LK.holder(tmp_path) == rec
-        code = f"from mqvae_jax.experiment import lock; lock.acquire({str(tmp_path)!r})"
-        p = subprocess.run([sys.executable, "-c", code], env=ENV, capture_output=True, text=True, timeout=60)
-        assert p.returncode != 0 and f"in use by pid {os.getpid()} on {socket.gethostname()}" in p.stderr
-    assert LK.holder(tmp_path) is None  # released
-
-    # a lock whose process is gone (killed: it could not release) is stale and taken over
-    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
-    (tmp_path / LK.LOCK_NAME).write_text(json.dumps({"pid": child.pid, "host": socket.gethostname(),
-                                                     "started": time.time(), "pid_start": LK._pid_start(child.pid)}))
-    with pytest.raises(LK.LockError, match=f"pid {child.pid}"):
-        LK.acquire(tmp_path)  # alive: refused
-    child.kill()
-    child.wait()
-    LK.acquire(tmp_path)
-    assert LK.holder(tmp_path)["pid"] == os.getpid()
-    LK.release(tmp_path)
-    # a reused pid (same number, another start time) is not the holder either
-    (tmp_path / LK.LOCK_NAME).write_text(json.dumps({"pid": os.getppid(), "host": socket.gethostname(),
-                                                     "started": 0, "pid_start": "1"}))
-    LK.acquire(tmp_path)
-    LK.release(tmp_path)
-    # another host's lock cannot be checked from here: refused, naming the file to delete
-    (tmp_path / LK.LOCK_NAME).write_text(json.dumps({"pid": 1, "host": "elsewhere", "started": 0}))
-    with pytest.raises(LK.LockError, match="another host, delete"):
-        LK.acquire(tmp_path)
 
 
 # --------------------------------------------------------------------------- atomic writes
@@ -181,7 +145,7 @@ def test_each_bad_dataset_is_one_line_with_the_dataset_exit_code(dataset_dir, tm
     err = capsys.readouterr().err.strip()
     assert rc == E.EXIT_CODES["dataset"] == 3
     assert len(err.splitlines()) == 1 and err.startswith("mqvae train: error: ") and match in err, err
-    assert "Traceback" not in err and not (tmp_path / "run" / "checkpoints").exists()
+    assert "Traceback" not in err and not (tmp_path / "run").exists()  # refused: no empty --out left
     with pytest.raises(data.DatasetError, match=match):  # --debug: the exception itself
         train_cli.cli_main(argv + ["--debug"])
 
@@ -410,7 +374,18 @@ def test_every_seed_diverging_fails_the_stage_and_a_rerun_retries_it(tmp_path, m
             "--set", "train.learning_rate=1e8"]
     assert P.run_main(argv + ["--stages", "collect,train-vae"]) == E.EXIT_CODES["stage"]
     err = capsys.readouterr().err
-    assert "stage 'train-vae' failed, not marked done: qvae: every seed diverged, no median model" in err
+    (line,) = [x for x in err.splitlines() if x.startswith("mqvae run: error: ")]
+    assert line.startswith("mqvae run: error: stage 'train-vae' failed, not marked done: qvae: every seed diverged, "
+                           "no median model (seed 0: ") and line.endswith("; lower train.learning_rate, now 1e+08)")
+    summary = json.loads((P.partial_dir(tmp_path, "train-vae") / "qvae" / "summary.json").read_text())
+    # each seed counts as diverged with its cause: the guard's trip, or (here: the guard never
+    # fired) a NaN / inf validation loss
+    assert sorted(d["seed"] for d in summary["diverged"]) == summary["seeds"] == [0, 1]
+    for d in summary["diverged"]:
+        assert f"seed {d['seed']}: {d['cause']}" in line
+        assert d["cause"].startswith("guard tripped on a non-finite ") or d["cause"] in ("NaN validation loss",
+                                                                                        "inf validation loss")
+    assert "NaN or Inf" not in err  # tensorboardX's warning per logged NaN: silenced without --debug
     assert P.read_stage(tmp_path, "train-vae") is None and not (tmp_path / "train-vae").exists()
     assert P.run_main(argv + ["--stages", "collect,train-vae"]) == E.EXIT_CODES["stage"]  # retried, not skipped
     assert "failed, not marked done" in capsys.readouterr().err
@@ -454,3 +429,245 @@ def test_world_model_divergence_guard_stops_training_and_fails_the_check(tmp_pat
     assert "above the divergence bound" in S.check_train_world(ctx)[0]
     (folder / "summary.json").write_text(json.dumps({"world_seeds": [{**seed, "diverged_epoch": div}]}))
     assert f"diverged at epoch {div}" in S.check_train_world(ctx)[0]
+
+
+# --------------------------------------------------------------------------- stages never mix configs
+#
+# The fixture ``finished_run`` is one finished ``mqvae run stretch-reach --preset tiny`` (real
+# stages) per test session; each test below works on a copy of it (tests/test_export.py too).
+
+TINY = ["stretch-reach", "--preset", "tiny"]
+_FINISHED: dict[str, Path] = {}
+
+
+def build_finished_run(tmp_path_factory) -> Path:
+    """The session's finished tiny run, made on first use (a fixture of each module that asks)."""
+    if "root" not in _FINISHED:
+        root = tmp_path_factory.mktemp("finished_run") / "RUN"
+        assert P.run_main([*TINY, "--out", str(root), "--no-progress"]) == 0
+        _FINISHED["root"] = root
+    return _FINISHED["root"]
+
+
+@pytest.fixture(scope="session")
+def finished_run(tmp_path_factory):
+    return build_finished_run(tmp_path_factory)
+
+
+def _copy_run(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _err(capsys) -> str:
+    """The command's error line (mujoco's optional-import notice left out)."""
+    lines = [x for x in capsys.readouterr().err.strip().splitlines() if not x.startswith("Failed to import")]
+    assert len(lines) == 1, lines
+    return lines[0]
+
+
+def _no_partial(root: Path) -> bool:
+    return not list(root.glob(".*.partial")) and not (root / LK.LOCK_NAME).exists()
+
+
+def test_a_stage_refuses_an_upstream_stage_built_with_another_config(finished_run, tmp_path, capsys):
+    x = _copy_run(finished_run, tmp_path / "X")
+    # the config a failed `mqvae run --set train.learning_rate=1e6` leaves in config.json (the
+    # failing training itself: test_every_seed_diverging_fails_the_stage_and_a_rerun_retries_it)
+    assert P.run_main([*TINY, "--out", str(x), "--no-progress", "--set", "train.learning_rate=1e6",
+                       "--stages", "collect"]) == 0
+    before = _tree_state(x / "analyze")
+    assert P.analyze_main(["--out", str(x), "--no-progress", "--set", "analyze.threshold=0.2"]) == 6
+    assert _err(capsys) == (
+        f"mqvae analyze: error: stage 'analyze' needs stage 'train-vae' of {x} up to date: it was built with another "
+        "config (train.learning_rate: 0.0001 there, 1000000.0 now); `mqvae run stretch-reach --preset tiny --out "
+        f"{x} --set train.learning_rate=1000000.0 --set analyze.threshold=0.2 --stages train-vae` reruns it")
+    assert _tree_state(x / "analyze") == before and _no_partial(x)  # nothing recomputed from the lr 1e-4 models
+
+
+def test_a_skipped_chain_never_reports_upstream_outputs_of_another_config(finished_run, tmp_path, capsys):
+    x = _copy_run(finished_run, tmp_path / "X")
+    before, config = _tree_state(x), (x / "config.json").read_bytes()
+    rc = P.run_main([*TINY, "--out", str(x), "--no-progress", "--set", "train.epochs=2",
+                     "--stages", "analyze,train-world,evaluate,report"])
+    assert rc == 6
+    assert _err(capsys) == (
+        f"mqvae run: error: stage 'analyze' needs stage 'train-vae' of {x} up to date: it was built with another "
+        f"config (train.epochs: 1 there, 2 now); `mqvae run stretch-reach --preset tiny --out {x} --set "
+        "train.epochs=2 --stages train-vae` reruns it")
+    # refused before anything was written: config.json and the report still say epochs 1
+    assert _tree_state(x) == before and (x / "config.json").read_bytes() == config
+    # the report alone is refused too: it is never made from a stage its config does not match
+    assert P.report_main(["--out", str(x), "--no-progress", "--set", "world.epochs=1"]) == 6
+    assert "stage 'report' needs stage 'train-world'" in _err(capsys)
+    assert _tree_state(x) == before and _no_partial(x)
+
+
+def _flip_byte(path: Path) -> None:
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) // 2] ^= 0x01
+    path.write_bytes(bytes(raw))
+
+
+def _bad_sizes(path: Path) -> None:
+    meta = json.loads(path.read_text())
+    meta["sizes"]["train"] = "abc"
+    path.write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize("edit, rel, argv, why", [
+    (_flip_byte, "analyze/qvae/latents.npz", ["run", *TINY, "--stages", "train-world"], "changed content (sha256)"),
+    (lambda p: p.write_text("garbage{{"), "analyze/qvae/analysis.json", ["train-world", "--force"], "changed size"),
+    (_bad_sizes, "collect/dataset/meta.json", ["train-vae", "--force"], "changed size")])
+def test_a_stage_checks_the_upstream_files_it_reads(finished_run, tmp_path, capsys, edit, rel, argv, why):
+    x = _copy_run(finished_run, tmp_path / "X")
+    edit(x / rel)
+    before = _tree_state(x)
+    cmd, rest = argv[0], argv[1:]
+    main = {"run": P.run_main, "train-world": P.train_world_main, "train-vae": P.train_vae_main}[cmd]
+    assert main([*rest, "--out", str(x), "--no-progress"]) == E.EXIT_CODES["stage"]
+    dep = rel.split("/")[0]
+    line = _err(capsys)
+    assert line.startswith(f"mqvae {cmd}: error: stage ") and f"needs stage {dep!r} of {x} up to date: " in line
+    assert f"{x / rel} {why}; `mqvae run stretch-reach --preset tiny --out {x} --stages {dep}` reruns it" in line
+    assert _tree_state(x) == before and _no_partial(x)
+
+
+def test_the_loaders_name_the_file_in_the_projects_error(finished_run, tmp_path):
+    from mqvae_jax.experiment import artifacts as A
+
+    x = _copy_run(finished_run, tmp_path / "X")
+    _flip_byte(x / "analyze" / "qvae" / "latents.npz")
+    with pytest.raises(E.StageError, match=r"latents.npz: not a readable .npz file \(.*\); rerun the stage"):
+        A.load_latents(x / "analyze" / "qvae" / "latents.npz")
+    (x / "analyze" / "qvae" / "analysis.json").write_text("garbage{{")
+    with pytest.raises(E.StageError, match=r"analysis.json: not valid JSON \(Expecting value: line 1 column 1"):
+        A.load_analysis_record(x / "analyze" / "qvae" / "analysis.json")
+    (x / "analyze" / "qvae" / "analysis.json").write_text(json.dumps({"mask": [True, "no"], "threshold": 0.15}))
+    with pytest.raises(E.StageError, match=r"analysis.json: mask\[1\]: expected true or false, got 'no'"):
+        A.load_analysis_record(x / "analyze" / "qvae" / "analysis.json")
+    (x / "train-vae" / "qvae" / "summary.json").write_text(json.dumps({"median_seed": "1"}))
+    with pytest.raises(E.StageError, match=r"summary.json: median_seed: expected an integer or null, got '1'"):
+        L.median_seed(x, "qvae")
+    _bad_sizes(x / "collect" / "dataset" / "meta.json")
+    with pytest.raises(data.DatasetError, match=r"meta.json: sizes.train: expected an integer, got 'abc'"):
+        S.preflight(_cfg(), x, "train-vae")  # what train-vae's preflight reads, without a TypeError
+
+
+def _edit_config(path: Path, fn) -> None:
+    d = json.loads(path.read_text())
+    d = fn(d)
+    path.write_text(json.dumps(d))
+
+
+def _set_max_steps(d):
+    d["config"]["evaluate"]["max_steps"] = 7
+    return d
+
+
+def _obsolete_key(d):
+    d["config"]["collect"]["obsolete_knob"] = 3
+    return d
+
+
+@pytest.mark.parametrize("fn, message", [
+    (lambda d: {k: v for k, v in d.items() if k != "task"},
+     "no 'task' key; the file was altered: give TASK and --preset, or delete the run folder"),
+    (lambda d: [1, 2], "expected a JSON object with task, preset, overrides and config, got list"),
+    (lambda d: {**d, "task": "nope"}, "task: unknown task 'nope'"),
+    (lambda d: {**d, "preset": "huge"}, "preset: unknown preset 'huge'"),
+    (_set_max_steps, ("config.evaluate.max_steps is 7 but preset tiny with its overrides gives 3; the file is not "
+                      "read for settings: pass the change with --set (`mqvae run stretch-reach --preset tiny --out "
+                      "{x} --set evaluate.max_steps=7`), or delete the run folder")),
+    (_obsolete_key, "config.collect.obsolete_knob: a key task stretch-reach no longer has; delete it from the file")])
+def test_a_hand_edited_config_json_is_refused_never_rewritten(finished_run, tmp_path, capsys, fn, message):
+    x = _copy_run(finished_run, tmp_path / "X")
+    _edit_config(x / "config.json", fn)
+    before = _tree_state(x)
+    assert P.evaluate_main(["--out", str(x), "--no-progress"]) == E.EXIT_CODES["config"]
+    assert _err(capsys).startswith(f"mqvae evaluate: error: {x / 'config.json'}: {message.format(x=x)}")
+    assert _tree_state(x) == before and _no_partial(x)
+
+
+def test_an_old_config_json_still_loads(finished_run, tmp_path, capsys):
+    x = _copy_run(finished_run, tmp_path / "X")
+    # a key the task's section no longer has, at the value every run had (config.LEGACY_KEYS)
+    _edit_config(x / "config.json", lambda d: {**d, "config": {**d["config"], "collect": {
+        **d["config"]["collect"], "workers": 0}}})
+    cfg, out, overrides = P.resolve_config(None, None, [], str(x))
+    assert cfg == _cfg() and overrides == [] and out == x
+    assert P.evaluate_main(["--out", str(x), "--no-progress"]) == 0
+
+
+def _read_only(folder: Path):
+    """Make ``folder`` refuse new files, also to root (mode bits, else the immutable attribute);
+    returns the undo, or None when neither works here."""
+    folder.mkdir()
+    os.chmod(folder, 0o555)
+    if not _writable(folder):
+        return lambda: os.chmod(folder, 0o755)
+    chattr = subprocess.run(["chattr", "+i", str(folder)], capture_output=True, check=False)
+    if chattr.returncode == 0 and not _writable(folder):
+        return lambda: (subprocess.run(["chattr", "-i", str(folder)], check=True), os.chmod(folder, 0o755))
+    os.chmod(folder, 0o755)
+    return None
+
+
+def _writable(folder: Path) -> bool:
+    try:
+        (folder / "probe").write_text("x")
+    except OSError:
+        return False
+    (folder / "probe").unlink()
+    return True
+
+
+def test_an_unwritable_out_is_one_line_before_anything_is_created(tmp_path, capsys):
+    (tmp_path / "f").write_text("x")
+    assert P.run_main([*TINY, "--out", str(tmp_path / "f" / "sub"), "--no-progress"]) == E.EXIT_CODES["config"]
+    assert _err(capsys) == f"mqvae run: error: --out: {tmp_path / 'f' / 'sub'} is under {tmp_path / 'f'}, a file"
+    ro = tmp_path / "ro"
+    undo = _read_only(ro)
+    if undo is None:
+        pytest.skip("cannot make a folder read-only here")
+    try:
+        assert P.run_main([*TINY, "--out", str(ro / "run"), "--no-progress"]) == E.EXIT_CODES["config"]
+        line = _err(capsys)
+        assert line.startswith(f"mqvae run: error: --out: {ro / 'run'}: cannot write there (its folder {ro} exists): ")
+        assert line.endswith("; choose another --out or make it writable") and list(ro.iterdir()) == []
+    finally:
+        undo()
+
+
+def test_a_refused_command_leaves_no_folder(dataset_dir, tmp_path, capsys):
+    out = tmp_path / "new" / "run"
+    assert P.run_main([*TINY, "--out", str(out), "--stages", "collect,nope"]) == E.EXIT_CODES["config"]
+    assert "stages: unknown stage 'nope'" in _err(capsys)
+    assert P.run_main([*TINY, "--out", str(out), "--set", "train.epochs=1e23"]) == E.EXIT_CODES["config"]
+    assert _err(capsys) == "mqvae run: error: train.epochs: expected an int, got '1e23'"
+    assert P.run_main([*TINY, "--out", str(out), "--set", f"train.epochs={10 ** 23}"]) == E.EXIT_CODES["config"]
+    assert "train.epochs: must be an integer in [1, 1,000,000]" in _err(capsys)
+    assert not (tmp_path / "new").exists()
+    bad = _bad_copy(dataset_dir, tmp_path / "bad", "shape")  # refused after the lock created --out
+    argv = ["--data", str(bad), "--out", str(out), "--task", "highway", "--method", "qvae", "--seeds", "2",
+            "--epochs", "1", "--set", "batch_size=8", "--set", "latent_dim=4", "--no-progress"]
+    assert train_cli.cli_main(argv) == E.EXIT_CODES["dataset"]
+    assert "train/img: shape" in _err(capsys) and not (tmp_path / "new").exists()
+
+
+def test_stage_json_output_paths_must_stay_inside_the_stage_folder(finished_run, tmp_path, capsys):
+    x = _copy_run(finished_run, tmp_path / "X")
+    rec = json.loads((x / "analyze" / "stage.json").read_text())
+    rec["outputs"]["../../../../etc/hostname"] = {"size": 5, "sha256": "0" * 64}
+    (x / "analyze" / "stage.json").write_text(json.dumps(rec))
+    before = _tree_state(x)
+    for main, argv in ((P.run_main, [*TINY, "--stages", "analyze"]), (P.run_main, [*TINY, "--stages", "train-world"]),
+                       (P.report_main, [])):
+        assert main([*argv, "--out", str(x), "--no-progress"]) == E.EXIT_CODES["stage"]
+        assert _err(capsys).endswith(
+            f"error: {x / 'analyze' / 'stage.json'}: output entry '../../../../etc/hostname' is not a relative path "
+            f"inside analyze/; `mqvae analyze --out {x} --force` reruns the stage")
+    assert _tree_state(x) == before and _no_partial(x)
+    assert P.analyze_main(["--out", str(x), "--no-progress", "--force"]) == 0  # the fix the line names
+    assert not any(".." in k for k in json.loads((x / "analyze" / "stage.json").read_text())["outputs"])
+    assert P.stage_status(x, _cfg(), "analyze")[0] == "done"

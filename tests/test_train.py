@@ -94,6 +94,7 @@ def reference(dataset_dir, sharded, tmp_path_factory):
 def test_divergence_guard_stops_only_the_poisoned_seed_and_median_uses_the_rest(reference):
     out, summary = reference
     assert summary == json.loads((out / "summary.json").read_text())
+    assert "temperature" not in summary  # explicit q values: no temperature rule ran
     (div,) = summary["diverged"]
     assert (div["seed"], div["epoch"], div["step"], div["global_step"]) == (NAN_SEED, 2, 1, 5)
     # NaN planted in the vector input: the encoder output is the first term to blow up.
