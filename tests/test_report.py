@@ -11,6 +11,7 @@ from mqvae_jax.experiment import config as C
 from mqvae_jax.experiment import figures as F
 from mqvae_jax.experiment import presets as PR
 from mqvae_jax.experiment import report as R
+from mqvae_jax.experiment.report_data import Run
 
 
 def _trained(active: dict, mse: dict) -> dict:
@@ -301,3 +302,30 @@ def test_the_control_table_gives_intervals_over_vae_seeds_of_steps_reward_and_bu
     row = next(ln for ln in R.control_section(run, R.Figures(tmp_path, 40), {}).splitlines()
                if ln.startswith("| q-VAE w/ mask"))
     assert "| 20.5 |" in row
+
+
+def test_the_world_section_lists_a_combo_whose_median_vae_has_no_mask_as_not_trained_with_its_other_seeds(tmp_path):
+    """With several VAE seeds in the closed loop, a combination can have world models on some seeds
+    but none on the median VAE (its mask is empty): the size and NLL tables skip it, the text says
+    so and counts the other seeds."""
+    cfg = PR.make_config("highway", "tiny")
+    trained = {"state_dim": 3, "io": {"dynamics": {"io": 10}, "reward": {"io": 5}},
+               "params": {"dynamics": 100, "reward": 20, "total": 120},
+               "test_nll_dyn_mean": 1.0, "test_nll_dyn_max": 2.0, "test_nll_rew_mean": 0.5, "test_nll_rew_max": 0.7}
+    why = "no active latent dimension"
+    skipped = {"skipped": why, "vae_units": [{"vae_seed": 2000, "skipped": why}, {"vae_seed": 2001, "state_dim": 3},
+                                             {"vae_seed": 2002, "state_dim": 2}]}
+    stages = {"train-world": {"summary": {"qvae_masked": {"skipped": why, "vae_units": 3}}}}
+    run = Run(tmp_path, cfg, stages, {}, {}, {"beta_vae_unmasked": trained, "qvae_masked": skipped}, {}, None, {})
+
+    class NoFigures:
+        missing: list = []
+
+        def __call__(self, *args, **kwargs):
+            return None
+
+    summary = {}
+    md = R.world_section(run, NoFigures(), summary)
+    assert f"Not trained: q-VAE w/ mask ({why} on the median VAE; trained on 2 other VAE seed(s))." in md
+    assert list(summary["world_params"]) == ["beta_vae_unmasked"]
+    assert "| β-VAE w/o mask | 3 |" in md
