@@ -130,6 +130,22 @@ def _verdict(gap: str | None, lo: float, hi: float, bound: float, direction: str
     return above(lo, hi, bound) if direction == "above" else below(lo, hi, bound)
 
 
+#: Why a closed-loop claim has no interval: too few units for one.
+NEEDS_UNITS = "needs >= 2 VAE seeds or world models for an interval"
+NEEDS_UNITS_PER_POLICY = "needs >= 2 VAE seeds or world models per policy for an interval"
+
+
+def _interval_claim(name: str, paper: str, ours: str, iv, no_interval: str, gap: str | None, bound: float,
+                    direction: str, method: str, rule: str, nd: int = 3) -> Claim:
+    """The verdict of interval ``iv`` = ``(point, lo, hi)`` against ``bound``: ``not measured``
+    without one (``no_interval`` says why) or with a replication ``gap``; ``rule`` ends the "how"."""
+    if iv is None:
+        return unmeasured(name, paper, no_interval, ours)
+    _, lo, hi = iv
+    return Claim(name, paper, ours, _ci(lo, hi, nd), _verdict(gap, lo, hi, bound, direction),
+                 gap or _how(method, rule))
+
+
 # --------------------------------------------------------------------------- closed-loop claims
 
 
@@ -141,12 +157,8 @@ def rate_claim(name: str, paper: str, x: Nested, bound: float, label: str, metho
     iv = _clip(ST.interval(x, method), 0.0, 1.0)
     k, n = int(x.pooled().sum()), x.trials()
     ours = f"{k}/{n} = {k / n:.2f} ({_design(x)})"
-    if iv is None:
-        return unmeasured(name, paper, gap or "needs >= 2 VAE seeds or world models for an interval", ours)
-    gap = gap or replication_gap({label: x})
-    _, lo, hi = iv
-    return Claim(name, paper, ours, _ci(lo, hi, 2), _verdict(gap, lo, hi, bound, "above"),
-                 gap or _how(method, f"; holds when it lies above {bound:g}"))
+    return _interval_claim(name, paper, ours, iv, gap or NEEDS_UNITS, gap or replication_gap({label: x}), bound,
+                           "above", method, f"; holds when it lies above {bound:g}", nd=2)
 
 
 def rate_difference_claim(name: str, paper: str, a: Nested, b: Nested, labels: tuple[str, str],
@@ -158,11 +170,8 @@ def rate_difference_claim(name: str, paper: str, a: Nested, b: Nested, labels: t
     ours = f"{labels[0]} {ka}/{na}, {labels[1]} {kb}/{nb} (difference {a.mean() - b.mean():+.2f})"
     iv = _clip(ST.difference(a, b, method), -1.0, 1.0)
     gap = gap or replication_gap(dict(zip(labels, (a, b))))
-    if iv is None:
-        return unmeasured(name, paper, gap or "needs >= 2 VAE seeds or world models per policy for an interval", ours)
-    _, lo, hi = iv
-    return Claim(name, paper, ours, _ci(lo, hi, 2), _verdict(gap, lo, hi, 0.0, "above"),
-                 gap or _how(method, " of the difference; holds when it lies above 0"))
+    return _interval_claim(name, paper, ours, iv, gap or NEEDS_UNITS_PER_POLICY, gap, 0.0, "above", method,
+                           " of the difference; holds when it lies above 0", nd=2)
 
 
 def ratio_claim(name: str, paper: str, a: Nested, b: Nested, labels: tuple[str, str], bound: float, direction: str,
@@ -174,11 +183,8 @@ def ratio_claim(name: str, paper: str, a: Nested, b: Nested, labels: tuple[str, 
     ours = f"{what} {_f(point)} ({labels[0]}: {_design(a)}; {labels[1]}: {_design(b)})"
     iv = ST.ratio(a, b, method)
     gap = gap or replication_gap(dict(zip(labels, (a, b))))
-    if iv is None:
-        return unmeasured(name, paper, gap or "needs >= 2 VAE seeds or world models per policy for an interval", ours)
-    _, lo, hi = iv
-    return Claim(name, paper, ours, _ci(lo, hi), _verdict(gap, lo, hi, bound, direction),
-                 gap or _how(method, f" of the ratio; holds when it lies {direction} {bound:g}"))
+    return _interval_claim(name, paper, ours, iv, gap or NEEDS_UNITS_PER_POLICY, gap, bound, direction, method,
+                           f" of the ratio; holds when it lies {direction} {bound:g}")
 
 
 def mean_claim(name: str, paper: str, x: Nested, bound: float, what: str, label: str, method: str = "cluster_t",
@@ -188,12 +194,8 @@ def mean_claim(name: str, paper: str, x: Nested, bound: float, what: str, label:
         return unmeasured(name, paper, "no episodes")
     iv = ST.interval(x, method)
     ours = f"{what} {_f(x.mean())} ({_design(x)})"
-    if iv is None:
-        return unmeasured(name, paper, gap or "needs >= 2 VAE seeds or world models for an interval", ours)
-    gap = gap or replication_gap({label: x})
-    _, lo, hi = iv
-    return Claim(name, paper, ours, _ci(lo, hi), _verdict(gap, lo, hi, bound, "above"),
-                 gap or _how(method, f"; holds when it lies above {bound:g}"))
+    return _interval_claim(name, paper, ours, iv, gap or NEEDS_UNITS, gap or replication_gap({label: x}), bound,
+                           "above", method, f"; holds when it lies above {bound:g}")
 
 
 def difference_claim(name: str, paper: str, a: Nested, b: Nested, labels: tuple[str, str], what: str,
@@ -204,11 +206,8 @@ def difference_claim(name: str, paper: str, a: Nested, b: Nested, labels: tuple[
     ours = f"{what} {a.mean() - b.mean():+.3g} ({labels[0]}: {_design(a)}; {labels[1]}: {_design(b)})"
     iv = ST.difference(a, b, method)
     gap = gap or replication_gap(dict(zip(labels, (a, b))))
-    if iv is None:
-        return unmeasured(name, paper, gap or "needs >= 2 VAE seeds or world models per policy for an interval", ours)
-    _, lo, hi = iv
-    return Claim(name, paper, ours, _ci(lo, hi), _verdict(gap, lo, hi, 0.0, "below"),
-                 gap or _how(method, " of the difference; holds when it lies below 0"))
+    return _interval_claim(name, paper, ours, iv, gap or NEEDS_UNITS_PER_POLICY, gap, 0.0, "below", method,
+                           " of the difference; holds when it lies below 0")
 
 
 # --------------------------------------------------------------------------- per-VAE-seed claims
