@@ -11,8 +11,6 @@ import numpy as np
 import optax
 import pytest
 
-from envs.registry import task_names
-from mqvae_jax.experiment.schema import task_of
 from mqvae_jax.experiment import presets
 from mqvae_jax.core import data, distributions as D, latent, losses, networks, optim, tsallis as T
 
@@ -153,10 +151,9 @@ def test_gaussian_log_prob_sums_event_dims():
 
 # ---------------------------------------------------------------- config + loss
 def test_presets_satisfy_sparsity_condition_on_the_boundary():
-    for task in task_names():
-        for name in task_of(task).paper_settings()["methods"]:
-            cfg = presets.qvae_preset(task, name)
-            assert cfg.class_names == ("vec", "img")
+    for task, methods in presets.qvae_presets().items():
+        for name, cfg in methods.items():
+            assert cfg.class_names == ("vec", "img"), (task, name)
     hw = presets.qvae_preset("highway", "qvae")
     assert math.isclose(hw.min_beta(), 10.0, rel_tol=1e-9)
     st = presets.qvae_preset("stretch-reach", "qvae")
